@@ -1,0 +1,514 @@
+//! Field types and the bases of equivariant linear maps between them.
+//!
+//! A linear map `W: R^{d_in} → R^{d_out}` is `G`-equivariant when
+//!
+//! ```text
+//! W ρ_in(g) = ρ_out(g) W     for every g ∈ G (equivalently, for the generators)
+//! ```
+//!
+//! The solutions form a vector space `Hom_G(ρ_in, ρ_out)`. Between direct sums it splits
+//! into blocks, one per pair of summands, so [`hom_basis`] solves the constraint once per
+//! pair of *representations* (null space of the stacked constraint, by SVD), caches it, and
+//! [`FieldBasis`] places the cached blocks for a pair of *field types*.
+//! For regular → regular the space is spanned by group convolutions `W[g, h] = w(g⁻¹h)`,
+//! whose weight-sharing pattern [`regular_convolution_indices`] returns.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use nalgebra::DMatrix;
+
+use crate::SymmetryError;
+use crate::group::Group;
+use crate::representation::Representation;
+
+/// A field type: a list of representations of one group, stacked into one feature vector
+/// (escnn's `FieldType`). Channel `c` of the vector belongs to the field whose offset range
+/// contains `c`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FieldType {
+    group: Group,
+    fields: Vec<Representation>,
+}
+
+impl FieldType {
+    /// A field type from its fields.
+    ///
+    /// # Errors
+    /// [`SymmetryError::GroupMismatch`] when a field is of another group.
+    pub fn new(group: Group, fields: Vec<Representation>) -> Result<Self, SymmetryError> {
+        for f in &fields {
+            if f.group() != group {
+                return Err(SymmetryError::GroupMismatch {
+                    expected: group,
+                    found: f.group(),
+                });
+            }
+        }
+        Ok(Self { group, fields })
+    }
+
+    /// `n` copies of one representation.
+    pub fn repeated(rep: &Representation, n: usize) -> Self {
+        Self {
+            group: rep.group(),
+            fields: vec![rep.clone(); n],
+        }
+    }
+
+    /// The concatenation of two field types of the same group.
+    ///
+    /// # Errors
+    /// [`SymmetryError::GroupMismatch`] when the groups differ.
+    pub fn concat(&self, other: &FieldType) -> Result<Self, SymmetryError> {
+        let mut fields = self.fields.clone();
+        fields.extend(other.fields.iter().cloned());
+        Self::new(self.group, fields)
+    }
+
+    /// The group.
+    pub fn group(&self) -> Group {
+        self.group
+    }
+
+    /// The fields, in channel order.
+    pub fn fields(&self) -> &[Representation] {
+        &self.fields
+    }
+
+    /// Total number of channels.
+    pub fn dim(&self) -> usize {
+        self.fields.iter().map(Representation::dim).sum()
+    }
+
+    /// The first channel of each field.
+    pub fn offsets(&self) -> Vec<usize> {
+        let mut acc = 0;
+        self.fields
+            .iter()
+            .map(|f| {
+                let o = acc;
+                acc += f.dim();
+                o
+            })
+            .collect()
+    }
+
+    /// The whole type as one representation (the direct sum of its fields).
+    ///
+    /// # Errors
+    /// [`SymmetryError::InvalidRepresentation`] for an empty field type.
+    pub fn representation(&self) -> Result<Representation, SymmetryError> {
+        Representation::direct_sum(&self.fields)
+    }
+
+    /// `ρ(g)` for the whole type, block-diagonal.
+    pub fn matrix(&self, g: crate::Element) -> DMatrix<f64> {
+        let d = self.dim();
+        let mut m = DMatrix::zeros(d, d);
+        let mut o = 0;
+        for f in &self.fields {
+            m.view_mut((o, o), (f.dim(), f.dim()))
+                .copy_from(f.matrix(g));
+            o += f.dim();
+        }
+        m
+    }
+}
+
+/// An orthonormal (Frobenius) basis of `Hom_G(ρ_in, ρ_out)`; each matrix is `d_out × d_in`.
+pub type Basis = Arc<Vec<DMatrix<f64>>>;
+
+type CacheKey = (Group, String, String);
+
+fn cache() -> &'static Mutex<HashMap<CacheKey, Basis>> {
+    static CACHE: OnceLock<Mutex<HashMap<CacheKey, Basis>>> = OnceLock::new();
+    CACHE.get_or_init(|| Mutex::new(HashMap::new()))
+}
+
+/// The basis of equivariant maps `ρ_in → ρ_out`, solved once per pair and cached.
+///
+/// # Errors
+/// [`SymmetryError::GroupMismatch`] when the two representations are of different groups.
+pub fn hom_basis(
+    rep_in: &Representation,
+    rep_out: &Representation,
+) -> Result<Basis, SymmetryError> {
+    if rep_in.group() != rep_out.group() {
+        return Err(SymmetryError::GroupMismatch {
+            expected: rep_in.group(),
+            found: rep_out.group(),
+        });
+    }
+    let key = (
+        rep_in.group(),
+        rep_in.name().to_owned(),
+        rep_out.name().to_owned(),
+    );
+    if let Some(b) = cache().lock().expect("cache poisoned").get(&key) {
+        return Ok(b.clone());
+    }
+    let basis = Arc::new(solve_hom(rep_in, rep_out));
+    cache()
+        .lock()
+        .expect("cache poisoned")
+        .insert(key, basis.clone());
+    Ok(basis)
+}
+
+/// Solves `W ρ_in(g) = ρ_out(g) W` for the group's generators, uncached.
+///
+/// The unknown `W` (`d_out × d_in`, row-major) is stacked into a vector; each generator adds
+/// `d_out·d_in` linear constraints; the basis is the right null space of the stacked
+/// constraint matrix (singular values below `1e-9 · max(1, σ_max)`), orthonormal in the
+/// Frobenius inner product.
+pub fn solve_hom(rep_in: &Representation, rep_out: &Representation) -> Vec<DMatrix<f64>> {
+    let group = rep_in.group();
+    let (di, d_o) = (rep_in.dim(), rep_out.dim());
+    let unknowns = di * d_o;
+    let gens = group.generators();
+    // Always at least `unknowns` rows so the SVD returns a full set of right vectors.
+    let rows = unknowns * gens.len().max(1);
+    let mut c = DMatrix::<f64>::zeros(rows, unknowns);
+    for (gi, &g) in gens.iter().enumerate() {
+        let ri = rep_in.matrix(g);
+        let ro = rep_out.matrix(g);
+        for a in 0..d_o {
+            for b in 0..di {
+                let row = gi * unknowns + a * di + b;
+                // (ρ_out W)[a,b] = Σ_c ρ_out[a,c] W[c,b]
+                for cc in 0..d_o {
+                    c[(row, cc * di + b)] += ro[(a, cc)];
+                }
+                // (W ρ_in)[a,b] = Σ_c W[a,c] ρ_in[c,b]
+                for cc in 0..di {
+                    c[(row, a * di + cc)] -= ri[(cc, b)];
+                }
+            }
+        }
+    }
+    let svd = c.svd(false, true);
+    let v_t = svd.v_t.expect("requested V^T");
+    let sigma_max = svd.singular_values.max().max(1.0);
+    let mut basis = Vec::new();
+    for (i, &s) in svd.singular_values.iter().enumerate() {
+        if s < 1e-9 * sigma_max {
+            let v = v_t.row(i);
+            let mut m = DMatrix::from_row_slice(d_o, di, v.transpose().as_slice());
+            clean(&mut m);
+            basis.push(m);
+        }
+    }
+    basis
+}
+
+/// Rounds entries within 1e-12 of zero to zero, so exact structure survives the SVD.
+fn clean(m: &mut DMatrix<f64>) {
+    for x in m.iter_mut() {
+        if x.abs() < 1e-12 {
+            *x = 0.0;
+        }
+    }
+}
+
+/// One block of a [`FieldBasis`]: the basis of maps from the input field at `in_offset` to
+/// the output field at `out_offset`.
+#[derive(Clone, Debug)]
+pub struct BasisBlock {
+    /// First output channel of the block.
+    pub out_offset: usize,
+    /// First input channel of the block.
+    pub in_offset: usize,
+    /// Basis matrices (`out field dim × in field dim`).
+    pub basis: Basis,
+}
+
+/// The basis of equivariant linear maps between two field types, as blocks.
+///
+/// A weight is `W = Σ_b Σ_i c_{b,i} · place(block_b, basis_{b,i})`; the coefficient vector
+/// has [`FieldBasis::dim`] entries, ordered block by block.
+#[derive(Clone, Debug)]
+pub struct FieldBasis {
+    in_dim: usize,
+    out_dim: usize,
+    blocks: Vec<BasisBlock>,
+}
+
+impl FieldBasis {
+    /// The basis of `Hom_G(in_type, out_type)`.
+    ///
+    /// # Errors
+    /// [`SymmetryError::GroupMismatch`] when the two types are of different groups.
+    pub fn new(in_type: &FieldType, out_type: &FieldType) -> Result<Self, SymmetryError> {
+        if in_type.group() != out_type.group() {
+            return Err(SymmetryError::GroupMismatch {
+                expected: in_type.group(),
+                found: out_type.group(),
+            });
+        }
+        let mut blocks = Vec::new();
+        for (fo, oo) in out_type.fields().iter().zip(out_type.offsets()) {
+            for (fi, io) in in_type.fields().iter().zip(in_type.offsets()) {
+                let basis = hom_basis(fi, fo)?;
+                if !basis.is_empty() {
+                    blocks.push(BasisBlock {
+                        out_offset: oo,
+                        in_offset: io,
+                        basis,
+                    });
+                }
+            }
+        }
+        Ok(Self {
+            in_dim: in_type.dim(),
+            out_dim: out_type.dim(),
+            blocks,
+        })
+    }
+
+    /// Number of free coefficients (the dimension of `Hom_G`).
+    pub fn dim(&self) -> usize {
+        self.blocks.iter().map(|b| b.basis.len()).sum()
+    }
+
+    /// The blocks, in coefficient order.
+    pub fn blocks(&self) -> &[BasisBlock] {
+        &self.blocks
+    }
+
+    /// Input and output channel counts.
+    pub fn shape(&self) -> (usize, usize) {
+        (self.out_dim, self.in_dim)
+    }
+
+    /// The dense weight `Σ c_i B_i` (`out_dim × in_dim`).
+    ///
+    /// # Errors
+    /// [`SymmetryError::InvalidRepresentation`] when `coefficients.len() != self.dim()`.
+    pub fn dense(&self, coefficients: &[f64]) -> Result<DMatrix<f64>, SymmetryError> {
+        if coefficients.len() != self.dim() {
+            return Err(SymmetryError::InvalidRepresentation(format!(
+                "expected {} basis coefficients, found {}",
+                self.dim(),
+                coefficients.len()
+            )));
+        }
+        let mut w = DMatrix::zeros(self.out_dim, self.in_dim);
+        let mut c = coefficients.iter();
+        for block in &self.blocks {
+            for b in block.basis.iter() {
+                let coef = *c.next().expect("length checked");
+                let mut view = w.view_mut((block.out_offset, block.in_offset), b.shape());
+                view += b * coef;
+            }
+        }
+        Ok(w)
+    }
+}
+
+/// Weight-sharing indices of a regular → regular group convolution: entry `g·|G| + h` is the
+/// index of `g⁻¹h`, so `W[g, h] = w[idx[g·|G| + h]]` for a parameter vector `w ∈ R^|G|`.
+/// These `|G|` matrices span `Hom_G(regular, regular)`; one gather builds the weight.
+pub fn regular_convolution_indices(group: Group) -> Vec<usize> {
+    let n = group.order();
+    let mut idx = Vec::with_capacity(n * n);
+    for g in group.elements() {
+        let gi = group.inverse(g);
+        for h in group.elements() {
+            idx.push(group.index(group.compose(gi, h)));
+        }
+    }
+    idx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::group::{Embedding, Subgroup};
+
+    fn g(name: &str) -> Group {
+        name.parse().unwrap()
+    }
+
+    fn dim(a: &Representation, b: &Representation) -> usize {
+        hom_basis(a, b).unwrap().len()
+    }
+
+    fn is_equivariant(w: &DMatrix<f64>, a: &Representation, b: &Representation) -> f64 {
+        let grp = a.group();
+        grp.elements()
+            .map(|e| (w * a.matrix(e) - b.matrix(e) * w).abs().max())
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn hom_dimensions_match_the_spec_table() {
+        for name in ["c3", "c4", "c5", "c7", "c8", "d3", "d4", "d5", "d7", "d8"] {
+            let grp = g(name);
+            let t = Representation::trivial(grp);
+            let s = Representation::standard(grp);
+            let r = Representation::regular(grp);
+            assert_eq!(dim(&t, &t), 1, "{name} trivial→trivial");
+            assert_eq!(dim(&t, &r), 1, "{name} trivial→regular");
+            assert_eq!(dim(&r, &t), 1, "{name} regular→trivial");
+            assert_eq!(dim(&s, &r), 2, "{name} standard→regular");
+            assert_eq!(dim(&r, &s), 2, "{name} regular→standard");
+            let ss = if grp.is_dihedral() { 1 } else { 2 };
+            assert_eq!(dim(&s, &s), ss, "{name} standard→standard");
+            assert_eq!(dim(&t, &s), 0, "{name} trivial→standard");
+            assert_eq!(dim(&s, &t), 0, "{name} standard→trivial");
+            assert_eq!(dim(&r, &r), grp.order(), "{name} regular→regular");
+        }
+    }
+
+    #[test]
+    fn hom_dimension_equals_character_inner_product_for_all_pairs() {
+        // dim_R Hom_G(V, W) = (1/|G|) Σ_g χ_V(g) χ_W(g): an independent oracle.
+        for name in [
+            "c1", "c2", "c3", "c4", "c6", "c8", "d1", "d2", "d3", "d4", "d6", "d8",
+        ] {
+            let grp = g(name);
+            let reps = crate::representation::tests_support::all_representations(grp);
+            for a in &reps {
+                for b in &reps {
+                    let inner: f64 = grp
+                        .elements()
+                        .map(|e| a.character(e) * b.character(e))
+                        .sum::<f64>()
+                        / grp.order() as f64;
+                    assert_eq!(dim(a, b), inner.round() as usize, "{name}: {a} → {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn basis_is_equivariant_and_orthonormal() {
+        for name in ["c4", "d4", "c8", "d8", "d3"] {
+            let grp = g(name);
+            let reps = crate::representation::tests_support::all_representations(grp);
+            for a in &reps {
+                for b in &reps {
+                    let basis = hom_basis(a, b).unwrap();
+                    for (i, w) in basis.iter().enumerate() {
+                        assert!(is_equivariant(w, a, b) < 1e-9, "{a} → {b}");
+                        for (j, v) in basis.iter().enumerate() {
+                            let dot = w.dot(v);
+                            let expected = if i == j { 1.0 } else { 0.0 };
+                            assert!((dot - expected).abs() < 1e-9);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn group_averaging_spans_the_same_space() {
+        // Project random matrices with (1/|G|) Σ ρ_out(g) A ρ_in(g)⁻¹; the projections must
+        // lie in the span of the solved basis and reach its full dimension.
+        let grp = g("d4");
+        let a = Representation::regular(grp);
+        let b = Representation::direct_sum(&[
+            Representation::standard(grp),
+            Representation::trivial(grp),
+        ])
+        .unwrap();
+        let basis = hom_basis(&a, &b).unwrap();
+        let mut projected = Vec::new();
+        let mut seed = 1u64;
+        for _ in 0..2 * basis.len() + 2 {
+            let m = DMatrix::from_fn(b.dim(), a.dim(), |_, _| {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((seed >> 33) as f64 / (1u64 << 31) as f64) - 0.5
+            });
+            let mut avg = DMatrix::zeros(b.dim(), a.dim());
+            for e in grp.elements() {
+                avg += b.matrix(e) * &m * a.matrix(e).transpose();
+            }
+            avg /= grp.order() as f64;
+            // Residual after projecting onto the basis.
+            let mut res = avg.clone();
+            for w in basis.iter() {
+                res -= w * avg.dot(w);
+            }
+            assert!(res.abs().max() < 1e-9);
+            projected.push(avg);
+        }
+        let stacked = DMatrix::from_fn(projected.len(), b.dim() * a.dim(), |i, j| {
+            projected[i][(j / a.dim(), j % a.dim())]
+        });
+        assert_eq!(stacked.rank(1e-9), basis.len());
+    }
+
+    #[test]
+    fn regular_convolution_indices_span_regular_to_regular() {
+        for name in ["c4", "d4", "c8", "d8", "c5", "d3"] {
+            let grp = g(name);
+            let n = grp.order();
+            let reg = Representation::regular(grp);
+            let idx = regular_convolution_indices(grp);
+            let mut mats = Vec::new();
+            for p in 0..n {
+                let w = DMatrix::from_fn(n, n, |r, c| if idx[r * n + c] == p { 1.0 } else { 0.0 });
+                assert!(
+                    is_equivariant(&w, &reg, &reg) == 0.0,
+                    "{name}: convolution {p}"
+                );
+                mats.push(w);
+            }
+            let stacked = DMatrix::from_fn(n, n * n, |i, j| mats[i][(j / n, j % n)]);
+            assert_eq!(stacked.rank(1e-9), n);
+            assert_eq!(hom_basis(&reg, &reg).unwrap().len(), n);
+        }
+    }
+
+    #[test]
+    fn field_basis_places_blocks_and_builds_equivariant_weights() {
+        let grp = g("d8");
+        let t = Representation::trivial(grp);
+        let s = Representation::standard(grp);
+        let r = Representation::regular(grp);
+        let fin = FieldType::new(grp, vec![s.clone(), t.clone(), t.clone()]).unwrap();
+        let fout = FieldType::repeated(&r, 3);
+        let basis = FieldBasis::new(&fin, &fout).unwrap();
+        assert_eq!(basis.dim(), 3 * (2 + 1 + 1));
+        let coefs: Vec<f64> = (0..basis.dim()).map(|i| (i as f64 * 0.37).sin()).collect();
+        let w = basis.dense(&coefs).unwrap();
+        assert_eq!(w.shape(), (48, 4));
+        for e in grp.elements() {
+            let err = (&w * fin.matrix(e) - fout.matrix(e) * &w).abs().max();
+            assert!(err < 1e-9);
+        }
+        assert!(basis.dense(&coefs[1..]).is_err());
+    }
+
+    #[test]
+    fn restricted_solver_gives_the_lifting_space() {
+        // C4-regular camera features → D8-regular fields, equivariant only under C4 ≤ D8:
+        // Hom_{C4}(reg_C4, Res reg_D8) has dimension 16·4/4 = 16 (Res reg_D8 = 4 reg_C4).
+        let (c4, d8) = (g("c4"), g("d8"));
+        let emb = Embedding::new(c4, d8).unwrap();
+        let res = Representation::regular(d8).restrict(&emb).unwrap();
+        let cam = Representation::regular(c4);
+        assert_eq!(dim(&cam, &res), 16);
+        // Frobenius reciprocity: Hom_{D8}(D8/H, regular) has dimension dim(D8/H) = 4.
+        let reg = Representation::regular(d8);
+        let quotient = Representation::quotient(&Subgroup::generated_by(
+            d8,
+            &[d8.rotation(4), d8.reflection(0).unwrap()],
+        ));
+        assert_eq!(quotient.dim(), 4);
+        assert_eq!(dim(&quotient, &reg), 4);
+    }
+
+    #[test]
+    fn mismatched_groups_are_errors() {
+        let a = Representation::trivial(g("c4"));
+        let b = Representation::trivial(g("d4"));
+        assert!(hom_basis(&a, &b).is_err());
+        assert!(FieldType::new(g("c4"), vec![b]).is_err());
+    }
+}
