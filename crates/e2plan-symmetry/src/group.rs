@@ -205,7 +205,7 @@ impl Group {
 /// `sin θ, cos θ` with exact zeros and ones at multiples of 90°, so that C4 and D4 act on
 /// integer grids without round-off.
 fn exact_sin_cos(theta: f64, k: usize, n: usize) -> (f64, f64) {
-    if (4 * k) % n == 0 {
+    if (4 * k).is_multiple_of(n) {
         match (4 * k / n) % 4 {
             0 => (0.0, 1.0),
             1 => (1.0, 0.0),

@@ -299,7 +299,7 @@ pub(crate) mod tests_support {
             let h = Subgroup::generated_by(group, &[group.reflection(0).unwrap()]);
             reps.push(Representation::quotient(&h));
         }
-        if n % 2 == 0 {
+        if n.is_multiple_of(2) {
             let h = Subgroup::generated_by(group, &[group.rotation(n / 2)]);
             reps.push(Representation::quotient(&h));
         }

@@ -1,14 +1,38 @@
-pub fn add(left: u64, right: u64) -> u64 {
-    left + right
-}
+//! The worlds of e2plan, with no deep-learning dependency: Grid World and Graph World
+//! generators, the Dijkstra expert, the rollout metric, and the dataset and graph files.
+//!
+//! Data flows one way: generator → [`Sample`] (graph + expert) → [`Dataset`] file →
+//! planner → [`ActionField`] → [`metric::evaluate`].
+//!
+//! ```
+//! use e2plan_worlds::{generate, GraphWorldConfig, SplitSizes, ActionField, metric};
+//! let sizes = SplitSizes { train: 2, val: 1, test: 3 };
+//! let data = generate::graph_world(&GraphWorldConfig::default(), sizes, 0, &|_| {}).unwrap();
+//! let labels: Vec<ActionField> = data.test.iter().map(ActionField::expert_continuous).collect();
+//! let report = metric::evaluate(&data.test, &labels, 0, metric::Budget::TwiceNodes).unwrap();
+//! assert_eq!(report.success_rate, 1.0); // the expert is perfect under the symmetric rule
+//! ```
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+pub mod dataset;
+pub mod error;
+pub mod expert;
+pub mod generate;
+pub mod gppn;
+pub mod graph;
+pub mod graph_world;
+pub mod grid;
+pub mod interchange;
+pub mod metric;
+pub mod npz;
+pub mod sample;
+pub mod seed;
 
-    #[test]
-    fn it_works() {
-        let result = add(2, 2);
-        assert_eq!(result, 4);
-    }
-}
+pub use dataset::{Dataset, Metadata, SplitName, SplitSizes, WorldKind};
+pub use error::{Error, GraphError, Result};
+pub use expert::{ExpertSolution, ObstacleRule};
+pub use graph::Graph;
+pub use graph_world::GraphWorldConfig;
+pub use grid::{GridAction, GridWorldConfig, Maze};
+pub use interchange::GraphJson;
+pub use metric::{ActionField, EvalReport};
+pub use sample::Sample;

@@ -1,0 +1,207 @@
+//! Seeded dataset generation for Grid World and Graph World, parallel over both cores and
+//! deterministic: every candidate draws from its own stream `(seed, world, split, index)`, so
+//! the thread count never changes the result.
+//!
+//! Splits are generated in the order test, val, train. Grid World deduplicates mazes across
+//! the whole dataset (so train is deduplicated against val and test) and rejects mazes whose
+//! walls plus unreachable cells cover at least half the grid. Graph World regenerates a graph
+//! (next attempt stream) whose goal no free node can reach, so every graph has a valid start.
+
+use std::collections::HashSet;
+
+use rayon::prelude::*;
+
+use crate::dataset::{Dataset, Generator, Metadata, SplitName, SplitSizes, WorldKind};
+use crate::error::{Error, Result};
+use crate::expert::{ObstacleRule, solve};
+use crate::graph_world::{GraphWorldConfig, generate_graph};
+use crate::grid::{GridWorldConfig, generate_maze};
+use crate::sample::Sample;
+use crate::seed::{Purpose, stream};
+
+fn split_id(s: SplitName) -> u64 {
+    match s {
+        SplitName::Train => 0,
+        SplitName::Val => 1,
+        SplitName::Test => 2,
+    }
+}
+
+const GENERATION_ORDER: [SplitName; 3] = [SplitName::Test, SplitName::Val, SplitName::Train];
+
+fn metadata(
+    world: WorldKind,
+    grid_size: Option<usize>,
+    seed: u64,
+    rule: ObstacleRule,
+    generator: Generator,
+) -> Metadata {
+    Metadata {
+        format: String::new(),
+        format_version: 0,
+        e2plan_version: String::new(),
+        world,
+        grid_size,
+        seed: Some(seed),
+        action_order: match world {
+            WorldKind::GridWorld => "4abs-cc".into(),
+            WorldKind::GraphWorld => "displacement".into(),
+        },
+        obstacle_rule: rule,
+        generator,
+        splits: SplitSizes {
+            train: 0,
+            val: 0,
+            test: 0,
+        },
+    }
+}
+
+fn count(sizes: SplitSizes, s: SplitName) -> usize {
+    match s {
+        SplitName::Train => sizes.train,
+        SplitName::Val => sizes.val,
+        SplitName::Test => sizes.test,
+    }
+}
+
+/// Generates a Grid World dataset. `progress` is called with the number of mazes accepted.
+///
+/// # Errors
+/// [`Error::Parameter`] for a bad size; [`Error::Generation`] when the maze space is too small
+/// to give that many unique mazes.
+pub fn grid_world(
+    config: &GridWorldConfig,
+    sizes: SplitSizes,
+    seed: u64,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Dataset> {
+    config.validate()?;
+    let m = config.size;
+    let sentinel = -((m * m) as f32);
+    let mut seen: HashSet<Vec<u64>> = HashSet::new();
+    let mut out: [Vec<Sample>; 3] = Default::default();
+    for split in GENERATION_ORDER {
+        let want = count(sizes, split);
+        let max_attempts = 100 * want as u64 + 10_000;
+        let mut accepted = Vec::with_capacity(want);
+        let mut attempt = 0u64;
+        while accepted.len() < want {
+            if attempt >= max_attempts {
+                return Err(Error::Generation(format!(
+                    "found only {} unique {m}×{m} mazes for the {} split after {attempt} attempts (asked for {want}); use a larger --size or fewer mazes",
+                    accepted.len(),
+                    split.name()
+                )));
+            }
+            let batch = ((want - accepted.len()) as u64 * 5 / 4 + 16).min(max_attempts - attempt);
+            let candidates: Vec<Option<(Vec<u64>, Sample)>> = (attempt..attempt + batch)
+                .into_par_iter()
+                .map(|a| {
+                    let mut rng = stream(seed, Purpose::GridWorld, split_id(split), a);
+                    let maze = generate_maze(m, &mut rng);
+                    let graph = maze.to_graph();
+                    let solution = solve(&graph, ObstacleRule::Symmetric, &mut rng);
+                    let sample = Sample::from_expert(graph, &solution, sentinel);
+                    let blocked = (0..m * m).filter(|&i| !sample.is_reachable(i)).count();
+                    (2 * blocked < m * m).then(|| (layout_key(maze.walls()), sample))
+                })
+                .collect();
+            attempt += batch;
+            for (key, sample) in candidates.into_iter().flatten() {
+                if accepted.len() == want {
+                    break;
+                }
+                if seen.insert(key) {
+                    accepted.push(sample);
+                    progress(1);
+                }
+            }
+        }
+        out[split_id(split) as usize] = accepted;
+    }
+    let [train, val, test] = out;
+    let meta = metadata(
+        WorldKind::GridWorld,
+        Some(m),
+        seed,
+        ObstacleRule::Symmetric,
+        Generator::GridWorld(config.clone()),
+    );
+    Ok(Dataset::new(meta, train, val, test))
+}
+
+/// The 0/1 wall layout packed into bits: the deduplication key.
+fn layout_key(walls: &[bool]) -> Vec<u64> {
+    walls
+        .chunks(64)
+        .map(|c| {
+            c.iter()
+                .enumerate()
+                .fold(0u64, |acc, (i, &w)| acc | (u64::from(w) << i))
+        })
+        .collect()
+}
+
+/// Draws Graph World graph `index` of a split: the first attempt whose goal some free node
+/// can reach.
+///
+/// # Errors
+/// [`Error::Generation`] after 1000 failed attempts (e.g. absurdly sparse graphs).
+pub fn graph_world_sample(
+    config: &GraphWorldConfig,
+    seed: u64,
+    split: SplitName,
+    index: usize,
+) -> Result<Sample> {
+    for attempt in 0..1000 {
+        let stream_id = (split_id(split) << 48) | index as u64;
+        let mut rng = stream(seed, Purpose::GraphWorld, stream_id, attempt);
+        let graph = generate_graph(config, &mut rng);
+        let solution = solve(&graph, config.obstacle_rule, &mut rng);
+        let sample = Sample::from_expert(graph, &solution, f32::NEG_INFINITY);
+        if !sample.valid_starts().is_empty() {
+            return Ok(sample);
+        }
+    }
+    Err(Error::Generation(format!(
+        "graph {index} of the {} split: no graph with a reachable goal in 1000 attempts (N = {}, k = {})",
+        split.name(),
+        config.nodes,
+        config.k
+    )))
+}
+
+/// Generates a Graph World dataset. `progress` is called with the number of graphs done.
+///
+/// # Errors
+/// [`Error::Parameter`] for bad parameters; [`Error::Generation`] as [`graph_world_sample`].
+pub fn graph_world(
+    config: &GraphWorldConfig,
+    sizes: SplitSizes,
+    seed: u64,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Dataset> {
+    config.validate()?;
+    let mut out: [Vec<Sample>; 3] = Default::default();
+    for split in GENERATION_ORDER {
+        let samples: Result<Vec<Sample>> = (0..count(sizes, split))
+            .into_par_iter()
+            .map(|i| {
+                let s = graph_world_sample(config, seed, split, i);
+                progress(1);
+                s
+            })
+            .collect();
+        out[split_id(split) as usize] = samples?;
+    }
+    let [train, val, test] = out;
+    let meta = metadata(
+        WorldKind::GraphWorld,
+        None,
+        seed,
+        config.obstacle_rule,
+        Generator::GraphWorld(config.clone()),
+    );
+    Ok(Dataset::new(meta, train, val, test))
+}

@@ -1,0 +1,261 @@
+//! Geometric graphs in the plane: node positions, directed edges, one goal, obstacle flags.
+//!
+//! An agent standing at node `i` may move to `j` when the edge `(i, j)` exists
+//! (`[src, dst]`); messages in the planners flow `j → i` along the same edges. The kNN
+//! graphs of Graph World and the 4-neighbour grids are undirected (both directions stored)
+//! and carry a self-loop per node.
+//!
+//! ```text
+//!   0 ── 1        positions: [[0,0],[0,1],[1,0]]
+//!   │             edges: [0,0] [0,1] [0,2] [1,0] [1,1] [2,0] [2,2]
+//!   2             goal: 1, obstacles: none
+//! ```
+
+use crate::error::GraphError;
+
+/// A validated geometric graph. Edges are sorted by `(src, dst)` and unique.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Graph {
+    positions: Vec<[f32; 2]>,
+    edges: Vec<[u32; 2]>,
+    offsets: Vec<u32>,
+    goal: u32,
+    obstacles: Vec<bool>,
+}
+
+impl Graph {
+    /// Builds and validates a graph; the edge list is sorted.
+    ///
+    /// # Errors
+    /// A [`GraphError`] naming the field: empty graph, non-finite position, edge index out of
+    /// range, duplicate edge, goal out of range or on an obstacle, wrong obstacle length.
+    pub fn new(
+        positions: Vec<[f32; 2]>,
+        mut edges: Vec<[u32; 2]>,
+        goal: u32,
+        obstacles: Vec<bool>,
+    ) -> Result<Self, GraphError> {
+        let n = positions.len();
+        if n == 0 {
+            return Err(GraphError::Empty);
+        }
+        if n > u32::MAX as usize {
+            return Err(GraphError::TooManyNodes { found: n });
+        }
+        for (node, p) in positions.iter().enumerate() {
+            if !p[0].is_finite() || !p[1].is_finite() {
+                return Err(GraphError::NonFinitePosition {
+                    node,
+                    x: p[0] as f64,
+                    y: p[1] as f64,
+                });
+            }
+        }
+        for (edge, e) in edges.iter().enumerate() {
+            if e[0] as usize >= n || e[1] as usize >= n {
+                return Err(GraphError::EdgeOutOfRange {
+                    edge,
+                    src: e[0] as i64,
+                    dst: e[1] as i64,
+                    nodes: n,
+                });
+            }
+        }
+        if obstacles.len() != n {
+            return Err(GraphError::LengthMismatch {
+                field: "obstacles",
+                nodes: n,
+                found: obstacles.len(),
+            });
+        }
+        if goal as usize >= n {
+            return Err(GraphError::GoalOutOfRange {
+                goal: goal as i64,
+                nodes: n,
+            });
+        }
+        if obstacles[goal as usize] {
+            return Err(GraphError::GoalOnObstacle {
+                goal: goal as usize,
+            });
+        }
+        if !edges.is_sorted() {
+            edges.sort_unstable();
+        }
+        if let Some(w) = edges.windows(2).find(|w| w[0] == w[1]) {
+            return Err(GraphError::DuplicateEdge {
+                src: w[0][0],
+                dst: w[0][1],
+            });
+        }
+        let mut offsets = vec![0u32; n + 1];
+        for e in &edges {
+            offsets[e[0] as usize + 1] += 1;
+        }
+        for i in 0..n {
+            offsets[i + 1] += offsets[i];
+        }
+        Ok(Self {
+            positions,
+            edges,
+            offsets,
+            goal,
+            obstacles,
+        })
+    }
+
+    /// Number of nodes `N`.
+    pub fn num_nodes(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Number of directed edges `E` (self-loops included).
+    pub fn num_edges(&self) -> usize {
+        self.edges.len()
+    }
+
+    /// Node positions.
+    ///
+    /// # Shapes
+    /// - returns: `[num_nodes][2]`
+    pub fn positions(&self) -> &[[f32; 2]] {
+        &self.positions
+    }
+
+    /// Directed edges `[src, dst]`, sorted.
+    ///
+    /// # Shapes
+    /// - returns: `[num_edges][2]`
+    pub fn edges(&self) -> &[[u32; 2]] {
+        &self.edges
+    }
+
+    /// The goal node.
+    pub fn goal(&self) -> usize {
+        self.goal as usize
+    }
+
+    /// Obstacle flags, one per node.
+    pub fn obstacles(&self) -> &[bool] {
+        &self.obstacles
+    }
+
+    /// Whether node `i` is an obstacle.
+    pub fn is_obstacle(&self, i: usize) -> bool {
+        self.obstacles[i]
+    }
+
+    /// The nodes `j` with an edge `(i, j)`, ascending (the self-loop included if present).
+    pub fn successors(&self, i: usize) -> impl ExactSizeIterator<Item = usize> + '_ {
+        let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);
+        self.edges[a..b].iter().map(|e| e[1] as usize)
+    }
+
+    /// The displacement `p_j − p_i`.
+    pub fn displacement(&self, i: usize, j: usize) -> [f32; 2] {
+        let (a, b) = (self.positions[i], self.positions[j]);
+        [b[0] - a[0], b[1] - a[1]]
+    }
+
+    /// The Euclidean length of the edge `i → j`, computed in f64 from the stored positions.
+    pub fn edge_length(&self, i: usize, j: usize) -> f64 {
+        let (a, b) = (self.positions[i], self.positions[j]);
+        let dx = b[0] as f64 - a[0] as f64;
+        let dy = b[1] as f64 - a[1] as f64;
+        (dx * dx + dy * dy).sqrt()
+    }
+
+    /// The number of obstacle nodes.
+    pub fn num_obstacles(&self) -> usize {
+        self.obstacles.iter().filter(|&&o| o).count()
+    }
+}
+
+/// Turns a list of obstacle node indices into per-node flags.
+///
+/// # Errors
+/// [`GraphError::ObstacleOutOfRange`] or [`GraphError::DuplicateObstacle`].
+pub fn obstacle_mask(num_nodes: usize, indices: &[i64]) -> Result<Vec<bool>, GraphError> {
+    let mut mask = vec![false; num_nodes];
+    for (index, &node) in indices.iter().enumerate() {
+        if node < 0 || node as usize >= num_nodes {
+            return Err(GraphError::ObstacleOutOfRange {
+                index,
+                node,
+                nodes: num_nodes,
+            });
+        }
+        if std::mem::replace(&mut mask[node as usize], true) {
+            return Err(GraphError::DuplicateObstacle {
+                node: node as usize,
+            });
+        }
+    }
+    Ok(mask)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn triangle() -> Graph {
+        Graph::new(
+            vec![[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]],
+            vec![[2, 2], [0, 1], [0, 0], [1, 0], [0, 2], [2, 0], [1, 1]],
+            1,
+            vec![false; 3],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn edges_are_sorted_and_indexed() {
+        let g = triangle();
+        assert_eq!(g.num_edges(), 7);
+        assert_eq!(g.successors(0).collect::<Vec<_>>(), [0, 1, 2]);
+        assert_eq!(g.successors(1).collect::<Vec<_>>(), [0, 1]);
+        assert_eq!(g.successors(2).collect::<Vec<_>>(), [0, 2]);
+        assert_eq!(g.displacement(0, 1), [0.0, 1.0]);
+        assert!((g.edge_length(1, 2) - 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_graphs_name_the_field() {
+        let p = vec![[0.0, 0.0], [1.0, 0.0]];
+        let e = Graph::new(vec![], vec![], 0, vec![]).unwrap_err();
+        assert_eq!(e, GraphError::Empty);
+        let e =
+            Graph::new(vec![[f32::NAN, 0.0], [1.0, 0.0]], vec![], 0, vec![false; 2]).unwrap_err();
+        assert!(e.to_string().contains("positions[0]"), "{e}");
+        let e = Graph::new(p.clone(), vec![[0, 5]], 0, vec![false; 2]).unwrap_err();
+        assert!(
+            e.to_string().contains("edges[0]") && e.to_string().contains("0..2"),
+            "{e}"
+        );
+        let e = Graph::new(p.clone(), vec![[0, 1], [0, 1]], 0, vec![false; 2]).unwrap_err();
+        assert!(matches!(e, GraphError::DuplicateEdge { src: 0, dst: 1 }));
+        let e = Graph::new(p.clone(), vec![], 2, vec![false; 2]).unwrap_err();
+        assert!(e.to_string().contains("goal"), "{e}");
+        let e = Graph::new(p.clone(), vec![], 1, vec![false, true]).unwrap_err();
+        assert!(matches!(e, GraphError::GoalOnObstacle { goal: 1 }));
+        let e = Graph::new(p, vec![], 1, vec![false]).unwrap_err();
+        assert!(matches!(e, GraphError::LengthMismatch { .. }));
+    }
+
+    #[test]
+    fn obstacle_masks() {
+        assert_eq!(obstacle_mask(3, &[2, 0]).unwrap(), [true, false, true]);
+        assert!(matches!(
+            obstacle_mask(3, &[3]),
+            Err(GraphError::ObstacleOutOfRange { .. })
+        ));
+        assert!(matches!(
+            obstacle_mask(3, &[-1]),
+            Err(GraphError::ObstacleOutOfRange { .. })
+        ));
+        assert!(matches!(
+            obstacle_mask(3, &[1, 1]),
+            Err(GraphError::DuplicateObstacle { node: 1 })
+        ));
+    }
+}

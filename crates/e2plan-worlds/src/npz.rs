@@ -1,0 +1,376 @@
+//! `.npz` archives (a zip of `.npy` arrays, what `np.savez` writes and `np.load` reads) and
+//! atomic file writes.
+
+use std::fs::{self, File};
+use std::io::{self, BufReader, BufWriter, Read, Seek, Write};
+use std::path::{Path, PathBuf};
+
+use npyz::{AutoSerialize, Deserialize, NpyFile, WriterBuilder};
+use zip::write::SimpleFileOptions;
+use zip::{CompressionMethod, DateTime, ZipArchive, ZipWriter};
+
+use crate::error::{Error, Result};
+
+/// Writes `path` atomically: the content goes to a temporary file beside it, which is
+/// flushed, synced and renamed over `path` only when `write` succeeds. On failure the
+/// temporary file is removed and an existing `path` is untouched.
+///
+/// # Errors
+/// [`Error::File`] naming `path` when creating, writing or renaming fails.
+pub fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(&mut BufWriter<File>) -> io::Result<()>,
+) -> Result<()> {
+    let tmp = temporary_path(path);
+    let result = (|| {
+        let mut w = BufWriter::new(File::create(&tmp)?);
+        write(&mut w)?;
+        let file = w.into_inner().map_err(|e| e.into_error())?;
+        file.sync_all()?;
+        fs::rename(&tmp, path)
+    })();
+    result.map_err(|e| {
+        let _ = fs::remove_file(&tmp);
+        Error::file(path, format!("could not write the file: {e}"))
+    })
+}
+
+/// `dir/.name.<pid>.tmp.<ext>` beside `path` (the extension is kept for tools that need it).
+pub fn temporary_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    let ext = path
+        .extension()
+        .map(|e| format!(".{}", e.to_string_lossy()))
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.{}.tmp{ext}", std::process::id()))
+}
+
+/// Writes named arrays into an `.npz` archive (deflate-compressed, fixed timestamps so the
+/// same arrays give the same bytes).
+pub struct NpzWriter<W: Write + Seek> {
+    zip: ZipWriter<W>,
+}
+
+impl<W: Write + Seek> NpzWriter<W> {
+    /// Starts an archive on `w`.
+    pub fn new(w: W) -> Self {
+        Self {
+            zip: ZipWriter::new(w),
+        }
+    }
+
+    /// Adds array `name` with the given shape (C order).
+    ///
+    /// # Errors
+    /// An I/O error from the zip or npy writer.
+    pub fn add<T: AutoSerialize>(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        data: &[T],
+    ) -> io::Result<()> {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        let bytes = std::mem::size_of_val(data);
+        let options = SimpleFileOptions::default()
+            .compression_method(CompressionMethod::Deflated)
+            .last_modified_time(DateTime::default())
+            .large_file(bytes >= u32::MAX as usize / 2);
+        self.zip
+            .start_file(format!("{name}.npy"), options)
+            .map_err(io::Error::other)?;
+        let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(&mut self.zip)
+            .begin_nd()?;
+        w.extend(data.iter())?;
+        w.finish()
+    }
+
+    /// Finishes the archive.
+    ///
+    /// # Errors
+    /// An I/O error from the zip writer.
+    pub fn finish(self) -> io::Result<W> {
+        self.zip.finish().map_err(io::Error::other)
+    }
+}
+
+/// One array's header: name, numpy dtype string and shape.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ArrayInfo {
+    /// Array name (the member name without `.npy`).
+    pub name: String,
+    /// numpy dtype, e.g. `<f4`.
+    pub dtype: String,
+    /// Shape.
+    pub shape: Vec<u64>,
+}
+
+/// An `.npz` archive opened for reading, with errors that name the file and the array.
+pub struct NpzReader {
+    path: PathBuf,
+    zip: ZipArchive<BufReader<File>>,
+}
+
+impl NpzReader {
+    /// Opens `path`.
+    ///
+    /// # Errors
+    /// [`Error::File`] when the file is missing or is not a zip archive.
+    pub fn open(path: &Path) -> Result<Self> {
+        let file = File::open(path).map_err(|e| Error::file(path, format!("cannot open: {e}")))?;
+        let zip = ZipArchive::new(BufReader::new(file)).map_err(|e| {
+            Error::file(
+                path,
+                format!(
+                    "expected an .npz archive (a zip of .npy arrays), found something else ({e})"
+                ),
+            )
+        })?;
+        Ok(Self {
+            path: path.to_owned(),
+            zip,
+        })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Array names, in archive order.
+    pub fn names(&self) -> Vec<String> {
+        self.zip
+            .file_names()
+            .filter_map(npyz::npz::array_name_from_file_name)
+            .map(str::to_owned)
+            .collect()
+    }
+
+    /// Whether the archive holds `name`.
+    pub fn contains(&self, name: &str) -> bool {
+        self.zip.index_for_name(&format!("{name}.npy")).is_some()
+    }
+
+    fn npy(&mut self, name: &str) -> Result<NpyFile<impl Read + '_>> {
+        let path = self.path.clone();
+        let file = self.zip.by_name(&format!("{name}.npy")).map_err(|e| {
+            Error::file(
+                &path,
+                format!("array `{name}`: expected it in the archive, {e}"),
+            )
+        })?;
+        NpyFile::new(file).map_err(|e| {
+            Error::file(
+                &path,
+                format!("array `{name}`: not a valid .npy array ({e})"),
+            )
+        })
+    }
+
+    /// The header of `name`.
+    ///
+    /// # Errors
+    /// [`Error::File`] naming the array when it is missing or unreadable.
+    pub fn info(&mut self, name: &str) -> Result<ArrayInfo> {
+        let npy = self.npy(name)?;
+        Ok(ArrayInfo {
+            name: name.to_owned(),
+            dtype: dtype_name(&npy.dtype()),
+            shape: npy.shape().to_vec(),
+        })
+    }
+
+    /// Headers of every array.
+    ///
+    /// # Errors
+    /// As [`NpzReader::info`].
+    pub fn infos(&mut self) -> Result<Vec<ArrayInfo>> {
+        self.names().iter().map(|n| self.info(n)).collect()
+    }
+
+    /// Reads `name` as `T`, requiring its dtype to be exactly `T`'s and its shape to match
+    /// `shape` (`None` entries match any size). Returns the data and the actual shape.
+    ///
+    /// # Errors
+    /// [`Error::File`] naming the array, the expected and the found dtype or shape.
+    pub fn read<T: Deserialize + AutoSerialize>(
+        &mut self,
+        name: &str,
+        shape: &[Option<u64>],
+    ) -> Result<(Vec<T>, Vec<u64>)> {
+        let path = self.path.clone();
+        let npy = self.npy(name)?;
+        let expected = dtype_name(&T::default_dtype());
+        let found = dtype_name(&npy.dtype());
+        if expected != found {
+            return Err(Error::file(
+                &path,
+                format!("array `{name}`: expected dtype {expected}, found {found}"),
+            ));
+        }
+        let actual = npy.shape().to_vec();
+        check_shape(&path, name, shape, &actual)?;
+        if npy.order() != npyz::Order::C {
+            return Err(Error::file(
+                &path,
+                format!("array `{name}`: expected C order, found Fortran order"),
+            ));
+        }
+        let data = npy.into_vec::<T>().map_err(|e| {
+            Error::file(
+                &path,
+                format!("array `{name}`: truncated or corrupt data ({e})"),
+            )
+        })?;
+        Ok((data, actual))
+    }
+
+    /// Reads `name` as f64 whatever its numeric dtype (for legacy files).
+    ///
+    /// # Errors
+    /// [`Error::File`] for a non-numeric dtype, a shape mismatch or corrupt data.
+    pub fn read_as_f64(
+        &mut self,
+        name: &str,
+        shape: &[Option<u64>],
+    ) -> Result<(Vec<f64>, Vec<u64>)> {
+        let dtype = self.info(name)?.dtype;
+        macro_rules! convert {
+            ($t:ty) => {{
+                let (v, s) = self.read::<$t>(name, shape)?;
+                Ok((v.into_iter().map(|x| x as f64).collect(), s))
+            }};
+        }
+        match dtype.as_str() {
+            "<f8" => self.read::<f64>(name, shape),
+            "<f4" => convert!(f32),
+            "|u1" => convert!(u8),
+            "|i1" => convert!(i8),
+            "<i4" => convert!(i32),
+            "<i8" => convert!(i64),
+            "|b1" => {
+                let (v, s) = self.read::<bool>(name, shape)?;
+                Ok((v.into_iter().map(|x| f64::from(u8::from(x))).collect(), s))
+            }
+            other => Err(Error::file(
+                &self.path,
+                format!("array `{name}`: expected a numeric dtype, found {other}"),
+            )),
+        }
+    }
+}
+
+/// numpy's dtype string without Python quotes, e.g. `<f4`.
+fn dtype_name(d: &npyz::DType) -> String {
+    d.descr().trim_matches('\'').to_owned()
+}
+
+fn check_shape(path: &Path, name: &str, expected: &[Option<u64>], actual: &[u64]) -> Result<()> {
+    let fits = expected.len() == actual.len()
+        && expected
+            .iter()
+            .zip(actual)
+            .all(|(e, a)| e.is_none_or(|e| e == *a));
+    if fits {
+        return Ok(());
+    }
+    let show: Vec<String> = expected
+        .iter()
+        .map(|e| e.map_or("*".to_owned(), |v| v.to_string()))
+        .collect();
+    Err(Error::file(
+        path,
+        format!(
+            "array `{name}`: expected shape ({}), found {:?}",
+            show.join(", "),
+            actual
+        ),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.npz");
+        write_atomically(&path, |w| {
+            let mut npz = NpzWriter::new(w);
+            npz.add("x", &[2, 3], &[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0])?;
+            npz.add("s/y", &[2], &[7u8, 8])?;
+            npz.finish().map(|_| ())
+        })
+        .unwrap();
+        let mut r = NpzReader::open(&path).unwrap();
+        assert_eq!(r.names(), ["x", "s/y"]);
+        let (x, shape) = r.read::<f32>("x", &[Some(2), None]).unwrap();
+        assert_eq!(x, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert_eq!(shape, [2, 3]);
+        let e = r
+            .read::<f32>("x", &[Some(3), None])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("array `x`") && e.contains("expected shape (3, *)"),
+            "{e}"
+        );
+        let e = r.read::<f64>("x", &[None, None]).unwrap_err().to_string();
+        assert!(e.contains("expected dtype <f8, found <f4"), "{e}");
+        let e = r.read::<f32>("missing", &[None]).unwrap_err().to_string();
+        assert!(e.contains("array `missing`"), "{e}");
+        assert_eq!(r.read_as_f64("s/y", &[Some(2)]).unwrap().0, [7.0, 8.0]);
+    }
+
+    #[test]
+    fn failed_writes_keep_the_old_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("keep.txt");
+        fs::write(&path, b"old").unwrap();
+        let err = write_atomically(&path, |w| {
+            w.write_all(b"partial")?;
+            Err(io::Error::other("boom"))
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("keep.txt"));
+        assert_eq!(fs::read(&path).unwrap(), b"old");
+        assert_eq!(
+            fs::read_dir(dir.path()).unwrap().count(),
+            1,
+            "no temporary left behind"
+        );
+    }
+
+    #[test]
+    fn foreign_and_truncated_files_are_rejected() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("junk.npz");
+        fs::write(&path, b"not a zip at all").unwrap();
+        let e = NpzReader::open(&path).err().unwrap().to_string();
+        assert!(e.contains("expected an .npz archive"), "{e}");
+        let good = dir.path().join("good.npz");
+        write_atomically(&good, |w| {
+            let mut npz = NpzWriter::new(w);
+            npz.add("x", &[1000], &vec![1.5f64; 1000])?;
+            npz.finish().map(|_| ())
+        })
+        .unwrap();
+        let bytes = fs::read(&good).unwrap();
+        fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        assert!(NpzReader::open(&path).is_err());
+        assert!(
+            NpzReader::open(&dir.path().join("nope.npz"))
+                .err()
+                .unwrap()
+                .to_string()
+                .contains("cannot open")
+        );
+    }
+}

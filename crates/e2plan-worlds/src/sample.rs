@@ -1,0 +1,125 @@
+//! One labelled planning problem: a graph with the expert's values and next moves.
+
+use crate::error::{Error, Result};
+use crate::expert::ExpertSolution;
+use crate::graph::Graph;
+use crate::grid::GridAction;
+
+/// A graph with the expert's answer. Node `i` is *reachable* when it is the goal or has an
+/// expert move; for reachable nodes `values[i] = −(shortest path length)`; elsewhere it holds
+/// the world's sentinel (`−m²` on grids, `−∞` on Graph World).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sample {
+    graph: Graph,
+    values: Vec<f32>,
+    next: Vec<Option<u32>>,
+}
+
+impl Sample {
+    /// A sample from the expert's solution; unreachable nodes and obstacles get `sentinel`.
+    pub fn from_expert(graph: Graph, solution: &ExpertSolution, sentinel: f32) -> Self {
+        let goal = graph.goal();
+        let values = (0..graph.num_nodes())
+            .map(|i| {
+                if i == goal || solution.next[i].is_some() {
+                    -(solution.distance[i] as f32)
+                } else {
+                    sentinel
+                }
+            })
+            .collect();
+        Self {
+            graph,
+            values,
+            next: solution.next.clone(),
+        }
+    }
+
+    /// A sample from stored parts.
+    ///
+    /// # Errors
+    /// [`Error::Mismatch`] when the arrays are not one per node, a move is not along an edge,
+    /// the goal has a move, or a move leads onto an obstacle.
+    pub fn new(graph: Graph, values: Vec<f32>, next: Vec<Option<u32>>) -> Result<Self> {
+        let n = graph.num_nodes();
+        if values.len() != n || next.len() != n {
+            return Err(Error::Mismatch(format!(
+                "expected values and moves for {n} nodes, found {} and {}",
+                values.len(),
+                next.len()
+            )));
+        }
+        for (i, nx) in next.iter().enumerate() {
+            if let Some(j) = *nx {
+                let j = j as usize;
+                if i == graph.goal() || graph.is_obstacle(i) {
+                    return Err(Error::Mismatch(format!(
+                        "node {i} is the goal or an obstacle but has an expert move"
+                    )));
+                }
+                if j == i || !graph.successors(i).any(|s| s == j) {
+                    return Err(Error::Mismatch(format!(
+                        "the expert move of node {i} leads to {j}, which is not a neighbour"
+                    )));
+                }
+            }
+        }
+        Ok(Self {
+            graph,
+            values,
+            next,
+        })
+    }
+
+    /// The graph.
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    /// Values per node.
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+
+    /// The expert's next node per node.
+    pub fn next(&self) -> &[Option<u32>] {
+        &self.next
+    }
+
+    /// Whether the expert can reach the goal from `i`.
+    pub fn is_reachable(&self, i: usize) -> bool {
+        i == self.graph.goal() || self.next[i].is_some()
+    }
+
+    /// Shortest path length from `i`, if reachable.
+    pub fn distance(&self, i: usize) -> Option<f64> {
+        self.is_reachable(i).then(|| -(self.values[i] as f64))
+    }
+
+    /// The expert's displacement label `p_next − p_i` (the continuous action).
+    pub fn label(&self, i: usize) -> Option<[f32; 2]> {
+        self.next[i].map(|j| self.graph.displacement(i, j as usize))
+    }
+
+    /// The expert's discrete action, when the move is one grid step.
+    pub fn grid_action(&self, i: usize) -> Option<GridAction> {
+        let d = self.label(i)?;
+        GridAction::from_delta(d[0].round() as i64, d[1].round() as i64)
+    }
+
+    /// Start nodes for the rollout metric: free, reachable, not the goal.
+    pub fn valid_starts(&self) -> Vec<usize> {
+        (0..self.graph.num_nodes())
+            .filter(|&i| self.next[i].is_some())
+            .collect()
+    }
+
+    /// Fraction of free nodes from which the goal is reachable (the goal included).
+    pub fn reachable_fraction(&self) -> f64 {
+        let free = self.graph.num_nodes() - self.graph.num_obstacles();
+        let reach = (0..self.graph.num_nodes())
+            .filter(|&i| self.is_reachable(i))
+            .count();
+        reach as f64 / free as f64
+    }
+}

@@ -1,0 +1,330 @@
+//! End-to-end properties of generated, written, read and imported datasets.
+
+use std::collections::HashSet;
+use std::path::Path;
+
+use e2plan_worlds::gppn::{GppnActionOrder, import_gppn};
+use e2plan_worlds::metric::{Budget, evaluate};
+use e2plan_worlds::npz::{NpzWriter, write_atomically};
+use e2plan_worlds::{
+    ActionField, Dataset, GraphWorldConfig, GridWorldConfig, ObstacleRule, Sample, SplitSizes,
+    generate,
+};
+
+fn grid(seed: u64) -> Dataset {
+    let sizes = SplitSizes {
+        train: 60,
+        val: 20,
+        test: 20,
+    };
+    generate::grid_world(&GridWorldConfig { size: 9 }, sizes, seed, &|_| {}).unwrap()
+}
+
+fn graphs(seed: u64, nodes: usize, rule: ObstacleRule, test: usize) -> Dataset {
+    let cfg = GraphWorldConfig {
+        nodes,
+        obstacle_rule: rule,
+        ..Default::default()
+    };
+    generate::graph_world(
+        &cfg,
+        SplitSizes {
+            train: 5,
+            val: 5,
+            test,
+        },
+        seed,
+        &|_| {},
+    )
+    .unwrap()
+}
+
+fn expert_report(samples: &[Sample], discrete: bool) -> e2plan_worlds::EvalReport {
+    let fields: Vec<ActionField> = samples
+        .iter()
+        .map(|s| {
+            if discrete {
+                ActionField::expert_discrete(s)
+            } else {
+                ActionField::expert_continuous(s)
+            }
+        })
+        .collect();
+    evaluate(samples, &fields, 0, Budget::TwiceNodes).unwrap()
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a.npz"),
+        dir.path().join("b.npz"),
+        dir.path().join("c.npz"),
+    );
+    grid(5).write(&a).unwrap();
+    grid(5).write(&b).unwrap();
+    grid(6).write(&c).unwrap();
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&c).unwrap());
+    let (g1, g2) = (dir.path().join("g1.npz"), dir.path().join("g2.npz"));
+    graphs(3, 64, ObstacleRule::Symmetric, 10)
+        .write(&g1)
+        .unwrap();
+    graphs(3, 64, ObstacleRule::Symmetric, 10)
+        .write(&g2)
+        .unwrap();
+    assert_eq!(std::fs::read(&g1).unwrap(), std::fs::read(&g2).unwrap());
+}
+
+#[test]
+fn thread_count_does_not_change_the_data() {
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let a = one.install(|| grid(11));
+    let b = grid(11);
+    assert_eq!(a, b);
+    let a = one.install(|| graphs(2, 50, ObstacleRule::Symmetric, 8));
+    assert_eq!(a, graphs(2, 50, ObstacleRule::Symmetric, 8));
+}
+
+#[test]
+fn grid_world_mazes_are_unique_and_pass_the_rejection_rule() {
+    let d = grid(1);
+    let mut seen = HashSet::new();
+    for s in d.train.iter().chain(&d.val).chain(&d.test) {
+        assert!(
+            seen.insert(s.graph().obstacles().to_vec()),
+            "duplicate maze layout"
+        );
+        let n = s.graph().num_nodes();
+        let blocked = (0..n).filter(|&i| !s.is_reachable(i)).count();
+        assert!(
+            2 * blocked < n,
+            "walls + unreachable must cover less than half"
+        );
+        // Values: −distance, sentinel −m² elsewhere.
+        for i in 0..n {
+            if !s.is_reachable(i) {
+                assert_eq!(s.values()[i], -81.0);
+            }
+        }
+    }
+}
+
+#[test]
+fn expert_labels_reach_the_goal_everywhere_under_the_symmetric_rule() {
+    let d = grid(2);
+    for r in [expert_report(&d.test, true), expert_report(&d.test, false)] {
+        assert_eq!(r.success_rate, 1.0);
+        assert_eq!(r.success_rate_all_starts, 1.0);
+        assert_eq!(r.action_agreement, 1.0);
+        assert!((r.spl - 1.0).abs() < 1e-9);
+    }
+    let g = graphs(4, 128, ObstacleRule::Symmetric, 50);
+    let r = expert_report(&g.test, false);
+    assert_eq!(r.success_rate_all_starts, 1.0);
+    assert_eq!(r.success_rate, 1.0);
+    assert!((r.spl - 1.0).abs() < 1e-6);
+}
+
+#[test]
+fn paper_asymmetric_rule_caps_the_expert_below_full_success() {
+    let g = graphs(4, 128, ObstacleRule::PaperAsymmetric, 200);
+    let r = expert_report(&g.test, false);
+    // The SPEC quotes ≈84.5 % for 128 nodes; a perfect imitator of this expert fails exactly
+    // where the expert's path enters an obstacle.
+    assert!(
+        r.success_rate_all_starts > 0.6 && r.success_rate_all_starts < 0.97,
+        "{r:?}"
+    );
+    assert!(r.success_rate < 1.0);
+}
+
+#[test]
+fn graph_world_round_trips_through_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("g.npz");
+    let d = graphs(9, 100, ObstacleRule::PaperAsymmetric, 7);
+    d.write(&path).unwrap();
+    let back = Dataset::read(&path).unwrap();
+    assert_eq!(back, d);
+    let path = dir.path().join("m.npz");
+    let d = grid(9);
+    d.write(&path).unwrap();
+    assert_eq!(Dataset::read(&path).unwrap(), d);
+}
+
+/// Writes a dataset's grid splits in the legacy GPPN layout (float64, 1 = free, one-hot policy).
+fn write_gppn(
+    path: &Path,
+    d: &Dataset,
+    order: GppnActionOrder,
+    with_values: bool,
+    policy_actions: usize,
+) {
+    let m = d.meta.grid_size.unwrap();
+    let news_index = |a: usize| [0usize, 2, 3, 1][a]; // cc index → news index
+    write_atomically(path, |w| {
+        let mut npz = NpzWriter::new(w);
+        let mut k = 0;
+        for split in [&d.train, &d.val, &d.test] {
+            let n = split.len();
+            let mut maze = Vec::new();
+            let mut goal = vec![0f64; n * m * m];
+            let mut policy = vec![0f64; n * policy_actions * m * m];
+            let mut values = Vec::new();
+            for (s, sample) in split.iter().enumerate() {
+                let g = sample.graph();
+                maze.extend(g.obstacles().iter().map(|&o| if o { 0.0 } else { 1.0 }));
+                goal[s * m * m + g.goal()] = 1.0;
+                for c in 0..m * m {
+                    if let Some(a) = sample.grid_action(c) {
+                        let a = match order {
+                            GppnActionOrder::News => news_index(a as usize),
+                            _ => a as usize,
+                        };
+                        if a < policy_actions {
+                            policy[(s * policy_actions + a) * m * m + c] = 1.0;
+                        }
+                    }
+                }
+                values.extend(sample.values().iter().map(|&v| v as f64));
+            }
+            npz.add(&format!("arr_{k}"), &[n, m, m], &maze)?;
+            npz.add(&format!("arr_{}", k + 1), &[n, 1, m, m], &goal)?;
+            npz.add(
+                &format!("arr_{}", k + 2),
+                &[n, policy_actions, 1, m, m],
+                &policy,
+            )?;
+            k += 3;
+            if with_values {
+                npz.add(&format!("arr_{k}"), &[n, m, m], &values)?;
+                k += 1;
+            }
+        }
+        npz.finish().map(|_| ())
+    })
+    .unwrap();
+}
+
+#[test]
+fn gppn_files_import_in_both_layouts_and_orders() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = grid(3);
+    for (order, with_values, layout) in [
+        (GppnActionOrder::News, false, "9-array"),
+        (GppnActionOrder::FourAbsCc, true, "12-array"),
+    ] {
+        let path = dir.path().join(format!("{layout}.npz"));
+        write_gppn(&path, &d, order, with_values, 4);
+        let imp = import_gppn(&path, GppnActionOrder::Auto).unwrap();
+        assert_eq!(imp.layout, layout);
+        assert_eq!(imp.action_order, order, "auto-detected order");
+        assert_eq!(imp.optimal_fraction, 1.0);
+        for (a, b) in imp.dataset.train.iter().zip(&d.train) {
+            assert_eq!(a.graph(), b.graph());
+            assert_eq!(a.next(), b.next(), "labels survive the order conversion");
+            assert_eq!(a.values(), b.values());
+        }
+        // A wrong explicit order still imports but its labels are not all optimal.
+        let wrong = if order == GppnActionOrder::News {
+            GppnActionOrder::FourAbsCc
+        } else {
+            GppnActionOrder::News
+        };
+        assert!(import_gppn(&path, wrong).unwrap().optimal_fraction < 1.0);
+    }
+}
+
+#[test]
+fn gppn_errors_name_the_layout_and_the_array() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = grid(3);
+    let path = dir.path().join("bad.npz");
+    write_gppn(&path, &d, GppnActionOrder::News, false, 3);
+    let e = import_gppn(&path, GppnActionOrder::Auto)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("arr_2") && e.contains("9-array") && e.contains("expected shape"),
+        "{e}"
+    );
+    // An e2plan dataset is not a GPPN file, and a GPPN file is not an e2plan dataset.
+    let ours = dir.path().join("ours.npz");
+    d.write(&ours).unwrap();
+    let e = import_gppn(&ours, GppnActionOrder::Auto)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("expected a GPPN file") && e.contains("metadata"),
+        "{e}"
+    );
+    let gppn = dir.path().join("gppn.npz");
+    write_gppn(&gppn, &d, GppnActionOrder::News, false, 4);
+    let e = Dataset::read(&gppn).unwrap_err().to_string();
+    assert!(e.contains("import gppn"), "{e}");
+}
+
+#[test]
+fn corrupt_dataset_files_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("d.npz");
+    grid(1).write(&path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.npz");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let e = Dataset::read(&cut).unwrap_err().to_string();
+    assert!(e.contains("cut.npz"), "{e}");
+    // Wrong shapes: the metadata claims 11×11 mazes, the arrays hold 9×9 ones.
+    let tampered = dir.path().join("tampered.npz");
+    rewrite(&path, &tampered, |meta| {
+        meta.replace("\"grid_size\": 9", "\"grid_size\": 11")
+    });
+    let e = Dataset::read(&tampered).unwrap_err().to_string();
+    assert!(
+        e.contains("tampered.npz")
+            && e.contains("train/maze")
+            && e.contains("expected shape (*, 11, 11)"),
+        "{e}"
+    );
+    rewrite(&path, &tampered, |meta| {
+        meta.replace("\"format_version\": 1", "\"format_version\": 7")
+    });
+    let e = Dataset::read(&tampered).unwrap_err().to_string();
+    assert!(e.contains("format_version") && e.contains("found 7"), "{e}");
+}
+
+/// Copies a Grid World dataset file, passing its metadata JSON through `edit`.
+fn rewrite(src: &Path, dst: &Path, edit: impl Fn(&str) -> String) {
+    let mut r = e2plan_worlds::npz::NpzReader::open(src).unwrap();
+    let (meta, _) = r.read::<u8>("metadata", &[None]).unwrap();
+    let meta = edit(std::str::from_utf8(&meta).unwrap()).into_bytes();
+    write_atomically(dst, |w| {
+        let mut npz = NpzWriter::new(w);
+        npz.add("metadata", &[meta.len()], &meta)?;
+        for split in ["train", "val", "test"] {
+            let shape = |s: Vec<u64>| s.iter().map(|&x| x as usize).collect::<Vec<_>>();
+            let (a, sa) = r
+                .read::<u8>(&format!("{split}/maze"), &[None, None, None])
+                .unwrap();
+            npz.add(&format!("{split}/maze"), &shape(sa), &a)?;
+            let (a, sa) = r
+                .read::<i64>(&format!("{split}/goal"), &[None, None])
+                .unwrap();
+            npz.add(&format!("{split}/goal"), &shape(sa), &a)?;
+            let (a, sa) = r
+                .read::<f32>(&format!("{split}/values"), &[None, None, None])
+                .unwrap();
+            npz.add(&format!("{split}/values"), &shape(sa), &a)?;
+            let (a, sa) = r
+                .read::<i8>(&format!("{split}/labels"), &[None, None, None])
+                .unwrap();
+            npz.add(&format!("{split}/labels"), &shape(sa), &a)?;
+        }
+        npz.finish().map(|_| ())
+    })
+    .unwrap();
+}
