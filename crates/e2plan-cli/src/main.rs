@@ -1,3 +1,137 @@
-fn main() {
-    println!("Hello, world!");
+//! `e2plan`: the command-line program. A thin shell over the library crates: it parses
+//! flags, shows progress, prints text or JSON, and turns every error into one clear line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+/// `println!` for command output: a closed pipe (`e2plan inspect F | head`) ends the program
+/// quietly instead of panicking.
+macro_rules! say {
+    () => { $crate::emit(format_args!("\n")) };
+    ($($t:tt)*) => { $crate::emit(format_args!("{}\n", format_args!($($t)*))) };
+}
+
+/// `print!` counterpart of [`say!`].
+macro_rules! say_raw {
+    ($($t:tt)*) => { $crate::emit(format_args!($($t)*)) };
+}
+
+/// Writes to standard output; exits 0 on a broken pipe.
+pub fn emit(args: std::fmt::Arguments) {
+    use std::io::Write;
+    if let Err(e) = std::io::stdout().lock().write_fmt(args)
+        && e.kind() == std::io::ErrorKind::BrokenPipe
+    {
+        std::process::exit(0);
+    }
+}
+
+mod demo;
+mod generate;
+mod inspect;
+mod render;
+
+/// Learned, symmetry-aware path planning on geometric graphs (MP-VIN and baselines).
+#[derive(Parser)]
+#[command(name = "e2plan", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate a dataset (Grid World mazes or Graph World kNN graphs) with expert labels.
+    #[command(subcommand)]
+    Generate(generate::World),
+    /// Import a legacy dataset into e2plan's format.
+    #[command(subcommand)]
+    Import(Import),
+    /// Print counts, shapes, metadata, reachability and the expert's own rollout success.
+    Inspect(inspect::InspectArgs),
+    /// Print one graph of a dataset as JSON (positions, edges, goal, obstacles, labels).
+    ExportGraph(Pick),
+    /// Draw one maze or graph with obstacles, goal and the expert's action arrows.
+    Render(render::RenderArgs),
+    /// Generate small datasets of every kind, score the expert, and draw and export examples.
+    Demo(demo::DemoArgs),
+}
+
+#[derive(Subcommand)]
+enum Import {
+    /// A GPPN maze file (9 or 12 positional arrays, `np.savez` layout).
+    Gppn(generate::GppnArgs),
+}
+
+/// Selects one graph of a dataset.
+#[derive(Args)]
+struct Pick {
+    /// The dataset file.
+    file: PathBuf,
+    /// train, val or test.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Index of the graph within the split.
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+}
+
+/// An error for the user: one line, already saying what was expected and found.
+pub struct CliError(String);
+
+impl<E: std::fmt::Display> From<E> for CliError {
+    fn from(e: E) -> Self {
+        CliError(e.to_string())
+    }
+}
+
+/// The result of a command.
+pub type CliResult = Result<(), CliError>;
+
+fn export_graph(pick: &Pick) -> CliResult {
+    let picked = inspect::pick(pick)?;
+    let json = e2plan_worlds::GraphJson::from_sample(picked.sample());
+    say!("{}", serde_json::to_string(&json)?);
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind::*;
+            if matches!(
+                e.kind(),
+                DisplayHelp | DisplayVersion | DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                let _ = e.print();
+                return if e.kind() == DisplayHelpOnMissingArgumentOrSubcommand {
+                    ExitCode::from(2)
+                } else {
+                    ExitCode::SUCCESS
+                };
+            }
+            let text = e.to_string();
+            let line = text.lines().next().unwrap_or("invalid arguments");
+            eprintln!("{} (see e2plan --help)", line.trim_end());
+            return ExitCode::from(2);
+        }
+    };
+    let result = match &cli.command {
+        Command::Generate(world) => generate::run(world),
+        Command::Import(Import::Gppn(args)) => generate::import_gppn(args),
+        Command::Inspect(args) => inspect::run(args),
+        Command::ExportGraph(pick) => export_graph(pick),
+        Command::Render(args) => render::run(args),
+        Command::Demo(args) => demo::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(CliError(msg)) => {
+            eprintln!("error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -114,6 +114,44 @@ impl GraphJson {
         Graph::new(positions, edges, self.goal as u32, obstacles)
     }
 
+    /// The graph with the expert's values (symmetric obstacle rule) and, as moves, the
+    /// file's `labels` when present (each must be the displacement of an edge from its node,
+    /// within 1e-4), else the expert's own moves.
+    ///
+    /// # Errors
+    /// A [`GraphError`] for an invalid graph; [`Error::Mismatch`] naming `labels[i]` when a
+    /// label is not an edge displacement.
+    pub fn to_sample(&self) -> Result<Sample> {
+        let graph = self.to_graph()?;
+        let mut rng = crate::seed::stream(0, crate::seed::Purpose::Import, 0, 0);
+        let expert = crate::expert::solve(&graph, crate::expert::ObstacleRule::Symmetric, &mut rng);
+        let sample = Sample::from_expert(graph, &expert, f32::NEG_INFINITY);
+        let Some(labels) = &self.labels else {
+            return Ok(sample);
+        };
+        let g = sample.graph();
+        let mut next = Vec::with_capacity(labels.len());
+        for (i, label) in labels.iter().enumerate() {
+            next.push(match label {
+                None => None,
+                Some(d) => {
+                    let j = g.successors(i).filter(|&j| j != i).find(|&j| {
+                        let e = g.displacement(i, j);
+                        (e[0] as f64 - d[0]).abs() <= 1e-4 && (e[1] as f64 - d[1]).abs() <= 1e-4
+                    });
+                    Some(j.ok_or_else(|| {
+                        Error::Mismatch(format!(
+                            "field `labels[{i}]`: expected the displacement of an edge from node {i}, found [{}, {}]",
+                            d[0], d[1]
+                        ))
+                    })? as u32)
+                }
+            });
+        }
+        let (graph, values) = (g.clone(), sample.values().to_vec());
+        Sample::new(graph, values, next)
+    }
+
     /// Reads and validates a JSON graph file.
     ///
     /// # Errors
@@ -191,6 +229,9 @@ mod tests {
                 "extra",
             ),
         ];
+        let bad_label = r#"{"positions": [[0,0],[0,1]], "edges": [[0,1],[1,0]], "goal": 1, "obstacles": [], "labels": [[1,1], null]}"#;
+        let j: GraphJson = serde_json::from_str(bad_label).unwrap();
+        assert!(j.to_sample().unwrap_err().to_string().contains("labels[0]"));
         for (text, needle) in cases {
             let e = parse(text).unwrap_err();
             assert!(e.contains(needle), "{text}: {e}");

@@ -328,3 +328,26 @@ fn rewrite(src: &Path, dst: &Path, edit: impl Fn(&str) -> String) {
     })
     .unwrap();
 }
+
+#[test]
+fn exported_json_graphs_round_trip_to_the_same_sample() {
+    let d = graphs(12, 90, ObstacleRule::Symmetric, 5);
+    for s in &d.test {
+        let json = serde_json::to_string(&e2plan_worlds::GraphJson::from_sample(s)).unwrap();
+        let back: e2plan_worlds::GraphJson = serde_json::from_str(&json).unwrap();
+        assert_eq!(&back.to_sample().unwrap(), s);
+    }
+    let g = grid(12);
+    let json = e2plan_worlds::GraphJson::from_sample(&g.test[0]);
+    let mut s = json.to_sample().unwrap();
+    // Values are recomputed with the Graph World sentinel; moves and graph are the same.
+    assert_eq!(s.next(), g.test[0].next());
+    assert_eq!(s.graph(), g.test[0].graph());
+    s = e2plan_worlds::GraphJson {
+        labels: None,
+        ..json
+    }
+    .to_sample()
+    .unwrap();
+    assert_eq!(s.graph(), g.test[0].graph());
+}

@@ -1,0 +1,427 @@
+//! The command-line program, as a user runs it: every command on good input, and bad input
+//! answered by one clear line, a non-zero exit, no panic, and no half-written file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn e2plan(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_e2plan"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("e2plan runs")
+}
+
+fn ok(args: &[&str], dir: &Path) -> String {
+    let out = e2plan(args, dir);
+    assert!(
+        out.status.success(),
+        "e2plan {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Runs a command that must fail with one line on stderr containing every needle.
+fn fails(args: &[&str], dir: &Path, needles: &[&str]) {
+    let out = e2plan(args, dir);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "e2plan {args:?} should fail");
+    assert!(!err.contains("panicked"), "e2plan {args:?} panicked: {err}");
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "e2plan {args:?}: expected one line, got:\n{err}"
+    );
+    for n in needles {
+        assert!(
+            err.contains(n),
+            "e2plan {args:?}: '{n}' missing from: {err}"
+        );
+    }
+}
+
+struct Fixture {
+    dir: tempfile::TempDir,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        let f = Self {
+            dir: tempfile::tempdir().unwrap(),
+        };
+        ok(
+            &[
+                "generate",
+                "graph-world",
+                "--nodes",
+                "64",
+                "--train",
+                "4",
+                "--val",
+                "2",
+                "--test",
+                "6",
+                "--out",
+                "g.npz",
+            ],
+            f.path(),
+        );
+        ok(
+            &[
+                "generate",
+                "grid-world",
+                "--size",
+                "11",
+                "--train",
+                "8",
+                "--val",
+                "3",
+                "--test",
+                "3",
+                "--out",
+                "m.npz",
+            ],
+            f.path(),
+        );
+        f
+    }
+    fn path(&self) -> &Path {
+        self.dir.path()
+    }
+    fn file(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+    fn write(&self, name: &str, text: &str) {
+        std::fs::write(self.file(name), text).unwrap();
+    }
+}
+
+#[test]
+fn generate_inspect_export_render() {
+    let f = Fixture::new();
+    let v: serde_json::Value =
+        serde_json::from_str(&ok(&["inspect", "g.npz", "--json"], f.path())).unwrap();
+    assert_eq!(v["metadata"]["world"], "graph-world");
+    assert_eq!(v["metadata"]["generator"]["nodes"], 64);
+    assert_eq!(v["metadata"]["obstacle_rule"], "symmetric");
+    let test = &v["splits"][2];
+    assert_eq!(test["graphs"], 6);
+    assert_eq!(test["label_ceiling"]["success_rate"], 1.0);
+    assert!(
+        v["arrays"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a["name"] == "test/positions")
+    );
+    let text = ok(&["inspect", "m.npz"], f.path());
+    assert!(
+        text.contains("grid-world 11×11") && text.contains("100.00%"),
+        "{text}"
+    );
+
+    let json = ok(
+        &["export-graph", "g.npz", "--split", "test", "--index", "5"],
+        f.path(),
+    );
+    let g: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(g["positions"].as_array().unwrap().len(), 64);
+    assert_eq!(g["labels"].as_array().unwrap().len(), 64);
+    f.write("g.json", &json);
+    let text = ok(&["inspect", "g.json"], f.path());
+    assert!(text.contains("100.00%"), "{text}");
+
+    ok(
+        &["render", "g.npz", "--index", "1", "--out", "g.png"],
+        f.path(),
+    );
+    ok(
+        &["render", "m.npz", "--split", "train", "--out", "m.png"],
+        f.path(),
+    );
+    ok(&["render", "g.json", "--out", "j.png"], f.path());
+    for png in ["g.png", "m.png", "j.png"] {
+        let bytes = std::fs::read(f.file(png)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{png} is a PNG");
+    }
+    let ascii = ok(&["render", "m.npz", "--ascii"], f.path());
+    assert_eq!(ascii.lines().count(), 11);
+    assert!(ascii.contains('G') && ascii.contains('█'));
+    assert!(ascii.lines().all(|l| l.chars().count() == 11));
+}
+
+#[test]
+fn the_same_seed_writes_the_same_file() {
+    let f = Fixture::new();
+    ok(
+        &[
+            "generate",
+            "graph-world",
+            "--nodes",
+            "64",
+            "--train",
+            "4",
+            "--val",
+            "2",
+            "--test",
+            "6",
+            "--out",
+            "g2.npz",
+        ],
+        f.path(),
+    );
+    assert_eq!(
+        std::fs::read(f.file("g.npz")).unwrap(),
+        std::fs::read(f.file("g2.npz")).unwrap()
+    );
+    ok(
+        &[
+            "generate",
+            "graph-world",
+            "--nodes",
+            "64",
+            "--train",
+            "4",
+            "--val",
+            "2",
+            "--test",
+            "6",
+            "--seed",
+            "1",
+            "--out",
+            "g3.npz",
+        ],
+        f.path(),
+    );
+    assert_ne!(
+        std::fs::read(f.file("g.npz")).unwrap(),
+        std::fs::read(f.file("g3.npz")).unwrap()
+    );
+}
+
+#[test]
+fn paper_asymmetric_datasets_show_their_ceiling() {
+    let f = Fixture::new();
+    ok(
+        &[
+            "generate",
+            "graph-world",
+            "--nodes",
+            "128",
+            "--train",
+            "1",
+            "--val",
+            "1",
+            "--test",
+            "100",
+            "--obstacle-cost",
+            "paper-asymmetric",
+            "--out",
+            "a.npz",
+        ],
+        f.path(),
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&ok(&["inspect", "a.npz", "--json"], f.path())).unwrap();
+    assert_eq!(v["metadata"]["obstacle_rule"], "paper-asymmetric");
+    let ceiling = v["splits"][2]["label_ceiling"]["success_rate_all_starts"]
+        .as_f64()
+        .unwrap();
+    assert!(ceiling < 0.97 && ceiling > 0.6, "{ceiling}");
+}
+
+#[test]
+fn nonsense_flags_are_one_line_errors_and_write_nothing() {
+    let f = Fixture::new();
+    fn graph_world<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+        let mut a = vec![
+            "generate",
+            "graph-world",
+            "--train",
+            "1",
+            "--val",
+            "1",
+            "--test",
+            "1",
+            "--out",
+            "new.npz",
+        ];
+        a.extend_from_slice(extra);
+        a
+    }
+    fails(
+        &graph_world(&["--nodes", "0"]),
+        f.path(),
+        &["--nodes", "found 0"],
+    );
+    fails(&graph_world(&["--k", "0"]), f.path(), &["--k", "found 0"]);
+    fails(
+        &graph_world(&["--nodes", "20", "--k", "20"]),
+        f.path(),
+        &["--k", "found 20"],
+    );
+    fails(&graph_world(&["--extent", "-3"]), f.path(), &["--extent"]);
+    fails(
+        &graph_world(&["--obstacle-cost", "sometimes"]),
+        f.path(),
+        &["symmetric or paper-asymmetric", "sometimes"],
+    );
+    fails(
+        &graph_world(&["--nodes", "many"]),
+        f.path(),
+        &["--nodes", "many"],
+    );
+    fails(&graph_world(&["--frobnicate"]), f.path(), &["--frobnicate"]);
+    fails(
+        &["generate", "grid-world", "--size", "14", "--out", "new.npz"],
+        f.path(),
+        &["--size", "found 14"],
+    );
+    assert!(!f.file("new.npz").exists());
+    fails(
+        &["generate", "graph-world", "--out", "no/such/dir/x.npz"],
+        f.path(),
+        &["no/such/dir"],
+    );
+    fails(
+        &["render", "g.npz", "--ascii"],
+        f.path(),
+        &["--ascii", "graph-world"],
+    );
+    fails(
+        &["export-graph", "g.npz", "--index", "99"],
+        f.path(),
+        &["--index", "0..6", "99"],
+    );
+    fails(
+        &["export-graph", "g.npz", "--split", "dev"],
+        f.path(),
+        &["--split", "dev"],
+    );
+    fails(
+        &[
+            "import",
+            "gppn",
+            "g.npz",
+            "--out",
+            "x.npz",
+            "--action-order",
+            "sideways",
+        ],
+        f.path(),
+        &["--action-order", "sideways"],
+    );
+}
+
+#[test]
+fn a_failed_command_keeps_the_existing_output() {
+    let f = Fixture::new();
+    let before = std::fs::read(f.file("g.npz")).unwrap();
+    fails(
+        &["generate", "graph-world", "--k", "0", "--out", "g.npz"],
+        f.path(),
+        &["--k"],
+    );
+    assert_eq!(std::fs::read(f.file("g.npz")).unwrap(), before);
+    let leftovers: Vec<_> = std::fs::read_dir(f.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+#[test]
+fn bad_files_are_one_line_errors() {
+    let f = Fixture::new();
+    fails(
+        &["inspect", "missing.npz"],
+        f.path(),
+        &["missing.npz", "cannot open"],
+    );
+    let bytes = std::fs::read(f.file("g.npz")).unwrap();
+    std::fs::write(f.file("cut.npz"), &bytes[..bytes.len() / 2]).unwrap();
+    fails(&["inspect", "cut.npz"], f.path(), &["cut.npz"]);
+    f.write("text.npz", "hello");
+    fails(
+        &["inspect", "text.npz"],
+        f.path(),
+        &["text.npz", "expected an .npz archive"],
+    );
+    fails(
+        &["import", "gppn", "g.npz", "--out", "x.npz"],
+        f.path(),
+        &["g.npz", "expected a GPPN file", "metadata"],
+    );
+    fails(
+        &["import", "gppn", "missing.npz", "--out", "x.npz"],
+        f.path(),
+        &["missing.npz"],
+    );
+    assert!(!f.file("x.npz").exists());
+}
+
+#[test]
+fn bad_json_graphs_are_one_line_errors() {
+    let f = Fixture::new();
+    let cases = [
+        (
+            r#"{"positions": [[NaN, 0]], "edges": [], "goal": 0, "obstacles": []}"#,
+            "expected a JSON graph",
+        ),
+        (
+            r#"{"positions": [[0, 0], [1, 0]], "edges": [], "goal": 1, "obstacles": [1]}"#,
+            "goal",
+        ),
+        (
+            r#"{"positions": [], "edges": [], "goal": 0, "obstacles": []}"#,
+            "empty graph",
+        ),
+        (
+            r#"{"positions": [[0, 0], [1, 0]], "edges": [[0, 1], [0, 1]], "goal": 0, "obstacles": []}"#,
+            "twice",
+        ),
+        (
+            r#"{"positions": [[0, 0], [1, 0]], "edges": [[0, 2]], "goal": 0, "obstacles": []}"#,
+            "edges[0]",
+        ),
+        (
+            r#"{"positions": [[0, 0], [1, 0]], "edges": [[0, 1]], "goal": 0, "obstacles": [], "labels": [[5, 5], null]}"#,
+            "labels[0]",
+        ),
+        (
+            "{\"positions\": [[0, 0]], \"edges\": [",
+            "expected a JSON graph",
+        ),
+    ];
+    for (i, (text, needle)) in cases.iter().enumerate() {
+        let name = format!("bad{i}.json");
+        f.write(&name, text);
+        fails(
+            &["render", &name, "--out", "bad.png"],
+            f.path(),
+            &[&name, needle],
+        );
+        fails(&["inspect", &name], f.path(), &[&name, needle]);
+    }
+    assert!(!f.file("bad.png").exists());
+}
+
+#[test]
+fn help_exists_for_every_command() {
+    let dir = tempfile::tempdir().unwrap();
+    for cmd in [
+        vec!["--help"],
+        vec!["generate", "grid-world", "--help"],
+        vec!["generate", "graph-world", "--help"],
+        vec!["import", "gppn", "--help"],
+        vec!["inspect", "--help"],
+        vec!["export-graph", "--help"],
+        vec!["render", "--help"],
+        vec!["demo", "--help"],
+    ] {
+        let text = ok(&cmd, dir.path());
+        assert!(text.contains("Usage"), "{cmd:?}");
+    }
+}
