@@ -77,18 +77,23 @@ impl<W: Write + Seek> NpzWriter<W> {
         let options = SimpleFileOptions::default()
             .compression_method(CompressionMethod::Deflated)
             .last_modified_time(DateTime::default())
+            .compression_level(Some(1))
             .large_file(bytes >= u32::MAX as usize / 2);
         self.zip
             .start_file(format!("{name}.npy"), options)
             .map_err(io::Error::other)?;
         let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+        // Serialise to memory first: element-by-element writes into the deflate stream are
+        // several times slower than one large write.
+        let mut buf = Vec::with_capacity(bytes + 128);
         let mut w = npyz::WriteOptions::new()
             .default_dtype()
             .shape(&shape)
-            .writer(&mut self.zip)
+            .writer(&mut buf)
             .begin_nd()?;
         w.extend(data.iter())?;
-        w.finish()
+        w.finish()?;
+        self.zip.write_all(&buf)
     }
 
     /// Finishes the archive.
