@@ -41,6 +41,24 @@ fn fails(args: &[&str], dir: &Path, needles: &[&str]) {
     }
 }
 
+/// `e2plan generate graph-world` with 64 nodes and 4 / 2 / 6 graphs, plus `extra` flags.
+fn small_graph_world<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+    let mut a = vec![
+        "generate",
+        "graph-world",
+        "--nodes",
+        "64",
+        "--train",
+        "4",
+        "--val",
+        "2",
+        "--test",
+        "6",
+    ];
+    a.extend_from_slice(extra);
+    a
+}
+
 struct Fixture {
     dir: tempfile::TempDir,
 }
@@ -50,23 +68,7 @@ impl Fixture {
         let f = Self {
             dir: tempfile::tempdir().unwrap(),
         };
-        ok(
-            &[
-                "generate",
-                "graph-world",
-                "--nodes",
-                "64",
-                "--train",
-                "4",
-                "--val",
-                "2",
-                "--test",
-                "6",
-                "--out",
-                "g.npz",
-            ],
-            f.path(),
-        );
+        ok(&small_graph_world(&["--out", "g.npz"]), f.path());
         ok(
             &[
                 "generate",
@@ -154,44 +156,13 @@ fn generate_inspect_export_render() {
 #[test]
 fn the_same_seed_writes_the_same_file() {
     let f = Fixture::new();
-    ok(
-        &[
-            "generate",
-            "graph-world",
-            "--nodes",
-            "64",
-            "--train",
-            "4",
-            "--val",
-            "2",
-            "--test",
-            "6",
-            "--out",
-            "g2.npz",
-        ],
-        f.path(),
-    );
+    ok(&small_graph_world(&["--out", "g2.npz"]), f.path());
     assert_eq!(
         std::fs::read(f.file("g.npz")).unwrap(),
         std::fs::read(f.file("g2.npz")).unwrap()
     );
     ok(
-        &[
-            "generate",
-            "graph-world",
-            "--nodes",
-            "64",
-            "--train",
-            "4",
-            "--val",
-            "2",
-            "--test",
-            "6",
-            "--seed",
-            "1",
-            "--out",
-            "g3.npz",
-        ],
+        &small_graph_world(&["--seed", "1", "--out", "g3.npz"]),
         f.path(),
     );
     assert_ne!(

@@ -351,3 +351,62 @@ fn exported_json_graphs_round_trip_to_the_same_sample() {
     .unwrap();
     assert_eq!(s.graph(), g.test[0].graph());
 }
+
+/// Copies a Graph World dataset file, passing the positions of the test split through `edit`.
+fn rewrite_graph(src: &Path, dst: &Path, edit: impl Fn(&mut Vec<f32>)) {
+    let mut r = e2plan_worlds::npz::NpzReader::open(src).unwrap();
+    let shape = |s: Vec<u64>| s.iter().map(|&x| x as usize).collect::<Vec<_>>();
+    write_atomically(dst, |w| {
+        let mut npz = NpzWriter::new(w);
+        let (a, sa) = r.read::<u8>("metadata", &[None]).unwrap();
+        npz.add("metadata", &shape(sa), &a)?;
+        for split in ["train", "val", "test"] {
+            let name = |k: &str| format!("{split}/{k}");
+            for k in ["node_offsets", "edge_offsets"] {
+                let (a, sa) = r.read::<i64>(&name(k), &[None]).unwrap();
+                npz.add(&name(k), &shape(sa), &a)?;
+            }
+            let (mut a, sa) = r.read::<f32>(&name("positions"), &[None, None]).unwrap();
+            if split == "test" {
+                edit(&mut a);
+            }
+            npz.add(&name("positions"), &shape(sa), &a)?;
+            for k in ["edges", "goal"] {
+                let (a, sa) = r
+                    .read::<u32>(&name(k), &[None; 2][..if k == "goal" { 1 } else { 2 }])
+                    .unwrap();
+                npz.add(&name(k), &shape(sa), &a)?;
+            }
+            let (a, sa) = r.read::<u8>(&name("obstacle"), &[None]).unwrap();
+            npz.add(&name("obstacle"), &shape(sa), &a)?;
+            let (a, sa) = r.read::<f32>(&name("values"), &[None]).unwrap();
+            npz.add(&name("values"), &shape(sa), &a)?;
+            let (a, sa) = r.read::<i32>(&name("next"), &[None]).unwrap();
+            npz.add(&name("next"), &shape(sa), &a)?;
+            let (a, sa) = r.read::<f32>(&name("labels"), &[None, None]).unwrap();
+            npz.add(&name("labels"), &shape(sa), &a)?;
+        }
+        npz.finish().map(|_| ())
+    })
+    .unwrap();
+}
+
+#[test]
+fn nan_positions_in_a_dataset_file_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("g.npz");
+    graphs(1, 40, ObstacleRule::Symmetric, 3)
+        .write(&path)
+        .unwrap();
+    let copy = dir.path().join("copy.npz");
+    rewrite_graph(&path, &copy, |_| {});
+    assert!(Dataset::read(&copy).is_ok(), "the copy itself is valid");
+    let nan = dir.path().join("nan.npz");
+    // Node 5 of test graph 1 (40 nodes per graph).
+    rewrite_graph(&path, &nan, |p| p[2 * (40 + 5)] = f32::NAN);
+    let e = Dataset::read(&nan).unwrap_err().to_string();
+    assert!(
+        e.contains("nan.npz") && e.contains("graph 1") && e.contains("positions[5]"),
+        "{e}"
+    );
+}
