@@ -39,7 +39,8 @@ impl Sample {
     ///
     /// # Errors
     /// [`Error::Mismatch`] when the arrays are not one per node, a move is not along an edge,
-    /// the goal has a move, or a move leads onto an obstacle.
+    /// or the goal or an obstacle has a move. (A move *onto* an obstacle is allowed: the
+    /// paper-asymmetric expert makes such moves.)
     pub fn new(graph: Graph, values: Vec<f32>, next: Vec<Option<u32>>) -> Result<Self> {
         let n = graph.num_nodes();
         if values.len() != n || next.len() != n {

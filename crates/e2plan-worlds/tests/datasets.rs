@@ -410,3 +410,18 @@ fn nan_positions_in_a_dataset_file_are_named() {
         "{e}"
     );
 }
+
+#[test]
+fn graphs_of_different_sizes_share_one_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut d = graphs(5, 30, ObstacleRule::Symmetric, 2);
+    let big = graphs(5, 77, ObstacleRule::Symmetric, 3);
+    d.test.extend(big.test);
+    d.meta.splits.test = d.test.len();
+    let path = dir.path().join("mixed.npz");
+    d.write(&path).unwrap();
+    let back = Dataset::read(&path).unwrap();
+    let sizes: Vec<usize> = back.test.iter().map(|s| s.graph().num_nodes()).collect();
+    assert_eq!(sizes, [30, 30, 77, 77, 77]);
+    assert_eq!(back, d);
+}
