@@ -32,6 +32,7 @@ mod demo;
 mod generate;
 mod inspect;
 mod render;
+mod train;
 
 /// Learned, symmetry-aware path planning on geometric graphs (MP-VIN and baselines).
 #[derive(Parser)]
@@ -55,6 +56,12 @@ enum Command {
     ExportGraph(Pick),
     /// Draw one maze or graph with obstacles, goal and the expert's action arrows.
     Render(render::RenderArgs),
+    /// Train a planner by imitation of the expert (checkpoints, metrics.csv, curves.png).
+    Train(train::TrainArgs),
+    /// Score trained runs with the rollout metric (mean ± std over several runs).
+    Eval(train::EvalArgs),
+    /// Run a trained planner on a JSON graph: actions and values per node.
+    Plan(train::PlanArgs),
     /// Generate small datasets of every kind, score the expert, and draw and export examples.
     Demo(demo::DemoArgs),
 }
@@ -125,6 +132,9 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect::run(args),
         Command::ExportGraph(pick) => export_graph(pick),
         Command::Render(args) => render::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Eval(args) => train::eval(args),
+        Command::Plan(args) => train::plan(args),
         Command::Demo(args) => demo::run(args),
     };
     match result {

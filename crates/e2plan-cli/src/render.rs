@@ -51,9 +51,12 @@ pub fn run(args: &RenderArgs) -> CliResult {
         )));
     }
     let tmp = temporary_path(out);
+    let labels: Vec<Option<[f32; 2]>> = (0..sample.graph().num_nodes())
+        .map(|i| sample.label(i))
+        .collect();
     let drawn = match (world, picked.grid_size) {
         (WorldKind::GridWorld, Some(m)) => draw_maze(sample, m, &tmp),
-        _ => draw_graph(sample, &tmp),
+        _ => draw_graph(sample, &labels, None, &tmp),
     };
     if let Err(e) = drawn.and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string())) {
         let _ = std::fs::remove_file(&tmp);
@@ -169,7 +172,47 @@ fn draw_maze(sample: &Sample, m: usize, path: &Path) -> Result<(), String> {
     area.present().map_err(e)
 }
 
-fn draw_graph(sample: &Sample, path: &Path) -> Result<(), String> {
+/// Draws a graph with the given arrows (one per node) and, when given, nodes coloured by
+/// value (dark blue = lowest, yellow = highest), written atomically to `out`.
+pub fn draw_graph_to(
+    sample: &Sample,
+    arrows: &[Option<[f32; 2]>],
+    values: Option<&[f32]>,
+    out: &Path,
+) -> CliResult {
+    let tmp = temporary_path(out);
+    if let Err(e) = draw_graph(sample, arrows, values, &tmp)
+        .and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string()))
+    {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(CliError(format!(
+            "{}: could not draw the picture: {e}",
+            out.display()
+        )));
+    }
+    Ok(())
+}
+
+fn value_color(values: &[f32], i: usize) -> RGBColor {
+    let finite = values.iter().filter(|v| v.is_finite());
+    let (lo, hi) = finite.fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+        (a.min(v), b.max(v))
+    });
+    let t = if hi > lo {
+        ((values[i] - lo) / (hi - lo)).clamp(0.0, 1.0)
+    } else {
+        0.5
+    };
+    let lerp = |a: f32, b: f32| (a + t * (b - a)) as u8;
+    RGBColor(lerp(40.0, 250.0), lerp(30.0, 220.0), lerp(120.0, 40.0))
+}
+
+fn draw_graph(
+    sample: &Sample,
+    arrows: &[Option<[f32; 2]>],
+    values: Option<&[f32]>,
+    path: &Path,
+) -> Result<(), String> {
     let g = sample.graph();
     let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
     for p in g.positions() {
@@ -201,8 +244,8 @@ fn draw_graph(sample: &Sample, path: &Path) -> Result<(), String> {
                 .map_err(e)?;
         }
     }
-    for i in 0..g.num_nodes() {
-        if let Some(d) = sample.label(i) {
+    for (i, arrow_at) in arrows.iter().enumerate() {
+        if let Some(d) = *arrow_at {
             let p = g.positions()[i];
             let q = [p[0] + 0.8 * d[0], p[1] + 0.8 * d[1]];
             arrow(&area, px(p), px(q), 2)?;
@@ -214,7 +257,10 @@ fn draw_graph(sample: &Sample, path: &Path) -> Result<(), String> {
         } else if g.is_obstacle(i) {
             (BLACK, 6)
         } else {
-            (NODE, 4)
+            (
+                values.map_or(NODE, |v| value_color(v, i)),
+                if values.is_some() { 5 } else { 4 },
+            )
         };
         area.draw(&Circle::new(ip(px(p)), r, color.filled()))
             .map_err(e)?;

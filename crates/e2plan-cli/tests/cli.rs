@@ -396,3 +396,191 @@ fn help_exists_for_every_command() {
         assert!(text.contains("Usage"), "{cmd:?}");
     }
 }
+
+/// A tiny Graph World for training tests.
+fn tiny_training_data(f: &Fixture) {
+    ok(
+        &[
+            "generate",
+            "graph-world",
+            "--nodes",
+            "24",
+            "--k",
+            "6",
+            "--extent",
+            "6",
+            "--train",
+            "16",
+            "--val",
+            "8",
+            "--test",
+            "8",
+            "--out",
+            "tiny.npz",
+        ],
+        f.path(),
+    );
+}
+
+#[test]
+fn train_eval_plan_end_to_end() {
+    let f = Fixture::new();
+    tiny_training_data(&f);
+    let out = ok(
+        &[
+            "train",
+            "--data",
+            "tiny.npz",
+            "--out",
+            "run",
+            "--epochs",
+            "2",
+            "--variant",
+            "no-sym",
+        ],
+        f.path(),
+    );
+    assert!(
+        out.contains("epoch 2/2") && out.contains("test (best checkpoint)"),
+        "{out}"
+    );
+    for file in [
+        "config.json",
+        "run.json",
+        "metrics.csv",
+        "best.safetensors",
+        "last.safetensors",
+        "state.json",
+        "test.json",
+        "curves.png",
+    ] {
+        assert!(f.file("run").join(file).is_file(), "{file}");
+    }
+    let metrics = std::fs::read_to_string(f.file("run/metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 3, "{metrics}");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run/config.json")).unwrap()).unwrap();
+    assert_eq!(config["optimizer"]["momentum"], 0.0);
+    assert_eq!(
+        config["optimizer"]["epsilon"].as_f64().unwrap() as f32,
+        1e-8
+    );
+    assert_eq!(config["mp_vin"]["positions"], "absolute");
+
+    let v: serde_json::Value = serde_json::from_str(&ok(
+        &[
+            "eval", "--run", "run", "--run", "run", "--data", "tiny.npz", "--json",
+        ],
+        f.path(),
+    ))
+    .unwrap();
+    assert_eq!(v["reports"].as_array().unwrap().len(), 2);
+    assert_eq!(v["summary"]["success_rate"]["std"], 0.0);
+
+    std::fs::write(
+        f.file("g.json"),
+        ok(&["export-graph", "tiny.npz", "--index", "1"], f.path()),
+    )
+    .unwrap();
+    let plan: serde_json::Value = serde_json::from_str(&ok(
+        &[
+            "plan", "--run", "run", "--graph", "g.json", "--json", "--png", "plan.png",
+        ],
+        f.path(),
+    ))
+    .unwrap();
+    assert_eq!(plan["actions"].as_array().unwrap().len(), 24);
+    assert_eq!(plan["values"].as_array().unwrap().len(), 24);
+    assert!(f.file("plan.png").is_file());
+
+    fails(
+        &["train", "--data", "tiny.npz", "--out", "run"],
+        f.path(),
+        &["existing run", "--resume"],
+    );
+    fails(
+        &[
+            "train", "--data", "tiny.npz", "--out", "r2", "--head", "discrete",
+        ],
+        f.path(),
+        &["--head discrete", "grid-world"],
+    );
+    fails(
+        &["train", "--data", "missing.npz", "--out", "r3"],
+        f.path(),
+        &["missing.npz"],
+    );
+    fails(
+        &[
+            "train",
+            "--model",
+            "transformer",
+            "--data",
+            "tiny.npz",
+            "--out",
+            "r4",
+        ],
+        f.path(),
+        &["transformer"],
+    );
+    fails(
+        &["eval", "--run", "nowhere", "--data", "tiny.npz"],
+        f.path(),
+        &["nowhere"],
+    );
+    fails(
+        &["plan", "--run", "run", "--graph", "missing.json"],
+        f.path(),
+        &["missing.json"],
+    );
+}
+
+#[test]
+fn an_interrupted_run_resumes_with_nothing_lost() {
+    let f = Fixture::new();
+    tiny_training_data(&f);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_e2plan"))
+        .args([
+            "train", "--data", "tiny.npz", "--out", "run", "--epochs", "40",
+        ])
+        .current_dir(f.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once at least one epoch is saved (and, very likely, mid-way through another).
+    let state = f.file("run/state.json");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    while !state.exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let done: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    let done = done["epochs_done"].as_u64().unwrap();
+    assert!((1..40).contains(&done), "killed after {done} epochs");
+    let out = ok(
+        &[
+            "train",
+            "--resume",
+            "run",
+            "--epochs",
+            &(done + 2).to_string(),
+        ],
+        f.path(),
+    );
+    assert!(out.contains(&format!("epoch {}/", done + 1)), "{out}");
+    let metrics = std::fs::read_to_string(f.file("run/metrics.csv")).unwrap();
+    let epochs: Vec<u64> = metrics
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(
+        epochs,
+        (1..=done + 2).collect::<Vec<_>>(),
+        "one row per epoch, none lost or repeated"
+    );
+}

@@ -17,6 +17,8 @@ pub enum Purpose {
     RolloutStart = 3,
     /// Expert tie-breaks for imported data.
     Import = 4,
+    /// The order of training examples in each epoch.
+    Batching = 5,
 }
 
 /// The stream for `(seed, purpose, a, b)`; `a` and `b` are e.g. split and item index.

@@ -1,0 +1,435 @@
+//! `e2plan train`, `e2plan eval` and `e2plan plan`.
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use e2plan_planners::PositionMode;
+use e2plan_planners::mp_vin::{MpVinConfig, PolicyHead};
+use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
+use e2plan_planners::train::{OptimizerSettings, predict};
+use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
+use indicatif::{ProgressBar, ProgressStyle};
+use plotters::prelude::*;
+
+use crate::{CliError, CliResult};
+
+/// `e2plan train`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// The planner.
+    #[arg(long, default_value = "mp-vin", value_parser = ["mp-vin"])]
+    pub model: String,
+    /// no-sym (absolute positions in the messages) or r2 (relative positions only).
+    #[arg(long, default_value = "r2", value_parser = ["no-sym", "r2"])]
+    pub variant: String,
+    /// The dataset file (default with --resume: the run's own).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// The new run directory.
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue an interrupted run from its last finished epoch.
+    #[arg(long, conflicts_with = "out")]
+    pub resume: Option<PathBuf>,
+    /// Epochs (default: the preset's).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// paper (the paper's recipe) or cpu (smaller, for this kind of machine).
+    #[arg(long, default_value = "cpu", value_parser = ["paper", "cpu"])]
+    pub preset: String,
+    /// Action head (default: continuous on Graph World, discrete on Grid World).
+    #[arg(long, value_parser = ["continuous", "discrete"])]
+    pub head: Option<String>,
+    /// Seed of initialisation, batching and rollout starts.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// A preset's planner and optimizer settings, and its epoch count.
+pub fn preset(
+    name: &str,
+    positions: PositionMode,
+    head: PolicyHead,
+) -> (MpVinConfig, OptimizerSettings, usize) {
+    let base = MpVinConfig::new(positions, head);
+    match name {
+        // The paper's widths (SPEC §5.2) and recipe (SPEC §6).
+        "paper" => (base, OptimizerSettings::paper(), 30),
+        // Narrower MLPs and latents, same K and recipe: a step costs ≈ 1/16 of the paper's.
+        _ => (
+            base.with_l_h(32)
+                .with_l_q(16)
+                .with_mp_h(64)
+                .with_mp_q(64)
+                .with_k(20),
+            OptimizerSettings::paper(),
+            10,
+        ),
+    }
+}
+
+fn read_data(path: &Path) -> Result<Dataset, CliError> {
+    Ok(Dataset::read(path)?)
+}
+
+/// `e2plan train`.
+pub fn run(args: &TrainArgs) -> CliResult {
+    let (run, data) = if let Some(dir) = &args.resume {
+        let mut run = Run::open(dir)?;
+        if let Some(e) = args.epochs {
+            run.config.epochs = e;
+        }
+        let data = read_data(args.data.as_deref().unwrap_or(&run.config.data))?;
+        (run, data)
+    } else {
+        let data_path = args
+            .data
+            .clone()
+            .ok_or_else(|| CliError("--data expected a dataset file, found none".into()))?;
+        let data = read_data(&data_path)?;
+        let head = match args.head.as_deref() {
+            Some("discrete") => PolicyHead::Discrete,
+            Some(_) => PolicyHead::Continuous,
+            None if data.meta.world == WorldKind::GridWorld => PolicyHead::Discrete,
+            None => PolicyHead::Continuous,
+        };
+        if head == PolicyHead::Discrete && data.meta.world != WorldKind::GridWorld {
+            return Err(CliError(format!(
+                "{}: --head discrete expected a grid-world dataset, found {}",
+                data_path.display(),
+                data.meta.world.name()
+            )));
+        }
+        let positions = if args.variant == "r2" {
+            PositionMode::Relative
+        } else {
+            PositionMode::Absolute
+        };
+        let (mp_vin, optimizer, epochs) = preset(&args.preset, positions, head);
+        let config = RunConfig {
+            model: args.model.clone(),
+            variant: args.variant.clone(),
+            preset: args.preset.clone(),
+            mp_vin,
+            optimizer,
+            epochs: args.epochs.unwrap_or(epochs),
+            seed: args.seed,
+            data: std::path::absolute(&data_path).unwrap_or(data_path),
+        };
+        let out = args
+            .out
+            .as_ref()
+            .expect("clap requires --out without --resume");
+        let run = Run::create(out, config)?;
+        write_run_json(&run)?;
+        (run, data)
+    };
+    if data.train.is_empty() || data.val.is_empty() {
+        return Err(CliError(format!(
+            "{}: expected train and val splits with graphs, found {} and {}",
+            run.config.data.display(),
+            data.train.len(),
+            data.val.len()
+        )));
+    }
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "epoch {prefix} [{bar:30}] {pos}/{len} loss {msg} ({elapsed})",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
+    let epochs = run.config.epochs;
+    let mut history: Vec<(f32, f64)> = read_history(&run.dir().join("metrics.csv"));
+    let mut on_epoch = |m: &EpochMetrics| {
+        bar.suspend(|| {
+            say!(
+                "epoch {}/{}  loss {:.4}  val success {:.2}% (all starts {:.2}%, SPL {:.3})  {:.1} s",
+                m.epoch,
+                epochs,
+                m.train_loss,
+                100.0 * m.val.success_rate,
+                100.0 * m.val.success_rate_all_starts,
+                m.val.spl,
+                m.seconds
+            )
+        });
+        history.push((m.train_loss, m.val.success_rate));
+        let _ = draw_curves(&history, &run.dir().join("curves.png"));
+        bar.set_prefix(format!("{}/{}", m.epoch + 1, epochs));
+        bar.set_position(0);
+    };
+    bar.set_prefix(format!(
+        "{}/{}",
+        run.state()?.map_or(1, |s| s.epochs_done + 1),
+        epochs
+    ));
+    let on_step = |b: usize, n: usize, loss: f32| {
+        bar.set_length(n as u64);
+        bar.set_position(b as u64 + 1);
+        bar.set_message(format!("{loss:.4}"));
+    };
+    let test = run.train(&data, &mut on_epoch, &on_step)?;
+    bar.finish_and_clear();
+    say!(
+        "test (best checkpoint): success {:.2}% (all starts {:.2}%), SPL {:.3}, action agreement {:.2}%  → {}",
+        100.0 * test.success_rate,
+        100.0 * test.success_rate_all_starts,
+        test.spl,
+        100.0 * test.action_agreement,
+        run.dir().display()
+    );
+    Ok(())
+}
+
+fn write_run_json(run: &Run) -> CliResult {
+    let v = serde_json::json!({
+        "config": run.config,
+        "e2plan_version": env!("CARGO_PKG_VERSION"),
+        "burn_version": "0.22.1",
+        "backend": "burn-flex (CPU), autodiff for training",
+        "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    });
+    let text = serde_json::to_vec_pretty(&v)?;
+    e2plan_worlds::npz::write_atomically(&run.dir().join("run.json"), |w| {
+        std::io::Write::write_all(w, &text)
+    })?;
+    Ok(())
+}
+
+fn read_history(path: &Path) -> Vec<(f32, f64)> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((f.get(1)?.parse().ok()?, f.get(2)?.parse().ok()?))
+        })
+        .collect()
+}
+
+/// Learning curves without text (no font is needed): top panel the training loss (scaled
+/// to its maximum), bottom panel the validation success from 0 to 100 %, one point per epoch.
+fn draw_curves(history: &[(f32, f64)], path: &Path) -> Result<(), String> {
+    if history.is_empty() {
+        return Ok(());
+    }
+    let tmp = e2plan_worlds::npz::temporary_path(path);
+    let (w, h) = (640i32, 480i32);
+    {
+        let area = BitMapBackend::new(&tmp, (w as u32, h as u32)).into_drawing_area();
+        let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+        area.fill(&WHITE).map_err(e)?;
+        let n = history.len().max(2) - 1;
+        let x = |i: usize| 40 + (i as i32 * (w - 60)) / n as i32;
+        let max_loss = history
+            .iter()
+            .map(|p| p.0)
+            .fold(f32::MIN_POSITIVE, f32::max);
+        for (top, bottom) in [(20, h / 2 - 20), (h / 2 + 20, h - 20)] {
+            area.draw(&PathElement::new(
+                vec![(40, top), (40, bottom), (w - 20, bottom)],
+                BLACK.stroke_width(1),
+            ))
+            .map_err(e)?;
+        }
+        let loss: Vec<(i32, i32)> = history
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                (
+                    x(i),
+                    h / 2 - 20 - ((p.0 / max_loss) * (h / 2 - 40) as f32) as i32,
+                )
+            })
+            .collect();
+        let succ: Vec<(i32, i32)> = history
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (x(i), h - 20 - (p.1 * (h / 2 - 40) as f64) as i32))
+            .collect();
+        area.draw(&PathElement::new(
+            loss,
+            RGBColor(200, 60, 40).stroke_width(2),
+        ))
+        .map_err(e)?;
+        area.draw(&PathElement::new(
+            succ,
+            RGBColor(40, 110, 200).stroke_width(2),
+        ))
+        .map_err(e)?;
+        area.present().map_err(e)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| e.to_string())
+}
+
+/// `e2plan eval`.
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Run directories (several: mean ± std over them, e.g. one per seed).
+    #[arg(long, required = true)]
+    pub run: Vec<PathBuf>,
+    /// The dataset file.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// train, val or test.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Seed of the rollout starts.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = if xs.len() > 1 {
+        xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (mean, var.sqrt())
+}
+
+/// `e2plan eval`.
+pub fn eval(args: &EvalArgs) -> CliResult {
+    let split: SplitName = args.split.parse()?;
+    let data = read_data(&args.data)?;
+    let device = e2plan_planners::burn::tensor::Device::flex();
+    let mut reports = Vec::new();
+    for dir in &args.run {
+        let run = Run::open(dir)?;
+        let model = run.best_model(&device)?;
+        reports.push(score(
+            &model,
+            run.config.mp_vin.head,
+            data.split(split),
+            args.seed,
+            &device,
+        )?);
+    }
+    let field = |f: fn(&e2plan_worlds::EvalReport) -> f64| {
+        mean_std(&reports.iter().map(f).collect::<Vec<_>>())
+    };
+    let rows = [
+        ("success_rate", field(|r| r.success_rate)),
+        (
+            "success_rate_all_starts",
+            field(|r| r.success_rate_all_starts),
+        ),
+        ("spl", field(|r| r.spl)),
+        ("action_agreement", field(|r| r.action_agreement)),
+    ];
+    if args.json {
+        let summary: serde_json::Map<String, serde_json::Value> = rows
+            .iter()
+            .map(|(k, (m, s))| (k.to_string(), serde_json::json!({ "mean": m, "std": s })))
+            .collect();
+        say!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "runs": args.run, "split": split.name(), "reports": reports, "summary": summary })
+            )?
+        );
+    } else {
+        say!(
+            "{} run(s) on the {} split of {} ({} graphs), rollout seed {}:",
+            reports.len(),
+            split.name(),
+            args.data.display(),
+            data.split(split).len(),
+            args.seed
+        );
+        for (k, (m, s)) in rows {
+            let pct = k != "spl";
+            let scale = if pct { 100.0 } else { 1.0 };
+            say!(
+                "  {k:<25} {:.2} ± {:.2}{}",
+                scale * m,
+                scale * s,
+                if pct { " %" } else { "" }
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `e2plan plan`.
+#[derive(Args)]
+pub struct PlanArgs {
+    /// The run directory (its best checkpoint is used).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// A graph in the JSON interchange format.
+    #[arg(long)]
+    pub graph: PathBuf,
+    /// Print `{"actions": [...], "values": [...]}`, one entry per node.
+    #[arg(long)]
+    pub json: bool,
+    /// Also draw the value field and action arrows to this PNG.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+}
+
+/// `e2plan plan`.
+pub fn plan(args: &PlanArgs) -> CliResult {
+    let run = Run::open(&args.run)?;
+    let (json, _) = GraphJson::read(&args.graph)?;
+    let sample = json
+        .to_sample()
+        .map_err(|e| CliError(format!("{}: {e}", args.graph.display())))?;
+    let device = e2plan_planners::burn::tensor::Device::flex();
+    let model = run.best_model(&device)?;
+    let head = run.config.mp_vin.head;
+    let field = predict(&model, head, std::slice::from_ref(&sample), 1, &device).remove(0);
+    let batch = e2plan_planners::GraphBatch::new(&[&sample], &device);
+    use e2plan_planners::burn::module::Module;
+    let values: Vec<f32> = model
+        .valid()
+        .forward(&batch)
+        .values
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| CliError(format!("{e:?}")))?;
+    let actions: Vec<serde_json::Value> = match &field {
+        ActionField::Continuous(a) => a.iter().map(|v| serde_json::json!(v)).collect(),
+        ActionField::Discrete(a) => a
+            .iter()
+            .map(|v| serde_json::json!(v.map(|x| x as u8)))
+            .collect(),
+    };
+    if let Some(png) = &args.png {
+        crate::generate::check_out(png)?;
+        let arrows: Vec<Option<[f32; 2]>> = (0..sample.graph().num_nodes())
+            .map(|i| field.vector(i))
+            .collect();
+        crate::render::draw_graph_to(&sample, &arrows, Some(&values), png)?;
+    }
+    if args.json {
+        say!(
+            "{}",
+            serde_json::to_string(&serde_json::json!({ "actions": actions, "values": values }))?
+        );
+    } else {
+        let report = e2plan_worlds::metric::evaluate(
+            std::slice::from_ref(&sample),
+            std::slice::from_ref(&field),
+            0,
+            e2plan_worlds::metric::Budget::TwiceNodes,
+        )?;
+        say!(
+            "{}: {} nodes; the planner reaches the goal from {:.2}% of {} valid starts (action agreement with Dijkstra {:.2}%)",
+            args.graph.display(),
+            sample.graph().num_nodes(),
+            100.0 * report.success_rate_all_starts,
+            report.starts,
+            100.0 * report.action_agreement
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,135 @@
+//! MP-VIN: value iteration by message passing (SPEC §5.1–5.2).
+//!
+//! ```text
+//! h = H(p, f)                     # l_h channels
+//! R = Rw(p, h)                    # 1 channel
+//! V = 0
+//! repeat K − 1 times:
+//!     Q = Qw(p, [R, V])           # l_q channels, shared weights
+//!     V = max_c Q
+//! Q = Qw(p, [R, V])
+//! out = Π(p, Q)                   # 2-vector (continuous) or 4 logits (discrete)
+//! ```
+//!
+//! Variants: `No-Sym` (absolute positions in the messages) and `R²` (relative positions
+//! only; the update never sees positions, so the planner is exactly translation invariant).
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::GraphBatch;
+use crate::message_passing::{MessagePassing, MessagePassingConfig, PositionMode};
+
+/// The policy head's output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyHead {
+    /// A displacement per node (Graph World, the paper's setting).
+    Continuous,
+    /// 4 logits per node in the 4abs-cc order (grids).
+    Discrete,
+}
+
+impl PolicyHead {
+    /// Output channels.
+    pub fn width(self) -> usize {
+        match self {
+            Self::Continuous => 2,
+            Self::Discrete => 4,
+        }
+    }
+}
+
+/// MP-VIN hyperparameters; the defaults are the paper's (SPEC §5.2).
+#[derive(Config, Debug)]
+pub struct MpVinConfig {
+    /// Latent width `l_h`.
+    #[config(default = 150)]
+    pub l_h: usize,
+    /// Q channels `l_q`.
+    #[config(default = 40)]
+    pub l_q: usize,
+    /// Hidden width of the MLPs of H, Rw and Π.
+    #[config(default = 256)]
+    pub mp_h: usize,
+    /// Hidden width of the MLPs of Qw.
+    #[config(default = 256)]
+    pub mp_q: usize,
+    /// Value-iteration steps K.
+    #[config(default = 20)]
+    pub k: usize,
+    /// Relative (R²) or absolute (No-Sym) positions.
+    pub positions: PositionMode,
+    /// Continuous or discrete actions.
+    pub head: PolicyHead,
+}
+
+/// The planner.
+#[derive(Module, Debug)]
+pub struct MpVin {
+    embed: MessagePassing,
+    reward: MessagePassing,
+    q: MessagePassing,
+    policy: MessagePassing,
+    k: usize,
+}
+
+/// What the planner returns.
+///
+/// # Shapes
+/// - values: `[num_nodes, 1]`
+/// - actions: `[num_nodes, 2]` or `[num_nodes, 4]`
+pub struct PlannerOutput {
+    /// `V = max_c Q` after the last iteration.
+    pub values: Tensor<2>,
+    /// The policy head's output.
+    pub actions: Tensor<2>,
+}
+
+impl MpVinConfig {
+    /// Builds the planner.
+    pub fn init(&self, device: &Device) -> MpVin {
+        let mp = |d_in, d_out, hidden| {
+            MessagePassingConfig::new(d_in, d_out, hidden, self.positions).init(device)
+        };
+        MpVin {
+            embed: mp(2, self.l_h, self.mp_h),
+            reward: mp(self.l_h, 1, self.mp_h),
+            q: mp(2, self.l_q, self.mp_q),
+            policy: mp(self.l_q, self.head.width(), self.mp_h),
+            k: self.k,
+        }
+    }
+}
+
+impl MpVin {
+    /// Plans on a batch with the fast message passing.
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        self.run(batch, MessagePassing::forward)
+    }
+
+    /// Plans with the per-edge reference message passing (the tests' oracle).
+    pub fn forward_reference(&self, batch: &GraphBatch) -> PlannerOutput {
+        self.run(batch, MessagePassing::forward_reference)
+    }
+
+    fn run(
+        &self,
+        batch: &GraphBatch,
+        mp: fn(&MessagePassing, &GraphBatch, Tensor<2>) -> Tensor<2>,
+    ) -> PlannerOutput {
+        let h = mp(&self.embed, batch, batch.features.clone());
+        let r = mp(&self.reward, batch, h);
+        let mut v = Tensor::<2>::zeros([batch.num_nodes(), 1], &r.device());
+        for _ in 1..self.k {
+            let q = mp(&self.q, batch, Tensor::cat(vec![r.clone(), v], 1));
+            v = q.max_dim(1);
+        }
+        let q = mp(&self.q, batch, Tensor::cat(vec![r, v], 1));
+        let values = q.clone().max_dim(1);
+        let actions = mp(&self.policy, batch, q);
+        PlannerOutput { values, actions }
+    }
+}

@@ -1,0 +1,299 @@
+//! A training run on disk: configuration, checkpoints, metrics and resumption.
+//!
+//! `RUN_DIR/` holds
+//! - `config.json` — the full [`RunConfig`] (model hyperparameters, optimizer, seed, data);
+//! - `run.json` — the config plus crate versions, backend and timing;
+//! - `metrics.csv` — one row per finished epoch;
+//! - `last.safetensors`, `last-optimizer.bpk`, `state.json` — the latest finished epoch;
+//! - `best.safetensors` — the checkpoint with the best validation success so far;
+//! - `test.json` — the best checkpoint's test metrics, at the end.
+//!
+//! Every file is written atomically (temporary file + rename), so a run killed at any moment
+//! resumes from its last finished epoch with nothing lost.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use e2plan_worlds::metric::{Budget, EvalReport, evaluate};
+use e2plan_worlds::npz::write_atomically;
+use e2plan_worlds::{Dataset, Sample};
+use serde::{Deserialize, Serialize};
+
+use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
+use crate::train::{OptimizerSettings, Trainer, predict};
+use crate::{Error, Result};
+
+/// Everything that defines a run.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunConfig {
+    /// Model family (`mp-vin`).
+    pub model: String,
+    /// Paper variant (`no-sym` or `r2`).
+    pub variant: String,
+    /// Preset name the hyperparameters came from.
+    pub preset: String,
+    /// The planner's hyperparameters.
+    pub mp_vin: MpVinConfig,
+    /// The optimizer's hyperparameters.
+    pub optimizer: OptimizerSettings,
+    /// Epochs to train.
+    pub epochs: usize,
+    /// Seed of initialisation, batching and rollout starts.
+    pub seed: u64,
+    /// The dataset trained on.
+    pub data: PathBuf,
+}
+
+/// Progress of a run, saved after every epoch.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunState {
+    /// Epochs finished.
+    pub epochs_done: usize,
+    /// Best validation success so far (random start).
+    pub best_val_success: f64,
+    /// The epoch that reached it (1-based; 0 = none yet).
+    pub best_epoch: usize,
+}
+
+/// One epoch's numbers, as appended to `metrics.csv`.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpochMetrics {
+    /// 1-based epoch.
+    pub epoch: usize,
+    /// Mean training loss.
+    pub train_loss: f32,
+    /// Validation metrics.
+    pub val: EvalReport,
+    /// Wall time of the epoch (training and validation).
+    pub seconds: f64,
+}
+
+const METRICS_HEADER: &str =
+    "epoch,train_loss,val_success,val_success_all_starts,val_spl,val_action_agreement,seconds";
+
+fn io_err(path: &Path, what: &str, e: impl std::fmt::Display) -> Error {
+    Error::Run(format!("{}: {what}: {e}", path.display()))
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_vec_pretty(value).expect("serialisable");
+    write_atomically(path, |w| w.write_all(&text)).map_err(|e| Error::Run(e.to_string()))
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
+    let text = std::fs::read(path).map_err(|e| io_err(path, "cannot read", e))?;
+    serde_json::from_slice(&text).map_err(|e| io_err(path, "not a valid e2plan run file", e))
+}
+
+/// Saves model weights as safetensors, atomically.
+pub fn save_weights(model: &MpVin, path: &Path) -> Result<()> {
+    let mut store = SafetensorsStore::from_file(path).overwrite(true);
+    model
+        .save_into(&mut store)
+        .map_err(|e| io_err(path, "cannot save weights", e))
+}
+
+/// Builds the planner of `config` on `device` and loads weights from `path`.
+pub fn load_weights(config: &MpVinConfig, path: &Path, device: &Device) -> Result<MpVin> {
+    if !path.is_file() {
+        return Err(io_err(path, "expected a checkpoint", "no such file"));
+    }
+    let mut model = config.init(device);
+    let mut store = SafetensorsStore::from_file(path);
+    model
+        .load_from(&mut store)
+        .map_err(|e| io_err(path, "cannot load weights", e))?;
+    Ok(model)
+}
+
+/// The metrics of a model on samples (inference mode).
+pub fn score(
+    model: &MpVin,
+    head: PolicyHead,
+    samples: &[Sample],
+    seed: u64,
+    device: &Device,
+) -> Result<EvalReport> {
+    let fields = predict(model, head, samples, 32, device);
+    evaluate(samples, &fields, seed, Budget::TwiceNodes).map_err(|e| Error::Run(e.to_string()))
+}
+
+/// A run directory.
+pub struct Run {
+    dir: PathBuf,
+    /// Its configuration.
+    pub config: RunConfig,
+}
+
+impl Run {
+    /// Starts a new run in `dir` (created; it must not already hold a run).
+    pub fn create(dir: &Path, config: RunConfig) -> Result<Self> {
+        if dir.join("config.json").exists() {
+            return Err(Error::Run(format!(
+                "{}: expected a new run directory, found an existing run (use --resume {} to continue it)",
+                dir.display(),
+                dir.display()
+            )));
+        }
+        std::fs::create_dir_all(dir)
+            .map_err(|e| io_err(dir, "cannot create the run directory", e))?;
+        write_json(&dir.join("config.json"), &config)?;
+        write_atomically(&dir.join("metrics.csv"), |w| {
+            writeln!(w, "{METRICS_HEADER}")
+        })
+        .map_err(|e| Error::Run(e.to_string()))?;
+        Ok(Self {
+            dir: dir.to_owned(),
+            config,
+        })
+    }
+
+    /// Opens an existing run.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let config = read_json(&dir.join("config.json"))?;
+        Ok(Self {
+            dir: dir.to_owned(),
+            config,
+        })
+    }
+
+    /// The directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The saved progress, if any epoch finished.
+    pub fn state(&self) -> Result<Option<RunState>> {
+        let p = self.dir.join("state.json");
+        if p.exists() {
+            read_json(&p).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
+    /// The best checkpoint's planner, for inference.
+    pub fn best_model(&self, device: &Device) -> Result<MpVin> {
+        load_weights(
+            &self.config.mp_vin,
+            &self.dir.join("best.safetensors"),
+            device,
+        )
+    }
+
+    /// Trains (or continues training) until `config.epochs`, validating every epoch, keeping
+    /// the best checkpoint by validation success, and testing it at the end. `on_epoch` is
+    /// called after each epoch; `on_step` after each batch with the running loss.
+    pub fn train(
+        &self,
+        data: &Dataset,
+        on_epoch: &mut dyn FnMut(&EpochMetrics),
+        on_step: &dyn Fn(usize, usize, f32),
+    ) -> Result<EvalReport> {
+        let device = Device::flex().autodiff();
+        device.seed(self.config.seed);
+        let cfg = &self.config;
+        let head = cfg.mp_vin.head;
+        let state = self.state()?;
+        let (model, mut state) = match state {
+            Some(s) => (
+                load_weights(&cfg.mp_vin, &self.dir.join("last.safetensors"), &device)?,
+                s,
+            ),
+            None => (
+                cfg.mp_vin.init(&device),
+                RunState {
+                    epochs_done: 0,
+                    best_val_success: -1.0,
+                    best_epoch: 0,
+                },
+            ),
+        };
+        self.trim_metrics(state.epochs_done)?;
+        let mut trainer = Trainer::new(model, cfg.optimizer.clone(), head);
+        let optim_path = self.dir.join("last-optimizer.bpk");
+        if state.epochs_done > 0 && optim_path.exists() {
+            trainer.load_optimizer(&optim_path)?;
+        }
+        let eval_device = Device::flex();
+        for epoch in state.epochs_done + 1..=cfg.epochs {
+            let started = Instant::now();
+            let loss =
+                trainer.epoch_with(&data.train, cfg.seed, epoch as u64, &device, &|b, n, l| {
+                    on_step(b, n, l)
+                })?;
+            let model = trainer.model.clone();
+            let val = score(&model.valid(), head, &data.val, cfg.seed, &eval_device)?;
+            let m = EpochMetrics {
+                epoch,
+                train_loss: loss,
+                val,
+                seconds: started.elapsed().as_secs_f64(),
+            };
+            self.append_metrics(&m)?;
+            if m.val.success_rate > state.best_val_success {
+                state.best_val_success = m.val.success_rate;
+                state.best_epoch = epoch;
+                save_weights(&model, &self.dir.join("best.safetensors"))?;
+            }
+            save_weights(&model, &self.dir.join("last.safetensors"))?;
+            trainer.save_optimizer(&optim_path)?;
+            state.epochs_done = epoch;
+            write_json(&self.dir.join("state.json"), &state)?;
+            on_epoch(&m);
+        }
+        let best = self.best_model(&eval_device)?;
+        let test = score(&best, head, &data.test, cfg.seed, &eval_device)?;
+        write_json(
+            &self.dir.join("test.json"),
+            &serde_json::json!({ "best_epoch": state.best_epoch, "test": test }),
+        )?;
+        Ok(test)
+    }
+
+    fn append_metrics(&self, m: &EpochMetrics) -> Result<()> {
+        let path = self.dir.join("metrics.csv");
+        let old = std::fs::read_to_string(&path).map_err(|e| io_err(&path, "cannot read", e))?;
+        let row = format!(
+            "{},{},{},{},{},{},{:.3}\n",
+            m.epoch,
+            m.train_loss,
+            m.val.success_rate,
+            m.val.success_rate_all_starts,
+            m.val.spl,
+            m.val.action_agreement,
+            m.seconds
+        );
+        write_atomically(&path, |w| {
+            w.write_all(old.as_bytes())
+                .and_then(|_| w.write_all(row.as_bytes()))
+        })
+        .map_err(|e| Error::Run(e.to_string()))
+    }
+
+    /// Drops metric rows of epochs after `epochs_done` (an epoch interrupted after its row).
+    fn trim_metrics(&self, epochs_done: usize) -> Result<()> {
+        let path = self.dir.join("metrics.csv");
+        let old = std::fs::read_to_string(&path).map_err(|e| io_err(&path, "cannot read", e))?;
+        let kept: Vec<&str> = old
+            .lines()
+            .filter(|l| {
+                l.starts_with("epoch")
+                    || l.split(',')
+                        .next()
+                        .and_then(|e| e.parse::<usize>().ok())
+                        .is_some_and(|e| e <= epochs_done)
+            })
+            .collect();
+        let text = kept.join("\n") + "\n";
+        if text != old {
+            write_atomically(&path, |w| w.write_all(text.as_bytes()))
+                .map_err(|e| Error::Run(e.to_string()))?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,145 @@
+//! The fast message passing computes the same function as the per-edge reference, with the
+//! same gradients, on random graphs, batched and unbatched, in training and inference mode.
+
+use burn::module::Module;
+use burn::tensor::{Device, Distribution, Tensor};
+use e2plan_planners::{GraphBatch, MessagePassing, MessagePassingConfig, PositionMode};
+use e2plan_worlds::{GraphWorldConfig, ObstacleRule, Sample, SplitName, generate};
+
+fn samples(n: usize, nodes: usize) -> Vec<Sample> {
+    let cfg = GraphWorldConfig {
+        nodes,
+        obstacle_rule: ObstacleRule::Symmetric,
+        ..Default::default()
+    };
+    (0..n)
+        .map(|i| generate::graph_world_sample(&cfg, 3, SplitName::Train, i).unwrap())
+        .collect()
+}
+
+fn to_vec(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let scale = a.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+    a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+fn layer(mode: PositionMode, d_in: usize, d_out: usize, device: &Device) -> MessagePassing {
+    MessagePassingConfig::new(d_in, d_out, 64, mode).init(device)
+}
+
+#[test]
+fn fast_equals_reference_outputs_and_gradients() {
+    let device = Device::flex().autodiff();
+    device.seed(7);
+    let data = samples(3, 40);
+    let refs: Vec<&Sample> = data.iter().collect();
+    for mode in [PositionMode::Relative, PositionMode::Absolute] {
+        for batch_graphs in [&refs[..1], &refs[..]] {
+            let batch = GraphBatch::new(batch_graphs, &device);
+            let n = batch.num_nodes();
+            let mp = layer(mode, 5, 3, &device);
+            let x: Tensor<2> =
+                Tensor::random([n, 5], Distribution::Normal(0.0, 1.0), &device).require_grad();
+            let probe: Tensor<2> = Tensor::random([n, 3], Distribution::Normal(0.0, 1.0), &device);
+            let fast = mp.forward(&batch, x.clone());
+            let slow = mp.forward_reference(&batch, x.clone());
+            let err = max_rel_diff(&to_vec(fast.clone()), &to_vec(slow.clone()));
+            assert!(err < 1e-4, "{mode:?}: outputs differ by {err}");
+            let g_fast = (fast * probe.clone()).sum().backward();
+            let g_slow = (slow * probe).sum().backward();
+            let gx = (
+                to_vec(x.grad(&g_fast).unwrap()),
+                to_vec(x.grad(&g_slow).unwrap()),
+            );
+            let err = max_rel_diff(&gx.0, &gx.1);
+            assert!(err < 1e-4, "{mode:?}: input gradients differ by {err}");
+            // Every parameter's gradient.
+            let params_fast = collect_grads(&mp, &g_fast);
+            let params_slow = collect_grads(&mp, &g_slow);
+            assert_eq!(params_fast.len(), params_slow.len());
+            assert!(params_fast.len() >= 10);
+            let global = params_slow
+                .iter()
+                .flatten()
+                .fold(0f32, |m, x| m.max(x.abs()));
+            for (k, (a, b)) in params_fast.iter().zip(&params_slow).enumerate() {
+                // A floor relative to the largest gradient: the bias of a linear layer followed
+                // by a training-mode batch norm has an analytic gradient of exactly zero, so
+                // both sides hold only round-off there.
+                let diff = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                let scale = a.iter().chain(b).fold(0f32, |m, x| m.max(x.abs()));
+                assert!(
+                    diff <= 1e-3 * scale + 1e-5 * global,
+                    "{mode:?}: parameter {k} gradients differ by {diff} (scale {scale}, largest {global})"
+                );
+            }
+        }
+    }
+}
+
+/// Gradients of every float parameter of a module, flattened, in visiting order.
+fn collect_grads(m: &MessagePassing, grads: &burn::tensor::Gradients) -> Vec<Vec<f32>> {
+    struct Collect<'a> {
+        grads: &'a burn::tensor::Gradients,
+        out: Vec<Vec<f32>>,
+    }
+    impl burn::module::ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            if let Some(g) = param.val().grad(self.grads) {
+                self.out.push(g.into_data().try_to_vec::<f32>().unwrap());
+            }
+        }
+    }
+    let mut c = Collect {
+        grads,
+        out: Vec::new(),
+    };
+    m.visit(&mut c);
+    c.out
+}
+
+#[test]
+fn batched_equals_unbatched_in_inference_mode() {
+    let device = Device::flex();
+    device.seed(11);
+    let data = samples(3, 30);
+    let refs: Vec<&Sample> = data.iter().collect();
+    let mp = layer(PositionMode::Relative, 2, 4, &device);
+    let all = GraphBatch::new(&refs, &device);
+    let out = to_vec(mp.forward(&all, all.features.clone()));
+    for (g, s) in refs.iter().enumerate() {
+        let one = GraphBatch::new(&[*s], &device);
+        let single = to_vec(mp.forward(&one, one.features.clone()));
+        let (a, b) = (all.node_offsets[g] * 4, all.node_offsets[g + 1] * 4);
+        assert!(max_rel_diff(&out[a..b], &single) < 1e-5, "graph {g}");
+    }
+}
+
+#[test]
+fn relative_layer_is_translation_invariant_and_absolute_is_not() {
+    let device = Device::flex();
+    device.seed(5);
+    let data = samples(1, 50);
+    let batch = GraphBatch::new(&[&data[0]], &device);
+    let mut shifted = GraphBatch::new(&[&data[0]], &device);
+    shifted.positions =
+        shifted.positions.clone() + Tensor::<2>::from_floats([[3.25f32, -7.5]], &device);
+    for (mode, invariant) in [
+        (PositionMode::Relative, true),
+        (PositionMode::Absolute, false),
+    ] {
+        let mp = layer(mode, 2, 4, &device);
+        let a = to_vec(mp.forward(&batch, batch.features.clone()));
+        let b = to_vec(mp.forward(&shifted, shifted.features.clone()));
+        let err = max_rel_diff(&a, &b);
+        if invariant {
+            assert!(err < 1e-5, "{mode:?}: {err}");
+        } else {
+            assert!(err > 1e-2, "{mode:?} should see the shift: {err}");
+        }
+    }
+}

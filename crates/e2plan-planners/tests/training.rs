@@ -1,0 +1,175 @@
+//! Training behaves like the paper's recipe: RMSprop with PyTorch semantics, global clipping,
+//! and a loss that falls on a small Graph World.
+
+use burn::module::{Module, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use e2plan_planners::train::{OptimizerSettings, Trainer, clip_global_norm, predict};
+use e2plan_planners::{MpVinConfig, PolicyHead, PositionMode};
+use e2plan_worlds::metric::{Budget, evaluate};
+use e2plan_worlds::{GraphWorldConfig, SplitSizes, generate};
+
+#[derive(Module, Debug)]
+struct Toy {
+    w: Param<Tensor<1>>,
+}
+
+#[test]
+fn rmsprop_step_matches_pytorch_semantics() {
+    // PyTorch RMSprop(lr, alpha=0.99, eps=1e-8, momentum=0): v = (1-α) g², p -= lr g / (√v + ε).
+    // burn's defaults (momentum 0.9, ε 1e-5) would give a different second step.
+    let device = Device::flex().autodiff();
+    let settings = OptimizerSettings::paper();
+    let mut optim = settings.optimizer();
+    let mut toy = Toy {
+        w: Param::from_tensor(Tensor::from_data(
+            TensorData::new(vec![1.0f32, -2.0], [2]),
+            &device,
+        )),
+    };
+    let (mut p, mut v) = ([1.0f64, -2.0], [0.0f64; 2]);
+    for _ in 0..3 {
+        // loss = Σ w³ → g = 3 w²
+        let loss = toy.w.val().powf_scalar(3.0).sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &toy);
+        toy = optim.step(settings.learning_rate, toy, grads);
+        for k in 0..2 {
+            let g = 3.0 * p[k] * p[k];
+            v[k] = 0.99 * v[k] + 0.01 * g * g;
+            p[k] -= 1e-3 * g / (v[k].sqrt() + 1e-8);
+        }
+    }
+    let got = toy.w.val().into_data().try_to_vec::<f32>().unwrap();
+    for k in 0..2 {
+        assert!((got[k] as f64 - p[k]).abs() < 1e-6, "{got:?} vs {p:?}");
+    }
+}
+
+#[test]
+fn global_norm_clipping_scales_all_gradients_together() {
+    let device = Device::flex().autodiff();
+    let toy = Toy {
+        w: Param::from_tensor(Tensor::from_data(
+            TensorData::new(vec![3.0f32, 4.0], [2]),
+            &device,
+        )),
+    };
+    let loss = (toy.w.val() * toy.w.val()).sum() / 2.0; // g = w = (3, 4), ‖g‖ = 5
+    let mut grads = GradientsParams::from_grads(loss.backward(), &toy);
+    let norm = clip_global_norm(&mut grads, &toy, 0.5);
+    assert!((norm - 5.0).abs() < 1e-5);
+    let g = grads
+        .get::<1>(toy.w.id)
+        .unwrap()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    assert!(
+        (g[0] - 0.3).abs() < 1e-5 && (g[1] - 0.4).abs() < 1e-5,
+        "{g:?}"
+    );
+}
+
+#[test]
+fn a_small_planner_learns_graph_world() {
+    let device = Device::flex().autodiff();
+    device.seed(0);
+    let cfg = GraphWorldConfig {
+        nodes: 24,
+        k: 6,
+        extent: 6.0,
+        ..Default::default()
+    };
+    let data = generate::graph_world(
+        &cfg,
+        SplitSizes {
+            train: 64,
+            val: 0,
+            test: 32,
+        },
+        1,
+        &|_| {},
+    )
+    .unwrap();
+    let model = MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
+        .with_l_h(16)
+        .with_l_q(8)
+        .with_mp_h(32)
+        .with_mp_q(32)
+        .with_k(6)
+        .init(&device);
+    let settings = OptimizerSettings {
+        learning_rate: 3e-3,
+        batch_size: 16,
+        ..OptimizerSettings::paper()
+    };
+    let mut trainer = Trainer::new(model, settings, PolicyHead::Continuous);
+    let first = trainer.epoch(&data.train, 0, 0, &device);
+    let mut last = first;
+    for e in 1..15 {
+        last = trainer.epoch(&data.train, 0, e, &device);
+    }
+    assert!(
+        last.is_finite() && last < 0.8 * first,
+        "loss {first} → {last}"
+    );
+    let fields = predict(
+        &trainer.model,
+        PolicyHead::Continuous,
+        &data.test,
+        8,
+        &device,
+    );
+    let report = evaluate(&data.test, &fields, 0, Budget::TwiceNodes).unwrap();
+    assert!(report.action_agreement > 0.0, "{report:?}");
+}
+
+#[test]
+fn a_diverging_run_stops_with_a_clear_error_and_keeps_the_model() {
+    let device = Device::flex().autodiff();
+    device.seed(0);
+    let cfg = GraphWorldConfig {
+        nodes: 16,
+        k: 4,
+        extent: 4.0,
+        ..Default::default()
+    };
+    let data = generate::graph_world(
+        &cfg,
+        SplitSizes {
+            train: 8,
+            val: 0,
+            test: 0,
+        },
+        1,
+        &|_| {},
+    )
+    .unwrap();
+    let model = MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
+        .with_l_h(4)
+        .with_l_q(4)
+        .with_mp_h(8)
+        .with_mp_q(8)
+        .with_k(3)
+        .init(&device);
+    // A learning rate so large that the weights overflow to infinity within a few steps.
+    let settings = OptimizerSettings {
+        learning_rate: 1e38,
+        clip_norm: f32::INFINITY,
+        batch_size: 2,
+        ..OptimizerSettings::paper()
+    };
+    let mut trainer = Trainer::new(model, settings, PolicyHead::Continuous);
+    let mut err = None;
+    for e in 0..20 {
+        if let Err(x) = trainer.epoch_with(&data.train, 0, e, &device, &|_, _, _| {}) {
+            err = Some(x);
+            break;
+        }
+    }
+    let err = err.expect("the loss must become non-finite").to_string();
+    assert!(
+        err.contains("diverged") && err.contains("last good checkpoint"),
+        "{err}"
+    );
+}
