@@ -6,7 +6,7 @@ use clap::Args;
 use e2plan_planners::PositionMode;
 use e2plan_planners::mp_vin::{MpVinConfig, PolicyHead};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
-use e2plan_planners::train::{OptimizerSettings, predict};
+use e2plan_planners::train::{OptimizerSettings, action_fields};
 use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use plotters::prelude::*;
@@ -386,12 +386,11 @@ pub fn plan(args: &PlanArgs) -> CliResult {
     let device = e2plan_planners::burn::tensor::Device::flex();
     let model = run.best_model(&device)?;
     let head = run.config.mp_vin.head;
-    let field = predict(&model, head, std::slice::from_ref(&sample), 1, &device).remove(0);
     let batch = e2plan_planners::GraphBatch::new(&[&sample], &device);
     use e2plan_planners::burn::module::Module;
-    let values: Vec<f32> = model
-        .valid()
-        .forward(&batch)
+    let out = model.valid().forward(&batch);
+    let field = action_fields(&out, head, &batch.node_offsets).remove(0);
+    let values: Vec<f32> = out
         .values
         .into_data()
         .try_to_vec::<f32>()

@@ -242,23 +242,38 @@ pub fn predict(
     for chunk in samples.chunks(batch_size.max(1)) {
         let refs: Vec<&Sample> = chunk.iter().collect();
         let batch = GraphBatch::new(&refs, device);
-        let out = model
-            .forward(&batch)
-            .actions
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32 output");
-        let w = head.width();
-        for g in 0..chunk.len() {
-            let (a, b) = (batch.node_offsets[g], batch.node_offsets[g + 1]);
-            let rows = &out[a * w..b * w];
-            fields.push(match head {
-                PolicyHead::Continuous => ActionField::Continuous(
-                    rows.chunks_exact(2).map(|r| Some([r[0], r[1]])).collect(),
-                ),
-                PolicyHead::Discrete => ActionField::from_logits(rows).expect("4 logits per node"),
-            });
-        }
+        fields.extend(action_fields(
+            &model.forward(&batch),
+            head,
+            &batch.node_offsets,
+        ));
     }
     fields
+}
+
+/// Splits a batch's policy output into one action field per graph.
+pub fn action_fields(
+    out: &PlannerOutput,
+    head: PolicyHead,
+    node_offsets: &[usize],
+) -> Vec<ActionField> {
+    let values = out
+        .actions
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .expect("f32 output");
+    let w = head.width();
+    node_offsets
+        .windows(2)
+        .map(|r| {
+            let rows = &values[r[0] * w..r[1] * w];
+            match head {
+                PolicyHead::Continuous => ActionField::Continuous(
+                    rows.chunks_exact(2).map(|v| Some([v[0], v[1]])).collect(),
+                ),
+                PolicyHead::Discrete => ActionField::from_logits(rows).expect("4 logits per node"),
+            }
+        })
+        .collect()
 }
