@@ -50,21 +50,13 @@ pub fn run(args: &RenderArgs) -> CliResult {
             out.display()
         )));
     }
-    let tmp = temporary_path(out);
     let labels: Vec<Option<[f32; 2]>> = (0..sample.graph().num_nodes())
         .map(|i| sample.label(i))
         .collect();
-    let drawn = match (world, picked.grid_size) {
-        (WorldKind::GridWorld, Some(m)) => draw_maze(sample, m, &tmp),
-        _ => draw_graph(sample, &labels, None, &tmp),
-    };
-    if let Err(e) = drawn.and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string())) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(CliError(format!(
-            "{}: could not draw the picture: {e}",
-            out.display()
-        )));
-    }
+    write_picture(out, |tmp| match (world, picked.grid_size) {
+        (WorldKind::GridWorld, Some(m)) => draw_maze(sample, m, tmp),
+        _ => draw_graph(sample, &labels, None, tmp),
+    })?;
     say!("wrote {}", out.display());
     Ok(())
 }
@@ -180,10 +172,14 @@ pub fn draw_graph_to(
     values: Option<&[f32]>,
     out: &Path,
 ) -> CliResult {
+    write_picture(out, |tmp| draw_graph(sample, arrows, values, tmp))
+}
+
+/// Draws a picture into a temporary file beside `out` and renames it over `out`; on failure
+/// the temporary file is removed and an existing `out` is left as it was.
+pub fn write_picture(out: &Path, draw: impl FnOnce(&Path) -> Result<(), String>) -> CliResult {
     let tmp = temporary_path(out);
-    if let Err(e) = draw_graph(sample, arrows, values, &tmp)
-        .and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string()))
-    {
+    if let Err(e) = draw(&tmp).and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string())) {
         let _ = std::fs::remove_file(&tmp);
         return Err(CliError(format!(
             "{}: could not draw the picture: {e}",

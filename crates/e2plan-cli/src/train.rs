@@ -68,10 +68,6 @@ pub fn preset(
     }
 }
 
-fn read_data(path: &Path) -> Result<Dataset, CliError> {
-    Ok(Dataset::read(path)?)
-}
-
 /// `e2plan train`.
 pub fn run(args: &TrainArgs) -> CliResult {
     let (run, data) = if let Some(dir) = &args.resume {
@@ -79,14 +75,14 @@ pub fn run(args: &TrainArgs) -> CliResult {
         if let Some(e) = args.epochs {
             run.config.epochs = e;
         }
-        let data = read_data(args.data.as_deref().unwrap_or(&run.config.data))?;
+        let data = Dataset::read(args.data.as_deref().unwrap_or(&run.config.data))?;
         (run, data)
     } else {
         let data_path = args
             .data
             .clone()
             .ok_or_else(|| CliError("--data expected a dataset file, found none".into()))?;
-        let data = read_data(&data_path)?;
+        let data = Dataset::read(&data_path)?;
         let head = match args.head.as_deref() {
             Some("discrete") => PolicyHead::Discrete,
             Some(_) => PolicyHead::Continuous,
@@ -121,7 +117,6 @@ pub fn run(args: &TrainArgs) -> CliResult {
             .as_ref()
             .expect("clap requires --out without --resume");
         let run = Run::create(out, config)?;
-        write_run_json(&run)?;
         (run, data)
     };
     if data.train.is_empty() || data.val.is_empty() {
@@ -156,7 +151,11 @@ pub fn run(args: &TrainArgs) -> CliResult {
             )
         });
         history.push((m.train_loss, m.val.success_rate));
-        let _ = draw_curves(&history, &run.dir().join("curves.png"));
+        if !history.is_empty() {
+            let _ = crate::render::write_picture(&run.dir().join("curves.png"), |tmp| {
+                draw_curves(&history, tmp)
+            });
+        }
         bar.set_prefix(format!("{}/{}", m.epoch + 1, epochs));
         bar.set_position(0);
     };
@@ -183,21 +182,6 @@ pub fn run(args: &TrainArgs) -> CliResult {
     Ok(())
 }
 
-fn write_run_json(run: &Run) -> CliResult {
-    let v = serde_json::json!({
-        "config": run.config,
-        "e2plan_version": env!("CARGO_PKG_VERSION"),
-        "burn_version": "0.22.1",
-        "backend": "burn-flex (CPU), autodiff for training",
-        "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-    });
-    let text = serde_json::to_vec_pretty(&v)?;
-    e2plan_worlds::npz::write_atomically(&run.dir().join("run.json"), |w| {
-        std::io::Write::write_all(w, &text)
-    })?;
-    Ok(())
-}
-
 fn read_history(path: &Path) -> Vec<(f32, f64)> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
@@ -213,13 +197,9 @@ fn read_history(path: &Path) -> Vec<(f32, f64)> {
 /// Learning curves without text (no font is needed): top panel the training loss (scaled
 /// to its maximum), bottom panel the validation success from 0 to 100 %, one point per epoch.
 fn draw_curves(history: &[(f32, f64)], path: &Path) -> Result<(), String> {
-    if history.is_empty() {
-        return Ok(());
-    }
-    let tmp = e2plan_worlds::npz::temporary_path(path);
     let (w, h) = (640i32, 480i32);
     {
-        let area = BitMapBackend::new(&tmp, (w as u32, h as u32)).into_drawing_area();
+        let area = BitMapBackend::new(path, (w as u32, h as u32)).into_drawing_area();
         let e = |e: DrawingAreaErrorKind<_>| e.to_string();
         area.fill(&WHITE).map_err(e)?;
         let n = history.len().max(2) - 1;
@@ -260,9 +240,8 @@ fn draw_curves(history: &[(f32, f64)], path: &Path) -> Result<(), String> {
             RGBColor(40, 110, 200).stroke_width(2),
         ))
         .map_err(e)?;
-        area.present().map_err(e)?;
+        area.present().map_err(e)
     }
-    std::fs::rename(&tmp, path).map_err(|e| e.to_string())
 }
 
 /// `e2plan eval`.
@@ -299,7 +278,7 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
 /// `e2plan eval`.
 pub fn eval(args: &EvalArgs) -> CliResult {
     let split: SplitName = args.split.parse()?;
-    let data = read_data(&args.data)?;
+    let data = Dataset::read(&args.data)?;
     let device = e2plan_planners::burn::tensor::Device::flex();
     let mut reports = Vec::new();
     for dir in &args.run {

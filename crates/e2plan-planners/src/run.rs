@@ -2,7 +2,7 @@
 //!
 //! `RUN_DIR/` holds
 //! - `config.json` — the full [`RunConfig`] (model hyperparameters, optimizer, seed, data);
-//! - `run.json` — the config plus crate versions, backend and timing;
+//! - `run.json` — the config plus crate versions, backend and thread count;
 //! - `metrics.csv` — one row per finished epoch;
 //! - `last.safetensors`, `last-optimizer.bpk`, `state.json` — the latest finished epoch;
 //! - `best.safetensors` — the checkpoint with the best validation success so far;
@@ -142,6 +142,14 @@ impl Run {
         std::fs::create_dir_all(dir)
             .map_err(|e| io_err(dir, "cannot create the run directory", e))?;
         write_json(&dir.join("config.json"), &config)?;
+        let run_json = serde_json::json!({
+            "config": config,
+            "e2plan_version": env!("CARGO_PKG_VERSION"),
+            "burn_version": "0.22.1",
+            "backend": "burn-flex (CPU), autodiff for training",
+            "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        });
+        write_json(&dir.join("run.json"), &run_json)?;
         write_atomically(&dir.join("metrics.csv"), |w| {
             writeln!(w, "{METRICS_HEADER}")
         })

@@ -114,6 +114,38 @@ pub struct Metadata {
     pub splits: SplitSizes,
 }
 
+impl Metadata {
+    /// Metadata for a new dataset of `world`; the format fields, the action order (implied by
+    /// the world) and the split sizes are filled in here and by [`Dataset::new`].
+    pub fn new(
+        world: WorldKind,
+        grid_size: Option<usize>,
+        seed: Option<u64>,
+        obstacle_rule: ObstacleRule,
+        generator: Generator,
+    ) -> Self {
+        Self {
+            format: FORMAT_NAME.into(),
+            format_version: FORMAT_VERSION,
+            e2plan_version: env!("CARGO_PKG_VERSION").into(),
+            world,
+            grid_size,
+            seed,
+            action_order: match world {
+                WorldKind::GridWorld => "4abs-cc".into(),
+                WorldKind::GraphWorld => "displacement".into(),
+            },
+            obstacle_rule,
+            generator,
+            splits: SplitSizes {
+                train: 0,
+                val: 0,
+                test: 0,
+            },
+        }
+    }
+}
+
 /// The three splits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SplitName {

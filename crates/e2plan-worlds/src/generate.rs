@@ -29,34 +29,6 @@ fn split_id(s: SplitName) -> u64 {
 
 const GENERATION_ORDER: [SplitName; 3] = [SplitName::Test, SplitName::Val, SplitName::Train];
 
-fn metadata(
-    world: WorldKind,
-    grid_size: Option<usize>,
-    seed: u64,
-    rule: ObstacleRule,
-    generator: Generator,
-) -> Metadata {
-    Metadata {
-        format: String::new(),
-        format_version: 0,
-        e2plan_version: String::new(),
-        world,
-        grid_size,
-        seed: Some(seed),
-        action_order: match world {
-            WorldKind::GridWorld => "4abs-cc".into(),
-            WorldKind::GraphWorld => "displacement".into(),
-        },
-        obstacle_rule: rule,
-        generator,
-        splits: SplitSizes {
-            train: 0,
-            val: 0,
-            test: 0,
-        },
-    }
-}
-
 fn count(sizes: SplitSizes, s: SplitName) -> usize {
     match s {
         SplitName::Train => sizes.train,
@@ -121,10 +93,10 @@ pub fn grid_world(
         out[split_id(split) as usize] = accepted;
     }
     let [train, val, test] = out;
-    let meta = metadata(
+    let meta = Metadata::new(
         WorldKind::GridWorld,
         Some(m),
-        seed,
+        Some(seed),
         ObstacleRule::Symmetric,
         Generator::GridWorld(config.clone()),
     );
@@ -196,10 +168,10 @@ pub fn graph_world(
         out[split_id(split) as usize] = samples?;
     }
     let [train, val, test] = out;
-    let meta = metadata(
+    let meta = Metadata::new(
         WorldKind::GraphWorld,
         None,
-        seed,
+        Some(seed),
         config.obstacle_rule,
         Generator::GraphWorld(config.clone()),
     );

@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use crate::dataset::{Dataset, Generator, Metadata, SplitSizes, WorldKind};
+use crate::dataset::{Dataset, Generator, Metadata, WorldKind};
 use crate::error::{Error, Result};
 use crate::expert::{ObstacleRule, solve};
 use crate::grid::{GridAction, Maze};
@@ -303,29 +303,21 @@ pub fn import_gppn(path: &Path, order: GppnActionOrder) -> Result<GppnImport> {
         splits.next().unwrap(),
         splits.next().unwrap(),
     );
-    let meta = Metadata {
-        format: String::new(),
-        format_version: 0,
-        e2plan_version: String::new(),
-        world: WorldKind::GridWorld,
-        grid_size: Some(m),
-        seed: None,
-        action_order: "4abs-cc".into(),
-        obstacle_rule: ObstacleRule::Symmetric,
-        generator: Generator::GppnImport {
-            file: path
-                .file_name()
-                .map(|f| f.to_string_lossy().into_owned())
-                .unwrap_or_default(),
-            layout: layout.into(),
-            action_order: order.name().into(),
-        },
-        splits: SplitSizes {
-            train: 0,
-            val: 0,
-            test: 0,
-        },
+    let generator = Generator::GppnImport {
+        file: path
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        layout: layout.into(),
+        action_order: order.name().into(),
     };
+    let meta = Metadata::new(
+        WorldKind::GridWorld,
+        Some(m),
+        None,
+        ObstacleRule::Symmetric,
+        generator,
+    );
     Ok(GppnImport {
         dataset: Dataset::new(meta, train, val, test),
         layout,
