@@ -1,6 +1,7 @@
-//! `e2plan demo`: the foundation's main job on small embedded defaults — generate every
-//! dataset kind, score the expert's own labels (the label ceiling) under both obstacle
-//! rules, and leave files and pictures behind.
+//! `e2plan demo`: the main job on small embedded defaults — generate every dataset kind,
+//! score the expert's own labels (the label ceiling) under both obstacle rules, train MP-VIN
+//! (R², cpu preset) and the GCN-VIN baseline on Graph World 128 for a few epochs, compare
+//! their test success, and leave the datasets, runs and pictures behind.
 
 use std::path::PathBuf;
 
@@ -21,6 +22,9 @@ pub struct DemoArgs {
     /// Seed of everything.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Training epochs of each planner (0: skip training).
+    #[arg(long, default_value_t = 3)]
+    pub epochs: usize,
 }
 
 /// `e2plan demo`.
@@ -128,9 +132,65 @@ pub fn run(args: &DemoArgs) -> CliResult {
             r.spl
         );
     }
+    let mut trained = Vec::new();
+    if args.epochs > 0 {
+        for (model, label) in [("mp-vin", "MP-VIN R² (cpu preset)"), ("gcn-vin", "GCN-VIN")] {
+            say!();
+            say!(
+                "Training {label} on Graph World 128 for {} epochs:",
+                args.epochs
+            );
+            let out = dir.join(format!("run-{model}"));
+            if out.join("config.json").exists() {
+                std::fs::remove_dir_all(&out).map_err(|e| {
+                    crate::CliError(format!(
+                        "{}: cannot replace the old demo run: {e}",
+                        out.display()
+                    ))
+                })?;
+            }
+            let (report, run_dir) = crate::train::train(&crate::train::TrainArgs {
+                model: model.into(),
+                variant: "r2".into(),
+                aggregation: "sum".into(),
+                data: Some(dir.join("graph-world-128.npz")),
+                out: Some(out),
+                resume: None,
+                epochs: Some(args.epochs),
+                preset: "cpu".into(),
+                head: None,
+                seed: args.seed,
+            })?;
+            trained.push((label, report, run_dir));
+        }
+    }
     say!();
     say!("Maze test 0:");
     say_raw!("{}", crate::render::ascii_maze(&grid.test[0], 15));
+    if !trained.is_empty() {
+        say!();
+        say!(
+            "Test success on Graph World 128 (symmetric rule, {} test graphs, after {} epochs):",
+            trained[0].1.graphs,
+            args.epochs
+        );
+        say!(
+            "{:<24} {:>10} {:>12} {:>7}  run",
+            "planner",
+            "success",
+            "all starts",
+            "SPL"
+        );
+        for (label, r, dir) in &trained {
+            say!(
+                "{label:<24} {:>9.2}% {:>11.2}% {:>7.4}  {}",
+                100.0 * r.success_rate,
+                100.0 * r.success_rate_all_starts,
+                r.spl,
+                dir.display()
+            );
+        }
+    }
     say!();
     say!(
         "Files in {} ({:.1} s). Try: e2plan inspect {}",

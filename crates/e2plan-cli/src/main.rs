@@ -28,6 +28,20 @@ pub fn emit(args: std::fmt::Arguments) {
     }
 }
 
+#[cfg(not(target_env = "msvc"))]
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
+/// jemalloc's options: serve the large (≈ 50 MB) training activations from the normal arenas
+/// and keep freed pages mapped for the next step. jemalloc's defaults hand allocations over
+/// 8 MB to an arena that returns them to the OS at once, so every step page-faults through
+/// gigabytes of fresh memory (measured: 3–4× slower element-wise ops).
+#[cfg(not(target_env = "msvc"))]
+#[allow(non_upper_case_globals)]
+#[unsafe(export_name = "_rjem_malloc_conf")]
+pub static malloc_conf: &[u8; 57] = b"oversize_threshold:0,dirty_decay_ms:-1,muzzy_decay_ms:-1\0";
+
+mod bench;
 mod demo;
 mod generate;
 mod inspect;
@@ -64,6 +78,9 @@ enum Command {
     Plan(train::PlanArgs),
     /// Generate small datasets of every kind, score the expert, and draw and export examples.
     Demo(demo::DemoArgs),
+    /// Time training steps and inference per model (medians), and MP-VIN's fast message
+    /// passing against its per-edge reference.
+    Bench(bench::BenchArgs),
 }
 
 #[derive(Subcommand)]
@@ -95,7 +112,7 @@ impl<E: std::fmt::Display> From<E> for CliError {
 }
 
 /// The result of a command.
-pub type CliResult = Result<(), CliError>;
+pub type CliResult<T = ()> = Result<T, CliError>;
 
 fn export_graph(pick: &Pick) -> CliResult {
     let picked = inspect::pick(pick)?;
@@ -136,6 +153,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => train::eval(args),
         Command::Plan(args) => train::plan(args),
         Command::Demo(args) => demo::run(args),
+        Command::Bench(args) => bench::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -3,10 +3,10 @@
 use std::path::{Path, PathBuf};
 
 use clap::Args;
-use e2plan_planners::PositionMode;
-use e2plan_planners::mp_vin::{MpVinConfig, PolicyHead};
+use e2plan_planners::preset::{MODELS, ModelChoice, preset};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
-use e2plan_planners::train::{OptimizerSettings, action_fields};
+use e2plan_planners::{Aggregation, PolicyHead};
+use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use plotters::prelude::*;
@@ -17,11 +17,14 @@ use crate::{CliError, CliResult};
 #[derive(Args)]
 pub struct TrainArgs {
     /// The planner.
-    #[arg(long, default_value = "mp-vin", value_parser = ["mp-vin"])]
+    #[arg(long, default_value = "mp-vin", value_parser = MODELS)]
     pub model: String,
-    /// no-sym (absolute positions in the messages) or r2 (relative positions only).
+    /// MP-VIN: no-sym (absolute positions in the messages) or r2 (relative positions only).
     #[arg(long, default_value = "r2", value_parser = ["no-sym", "r2"])]
     pub variant: String,
+    /// MP-VIN: how messages are combined at a node.
+    #[arg(long, default_value = "sum", value_parser = ["sum", "mean", "max"])]
+    pub aggregation: String,
     /// The dataset file (default with --resume: the run's own).
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -45,31 +48,29 @@ pub struct TrainArgs {
     pub seed: u64,
 }
 
-/// A preset's planner and optimizer settings, and its epoch count.
-pub fn preset(
-    name: &str,
-    positions: PositionMode,
-    head: PolicyHead,
-) -> (MpVinConfig, OptimizerSettings, usize) {
-    let base = MpVinConfig::new(positions, head);
-    match name {
-        // The paper's widths (SPEC §5.2) and recipe (SPEC §6).
-        "paper" => (base, OptimizerSettings::paper(), 30),
-        // Narrower MLPs and latents, same K and recipe: a step costs ≈ 1/16 of the paper's.
-        _ => (
-            base.with_l_h(32)
-                .with_l_q(16)
-                .with_mp_h(64)
-                .with_mp_q(64)
-                .with_k(20),
-            OptimizerSettings::paper(),
-            10,
-        ),
+/// The VIN grid for a dataset: Grid World's own mazes, or Graph World discretised onto
+/// `⌈S⌉ × ⌈S⌉` cells (SPEC §4.2).
+fn vin_grid(data: &Dataset, path: &Path) -> CliResult<(usize, bool)> {
+    match (&data.meta.world, &data.meta.generator, data.meta.grid_size) {
+        (WorldKind::GridWorld, _, Some(m)) => Ok((m, false)),
+        (WorldKind::GraphWorld, Generator::GraphWorld(c), _) => {
+            Ok((c.extent.ceil() as usize, true))
+        }
+        _ => Err(CliError(format!(
+            "{}: --model vin expected a grid-world dataset or a generated graph-world dataset, found {} without a grid size or extent",
+            path.display(),
+            data.meta.world.name()
+        ))),
     }
 }
 
 /// `e2plan train`.
 pub fn run(args: &TrainArgs) -> CliResult {
+    train(args).map(|_| ())
+}
+
+/// Trains as `e2plan train` does and returns the best checkpoint's test metrics.
+pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)> {
     let (run, data) = if let Some(dir) = &args.resume {
         let mut run = Run::open(dir)?;
         if let Some(e) = args.epochs {
@@ -96,17 +97,31 @@ pub fn run(args: &TrainArgs) -> CliResult {
                 data.meta.world.name()
             )));
         }
-        let positions = if args.variant == "r2" {
-            PositionMode::Relative
-        } else {
-            PositionMode::Absolute
-        };
-        let (mp_vin, optimizer, epochs) = preset(&args.preset, positions, head);
-        let config = RunConfig {
+        let choice = ModelChoice {
             model: args.model.clone(),
             variant: args.variant.clone(),
+            head,
+            aggregation: match args.aggregation.as_str() {
+                "mean" => Aggregation::Mean,
+                "max" => Aggregation::Max,
+                _ => Aggregation::Sum,
+            },
+            grid: if args.model == "vin" {
+                Some(vin_grid(&data, &data_path)?)
+            } else {
+                None
+            },
+        };
+        let (planner, optimizer, epochs) = preset(&args.preset, &choice)?;
+        let config = RunConfig {
+            model: args.model.clone(),
+            variant: if args.model == "mp-vin" {
+                args.variant.clone()
+            } else {
+                "-".into()
+            },
             preset: args.preset.clone(),
-            mp_vin,
+            planner,
             optimizer,
             epochs: args.epochs.unwrap_or(epochs),
             seed: args.seed,
@@ -179,7 +194,7 @@ pub fn run(args: &TrainArgs) -> CliResult {
         100.0 * test.action_agreement,
         run.dir().display()
     );
-    Ok(())
+    Ok((test, run.dir().to_owned()))
 }
 
 fn read_history(path: &Path) -> Vec<(f32, f64)> {
@@ -285,8 +300,8 @@ pub fn eval(args: &EvalArgs) -> CliResult {
         let run = Run::open(dir)?;
         let model = run.best_model(&device)?;
         reports.push(score(
+            &run.config.planner,
             &model,
-            run.config.mp_vin.head,
             data.split(split),
             args.seed,
             &device,
@@ -364,16 +379,11 @@ pub fn plan(args: &PlanArgs) -> CliResult {
         .map_err(|e| CliError(format!("{}: {e}", args.graph.display())))?;
     let device = e2plan_planners::burn::tensor::Device::flex();
     let model = run.best_model(&device)?;
-    let head = run.config.mp_vin.head;
-    let batch = e2plan_planners::GraphBatch::new(&[&sample], &device);
-    use e2plan_planners::burn::module::Module;
-    let out = model.valid().forward(&batch);
-    let field = action_fields(&out, head, &batch.node_offsets).remove(0);
-    let values: Vec<f32> = out
-        .values
-        .into_data()
-        .try_to_vec::<f32>()
-        .map_err(|e| CliError(format!("{e:?}")))?;
+    let (field, values) = run
+        .config
+        .planner
+        .plan(&model, &sample, &device)
+        .map_err(|e| CliError(format!("{}: {e}", args.graph.display())))?;
     let actions: Vec<serde_json::Value> = match &field {
         ActionField::Continuous(a) => a.iter().map(|v| serde_json::json!(v)).collect(),
         ActionField::Discrete(a) => a

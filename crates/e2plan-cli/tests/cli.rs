@@ -465,7 +465,7 @@ fn train_eval_plan_end_to_end() {
         config["optimizer"]["epsilon"].as_f64().unwrap() as f32,
         1e-8
     );
-    assert_eq!(config["mp_vin"]["positions"], "absolute");
+    assert_eq!(config["planner"]["positions"], "absolute");
 
     let v: serde_json::Value = serde_json::from_str(&ok(
         &[
@@ -582,5 +582,91 @@ fn an_interrupted_run_resumes_with_nothing_lost() {
         epochs,
         (1..=done + 2).collect::<Vec<_>>(),
         "one row per epoch, none lost or repeated"
+    );
+}
+
+#[test]
+fn every_baseline_trains_evaluates_and_plans() {
+    let f = Fixture::new();
+    tiny_training_data(&f);
+    std::fs::write(
+        f.file("g.json"),
+        ok(&["export-graph", "tiny.npz", "--index", "0"], f.path()),
+    )
+    .unwrap();
+    let runs: [&[&str]; 4] = [
+        &["--model", "gcn-vin"],
+        &["--model", "gat-vin"],
+        &["--model", "vin"],
+        &["--model", "mp-vin", "--aggregation", "max"],
+    ];
+    for (k, extra) in runs.iter().enumerate() {
+        let out = format!("run{k}");
+        let mut args = vec![
+            "train", "--data", "tiny.npz", "--out", &out, "--epochs", "1",
+        ];
+        args.extend_from_slice(extra);
+        let text = ok(&args, f.path());
+        assert!(text.contains("test (best checkpoint)"), "{extra:?}: {text}");
+        let v: serde_json::Value = serde_json::from_str(&ok(
+            &["eval", "--run", &out, "--data", "tiny.npz", "--json"],
+            f.path(),
+        ))
+        .unwrap();
+        let success = v["summary"]["success_rate"]["mean"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&success), "{extra:?}: {v}");
+        let plan: serde_json::Value = serde_json::from_str(&ok(
+            &["plan", "--run", &out, "--graph", "g.json", "--json"],
+            f.path(),
+        ))
+        .unwrap();
+        assert_eq!(plan["actions"].as_array().unwrap().len(), 24, "{extra:?}");
+        assert_eq!(plan["values"].as_array().unwrap().len(), 24, "{extra:?}");
+    }
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run2/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["planner"]["model"], "vin");
+    assert_eq!(config["planner"]["discretise"], true);
+    assert_eq!(config["planner"]["grid_size"], 6);
+
+    // VIN on its own grids: Grid World mazes, rolled out on the maze.
+    ok(
+        &[
+            "generate",
+            "grid-world",
+            "--size",
+            "15",
+            "--train",
+            "8",
+            "--val",
+            "4",
+            "--test",
+            "4",
+            "--out",
+            "mazes.npz",
+        ],
+        f.path(),
+    );
+    let text = ok(
+        &[
+            "train",
+            "--model",
+            "vin",
+            "--data",
+            "mazes.npz",
+            "--out",
+            "vin-grid",
+            "--epochs",
+            "1",
+        ],
+        f.path(),
+    );
+    assert!(text.contains("test (best checkpoint)"), "{text}");
+    // A grid-trained VIN cannot plan on a graph that is not its grid.
+    fails(
+        &["plan", "--run", "vin-grid", "--graph", "g.json"],
+        f.path(),
+        &["g.json", "VIN expects 15×15"],
     );
 }

@@ -1,7 +1,8 @@
 //! A batch of graphs as tensors: nodes of all graphs concatenated, edges re-indexed.
 
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
 use e2plan_worlds::Sample;
+use serde::{Deserialize, Serialize};
 
 /// Graphs stacked into one disconnected graph.
 ///
@@ -14,6 +15,10 @@ use e2plan_worlds::Sample;
 /// - actions: `[num_nodes]` expert grid action 0..4 (0 where none)
 /// - mask: `[num_nodes, 1]` 1 where the expert has a move (the loss ignores the rest:
 ///   the goal, obstacles and unreachable nodes)
+/// - neighbourhood: `[num_nodes · max_degree]` the incoming edges of each node (edges are
+///   sorted by destination), padded with the index `num_edges` (a padding row)
+/// - gcn_norm: `[num_edges, 1]` `1 / sqrt(deg_i · deg_j)` (GCN's symmetric normalisation;
+///   the self-loops are already edges)
 pub struct GraphBatch {
     /// Node positions.
     pub positions: Tensor<2>,
@@ -35,11 +40,31 @@ pub struct GraphBatch {
     pub num_labelled: usize,
     /// `node_offsets[g]..node_offsets[g+1]` are graph `g`'s nodes.
     pub node_offsets: Vec<usize>,
+    /// Padded incoming-edge lists (for max aggregation and per-node softmax).
+    pub neighbourhood: Tensor<1, Int>,
+    /// Largest in-degree.
+    pub max_degree: usize,
+    /// GCN edge weights.
+    pub gcn_norm: Tensor<2>,
+}
+
+/// How messages arriving at a node are combined (SPEC §5.2).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Aggregation {
+    /// `Σ_j m_ij` (the paper's choice).
+    #[default]
+    Sum,
+    /// `Σ_j m_ij / deg_i`.
+    Mean,
+    /// `max_j m_ij` per channel; the gradient goes to the (first) maximising edge.
+    Max,
 }
 
 impl GraphBatch {
     /// Stacks samples. Messages flow along the reversed movement edges (`j → i` for the move
-    /// `i → j`); the generated graphs are undirected, so this is the same edge set.
+    /// `i → j`; the generated graphs are undirected, so this is the same edge set), plus a
+    /// self-loop for any node that lacks one.
     pub fn new(samples: &[&Sample], device: &Device) -> Self {
         let mut positions = Vec::new();
         let mut features = Vec::new();
@@ -58,10 +83,18 @@ impl GraphBatch {
                 actions.push(s.grid_action(i).map_or(0i64, |a| a as i64));
                 mask.push(if label.is_some() { 1.0f32 } else { 0.0 });
             }
-            for e in g.edges() {
-                // Movement i → j; the value at j informs i, so the message is j → i.
-                src.push(base + e[1] as i64);
-                dst.push(base + e[0] as i64);
+            for i in 0..g.num_nodes() {
+                // Movement i → j; the value at j informs i, so the message is j → i. A node
+                // without a self-loop gets one for the messages (the generated worlds all
+                // have them), so every node hears at least itself.
+                if !g.successors(i).any(|j| j == i) {
+                    src.push(base + i as i64);
+                    dst.push(base + i as i64);
+                }
+                for j in g.successors(i) {
+                    src.push(base + j as i64);
+                    dst.push(base + i as i64);
+                }
             }
             node_offsets.push(base as usize + g.num_nodes());
         }
@@ -71,6 +104,20 @@ impl GraphBatch {
             degree[d as usize] += 1.0;
         }
         let e = src.len();
+        // Messages are emitted node by node, so each node's incoming edges are one run.
+        let max_degree = degree.iter().fold(0f32, |m, &d| m.max(d)) as usize;
+        let mut neighbourhood = vec![e as i64; n * max_degree];
+        let mut filled = vec![0usize; n];
+        for (k, &d) in dst.iter().enumerate() {
+            let d = d as usize;
+            neighbourhood[d * max_degree + filled[d]] = k as i64;
+            filled[d] += 1;
+        }
+        let gcn_norm: Vec<f32> = src
+            .iter()
+            .zip(&dst)
+            .map(|(&j, &i)| 1.0 / (degree[i as usize] * degree[j as usize]).sqrt())
+            .collect();
         let num_labelled = mask.iter().filter(|&&m| m > 0.0).count();
         Self {
             targets: Tensor::from_data(TensorData::new(targets, [n, 2]), device),
@@ -83,7 +130,47 @@ impl GraphBatch {
             dst: Tensor::from_data(TensorData::new(dst, [e]), device),
             degree: Tensor::from_data(TensorData::new(degree, [n, 1]), device),
             node_offsets,
+            neighbourhood: Tensor::from_data(
+                TensorData::new(neighbourhood, [n * max_degree]),
+                device,
+            ),
+            max_degree,
+            gcn_norm: Tensor::from_data(TensorData::new(gcn_norm, [e, 1]), device),
         }
+    }
+
+    /// Combines per-edge values `[num_edges, C]` at their destinations: `[num_nodes, C]`.
+    pub fn aggregate(&self, per_edge: Tensor<2>, how: Aggregation) -> Tensor<2> {
+        match how {
+            Aggregation::Sum => self.scatter_sum(per_edge),
+            Aggregation::Mean => self.scatter_sum(per_edge) / self.degree.clone(),
+            Aggregation::Max => self.segment_max(per_edge),
+        }
+    }
+
+    /// `Σ` of per-edge values at their destinations.
+    pub fn scatter_sum(&self, per_edge: Tensor<2>) -> Tensor<2> {
+        let c = per_edge.dims()[1];
+        Tensor::<2>::zeros([self.num_nodes(), c], &per_edge.device()).select_assign(
+            0,
+            self.dst.clone(),
+            per_edge,
+            IndexingUpdateOp::Add,
+        )
+    }
+
+    /// Per-channel maximum over each node's incoming edges, through the padded
+    /// neighbourhood (padding rows hold a very negative value and never win: every node has
+    /// at least its self-loop). Differentiable: the gradient flows to the maximising edge.
+    pub fn segment_max(&self, per_edge: Tensor<2>) -> Tensor<2> {
+        let c = per_edge.dims()[1];
+        let device = per_edge.device();
+        let padded = Tensor::cat(vec![per_edge, Tensor::full([1, c], -1e30, &device)], 0);
+        padded
+            .select(0, self.neighbourhood.clone())
+            .reshape([self.num_nodes(), self.max_degree, c])
+            .max_dim(1)
+            .reshape([self.num_nodes(), c])
     }
 
     /// Total nodes.

@@ -1,20 +1,29 @@
-//! Differentiable value-iteration planners on graphs, on burn 0.22.
-//!
-//! Work in progress (issue 3): the batch of graphs and the message-passing layer, in its fast
-//! exact form and a per-edge reference implementation kept for the tests.
+//! Differentiable value-iteration planners on graphs, on burn 0.22: MP-VIN (fast exact
+//! message passing, with a per-edge reference kept for the tests), GCN-VIN, GAT-VIN and VIN,
+//! all on one value-iteration loop; imitation training with the paper's recipe; run
+//! directories with checkpoints, metrics and resumption.
 
 /// The pinned deep-learning framework (burn 0.22.1), re-exported for the CLI.
 pub use burn;
 
 pub mod batch;
+pub mod gnn;
 pub mod message_passing;
 pub mod mp_vin;
+pub mod planner;
+pub mod preset;
 pub mod run;
 pub mod train;
+pub mod value_iteration;
+pub mod vin;
 
-pub use batch::GraphBatch;
+pub use batch::{Aggregation, GraphBatch};
+pub use gnn::{GnnKind, GnnVin, GnnVinConfig};
 pub use message_passing::{MessagePassing, MessagePassingConfig, PositionMode};
-pub use mp_vin::{MpVin, MpVinConfig, PlannerOutput, PolicyHead};
+pub use mp_vin::{MpVin, MpVinConfig, PolicyHead};
+pub use planner::{Planner, PlannerConfig};
+pub use value_iteration::{PlannerOutput, Stage, value_iteration};
+pub use vin::{Vin, VinConfig};
 
 /// Errors of training, checkpoints and runs: one line naming the file and what went wrong.
 #[derive(Debug, thiserror::Error)]
@@ -22,6 +31,9 @@ pub enum Error {
     /// A run directory, checkpoint or metrics file problem.
     #[error("{0}")]
     Run(String),
+    /// Data the planner cannot read.
+    #[error("{0}")]
+    Input(String),
     /// Training produced a non-finite loss.
     #[error(
         "training diverged at epoch {epoch}, batch {batch}: the loss is {loss}; the last good checkpoint is kept"

@@ -9,17 +9,20 @@
 //! The fast form computes exactly the same function with less per-edge work: ψ's first linear
 //! layer splits into per-node projections of `f_i` and `f_j` (gathered per edge) plus a small
 //! per-edge position term, and ψ's last linear layer commutes with the sum, so it is applied
-//! once per node after aggregating (`Σ_j (h_ij W + b) = (Σ_j h_ij) W + deg_i b`).
-//! [`MessagePassing::forward_reference`] is the plain per-edge version, kept as the oracle.
+//! once per node after aggregating (`Σ_j (h_ij W + b) = (Σ_j h_ij) W + deg_i b`; the same
+//! for the mean; max aggregation keeps the last layer per edge, since max does not commute
+//! with it). φ's first linear layer is split the same way, so `[f_i, m_i]` is never
+//! concatenated. [`MessagePassing::forward_reference`] is the plain per-edge version, kept
+//! as the oracle.
 
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{BatchNorm, BatchNormConfig, Initializer, Linear, LinearConfig};
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, IndexingUpdateOp, Tensor};
+use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::batch::GraphBatch;
+use crate::batch::{Aggregation, GraphBatch};
 
 /// Which positions the messages see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,6 +45,9 @@ pub struct MessagePassingConfig {
     pub hidden: usize,
     /// Relative or absolute positions.
     pub positions: PositionMode,
+    /// How messages are combined at a node.
+    #[config(default = "Aggregation::Sum")]
+    pub aggregation: Aggregation,
 }
 
 /// Linear → BatchNorm → ReLU → Linear → BatchNorm → ReLU → Linear.
@@ -54,10 +60,53 @@ pub struct Mlp {
     l3: Linear,
 }
 
-fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
-    LinearConfig::new(d_in, d_out)
+/// A linear layer initialised as SPEC §6 says: Xavier-uniform weight, bias 0.01.
+pub(crate) fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+    let mut layer = LinearConfig::new(d_in, d_out)
         .with_initializer(Initializer::XavierUniform { gain: 1.0 })
-        .init(device)
+        .init(device);
+    layer.bias = layer
+        .bias
+        .map(|b| b.map(|t| t.zeros_like().add_scalar(BIAS_INIT)));
+    layer
+}
+
+/// The initial value of every bias (SPEC §6).
+pub(crate) const BIAS_INIT: f32 = 0.01;
+
+/// [`BatchNorm`] on `[rows, channels]`, with the batch statistics reduced along the rows.
+///
+/// The same function as `bn.forward(x)` (biased batch variance, also for the running
+/// statistics, as burn does), but burn's generic training path transposes its input to `[channels, rows]` twice forward and
+/// twice backward; on the per-edge activations (≈ 50 k × 256 per batch) those copies cost
+/// more than the layer's matrix product. Inference mode is burn's own.
+pub(crate) fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
+    if !(x.device().is_autodiff() && bn.training.is_enabled()) {
+        return bn.forward(x);
+    }
+    let mean = x.clone().mean_dim(0); // [1, C]
+    // Centred first: E[x²] − E[x]² saves a pass but cancels catastrophically when a channel's
+    // mean dwarfs its spread (absolute positions up to S = 15 do that).
+    let centered = x - mean.clone();
+    let var = centered.clone().square().mean_dim(0);
+    let scale = (var.clone() + bn.epsilon).sqrt().recip() * bn.gamma.val().unsqueeze_dim(0);
+    let out = centered * scale + bn.beta.val().unsqueeze_dim(0);
+    let device = out.device();
+    let momentum = bn.momentum;
+    let update = |state: &burn::module::RunningState<Tensor<1>>, batch: Tensor<2>| {
+        let old = state.value_sync().to_device(&device);
+        let batch: Tensor<1> = batch.detach().squeeze_dim(0);
+        state.update((old * (1.0 - momentum) + batch * momentum).detach());
+    };
+    update(&bn.running_mean, mean);
+    update(&bn.running_var, var);
+    out
+}
+
+/// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]`.
+fn rows_matmul(x: Tensor<2>, w: &Tensor<2>, rows: std::ops::Range<usize>) -> Tensor<2> {
+    let d_out = w.dims()[1];
+    x.matmul(w.clone().slice([rows, 0..d_out]))
 }
 
 impl Mlp {
@@ -73,13 +122,21 @@ impl Mlp {
 
     /// `[rows, d_in] → [rows, d_out]`.
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        let h = relu(self.n1.forward(self.l1.forward(x)));
-        self.l3.forward(self.middle(h))
+        self.l3.forward(self.middle(self.l1.forward(x)))
     }
 
-    /// Everything after the first linear layer's pre-activation, before the last linear layer.
-    fn middle(&self, h: Tensor<2>) -> Tensor<2> {
-        relu(self.n2.forward(self.l2.forward(h)))
+    /// From the first linear layer's output to the input of the last linear layer.
+    fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
+        let h = relu(batch_norm_rows(&self.n1, pre));
+        relu(batch_norm_rows(&self.n2, self.l2.forward(h)))
+    }
+
+    /// The first layer's bias added to `pre`.
+    fn add_l1_bias(&self, pre: Tensor<2>) -> Tensor<2> {
+        match &self.l1.bias {
+            Some(b) => pre + b.val().unsqueeze_dim(0),
+            None => pre,
+        }
     }
 }
 
@@ -90,6 +147,8 @@ pub struct MessagePassing {
     phi: Mlp,
     d_input: usize,
     absolute: bool,
+    #[module(skip)]
+    aggregation: Aggregation,
 }
 
 impl MessagePassingConfig {
@@ -104,6 +163,7 @@ impl MessagePassingConfig {
             phi: Mlp::new(2 * self.d_input, self.hidden, self.d_output, device),
             d_input: self.d_input,
             absolute: self.positions == PositionMode::Absolute,
+            aggregation: self.aggregation,
         }
     }
 }
@@ -115,36 +175,45 @@ impl MessagePassing {
     /// - features: `[num_nodes, d_input]`
     /// - returns: `[num_nodes, d_output]`
     pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>) -> Tensor<2> {
-        let w = self.psi.l1.weight.val(); // [pos + 2 d, hidden], rows: positions, f_i, f_j
-        let [rows, hidden] = w.dims();
+        let w = self.psi.l1.weight.val(); // rows: positions, f_i, f_j
         let d = self.d_input;
-        let pos = rows - 2 * d;
-        let w_pos = w.clone().slice([0..pos, 0..hidden]);
-        let w_i = w.clone().slice([pos..pos + d, 0..hidden]);
-        let w_j = w.slice([pos + d..rows, 0..hidden]);
-        // Per-node projections, gathered per edge.
-        let a = features.clone().matmul(w_i).select(0, batch.dst.clone());
-        let b = features.clone().matmul(w_j).select(0, batch.src.clone());
-        let p = self.edge_positions(batch).matmul(w_pos);
-        let mut pre = a + b + p;
-        if let Some(bias) = &self.psi.l1.bias {
-            pre = pre + bias.val().unsqueeze_dim(0);
-        }
-        let h = relu(self.psi.n1.forward(pre));
-        let h = self.psi.middle(h); // [E, hidden]
-        let n = batch.num_nodes();
-        let summed = Tensor::<2>::zeros([n, hidden], &h.device()).select_assign(
-            0,
-            batch.dst.clone(),
-            h,
-            IndexingUpdateOp::Add,
-        );
+        let pos = w.dims()[0] - 2 * d;
+        // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
+        // (p_j − p_i, or p_i and p_j): everything folds into one projection per destination
+        // node (f_i, p_i, bias) and one per source node (f_j, p_j), gathered and added per edge.
+        let p = batch.positions.clone();
+        let (p_dst, p_src) = if self.absolute {
+            (rows_matmul(p.clone(), &w, 0..2), rows_matmul(p, &w, 2..4))
+        } else {
+            let q = rows_matmul(p, &w, 0..pos);
+            (q.clone().neg(), q)
+        };
+        let u = self
+            .psi
+            .add_l1_bias(rows_matmul(features.clone(), &w, pos..pos + d) + p_dst);
+        let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
+        let pre = u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone());
+        let h = self.psi.middle(pre); // [E, hidden]
         let l3 = &self.psi.l3;
-        let mut messages = summed.matmul(l3.weight.val());
-        if let Some(bias) = &l3.bias {
-            messages = messages + batch.degree.clone().matmul(bias.val().unsqueeze_dim(0));
-        }
-        self.phi.forward(Tensor::cat(vec![features, messages], 1))
+        let messages = match self.aggregation {
+            Aggregation::Max => batch.segment_max(l3.forward(h)),
+            Aggregation::Sum | Aggregation::Mean => {
+                let mut m = batch.scatter_sum(h).matmul(l3.weight.val());
+                if let Some(bias) = &l3.bias {
+                    m = m + batch.degree.clone().matmul(bias.val().unsqueeze_dim(0));
+                }
+                if self.aggregation == Aggregation::Mean {
+                    m = m / batch.degree.clone();
+                }
+                m
+            }
+        };
+        // φ's first layer on [f_i, m_i] without the concatenation.
+        let v = self.phi.l1.weight.val();
+        let pre = rows_matmul(features, &v, 0..d) + rows_matmul(messages, &v, d..2 * d);
+        self.phi
+            .l3
+            .forward(self.phi.middle(self.phi.add_l1_bias(pre)))
     }
 
     /// The plain per-edge form: the oracle for [`MessagePassing::forward`].
@@ -153,14 +222,8 @@ impl MessagePassing {
         let f_j = features.clone().select(0, batch.src.clone());
         let input = Tensor::cat(vec![self.edge_positions(batch), f_i, f_j], 1);
         let m = self.psi.forward(input); // [E, d_input]
-        let n = batch.num_nodes();
-        let summed = Tensor::<2>::zeros([n, self.d_input], &m.device()).select_assign(
-            0,
-            batch.dst.clone(),
-            m,
-            IndexingUpdateOp::Add,
-        );
-        self.phi.forward(Tensor::cat(vec![features, summed], 1))
+        let aggregated = batch.aggregate(m, self.aggregation);
+        self.phi.forward(Tensor::cat(vec![features, aggregated], 1))
     }
 
     /// `[p_j − p_i]` or `[p_i, p_j]` per edge (`i` = destination, `j` = source).

@@ -1,15 +1,5 @@
-//! MP-VIN: value iteration by message passing (SPEC §5.1–5.2).
-//!
-//! ```text
-//! h = H(p, f)                     # l_h channels
-//! R = Rw(p, h)                    # 1 channel
-//! V = 0
-//! repeat K − 1 times:
-//!     Q = Qw(p, [R, V])           # l_q channels, shared weights
-//!     V = max_c Q
-//! Q = Qw(p, [R, V])
-//! out = Π(p, Q)                   # 2-vector (continuous) or 4 logits (discrete)
-//! ```
+//! MP-VIN: value iteration by message passing (SPEC §5.1–5.2): the skeleton of
+//! [`crate::value_iteration`] with one [`MessagePassing`] layer for each of H, Rw, Qw and Π.
 //!
 //! Variants: `No-Sym` (absolute positions in the messages) and `R²` (relative positions
 //! only; the update never sees positions, so the planner is exactly translation invariant).
@@ -19,8 +9,9 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::batch::GraphBatch;
+use crate::batch::{Aggregation, GraphBatch};
 use crate::message_passing::{MessagePassing, MessagePassingConfig, PositionMode};
+use crate::value_iteration::{PlannerOutput, Stage, value_iteration};
 
 /// The policy head's output.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -64,6 +55,9 @@ pub struct MpVinConfig {
     pub positions: PositionMode,
     /// Continuous or discrete actions.
     pub head: PolicyHead,
+    /// Message aggregation of every layer.
+    #[config(default = "Aggregation::Sum")]
+    pub aggregation: Aggregation,
 }
 
 /// The planner.
@@ -76,23 +70,13 @@ pub struct MpVin {
     k: usize,
 }
 
-/// What the planner returns.
-///
-/// # Shapes
-/// - values: `[num_nodes, 1]`
-/// - actions: `[num_nodes, 2]` or `[num_nodes, 4]`
-pub struct PlannerOutput {
-    /// `V = max_c Q` after the last iteration.
-    pub values: Tensor<2>,
-    /// The policy head's output.
-    pub actions: Tensor<2>,
-}
-
 impl MpVinConfig {
     /// Builds the planner.
     pub fn init(&self, device: &Device) -> MpVin {
         let mp = |d_in, d_out, hidden| {
-            MessagePassingConfig::new(d_in, d_out, hidden, self.positions).init(device)
+            MessagePassingConfig::new(d_in, d_out, hidden, self.positions)
+                .with_aggregation(self.aggregation)
+                .init(device)
         };
         MpVin {
             embed: mp(2, self.l_h, self.mp_h),
@@ -120,16 +104,14 @@ impl MpVin {
         batch: &GraphBatch,
         mp: fn(&MessagePassing, &GraphBatch, Tensor<2>) -> Tensor<2>,
     ) -> PlannerOutput {
-        let h = mp(&self.embed, batch, batch.features.clone());
-        let r = mp(&self.reward, batch, h);
-        let mut v = Tensor::<2>::zeros([batch.num_nodes(), 1], &r.device());
-        for _ in 1..self.k {
-            let q = mp(&self.q, batch, Tensor::cat(vec![r.clone(), v], 1));
-            v = q.max_dim(1);
-        }
-        let q = mp(&self.q, batch, Tensor::cat(vec![r, v], 1));
-        let values = q.clone().max_dim(1);
-        let actions = mp(&self.policy, batch, q);
-        PlannerOutput { values, actions }
+        value_iteration(self.k, batch.features.clone(), |stage, x| {
+            let layer = match stage {
+                Stage::Embed => &self.embed,
+                Stage::Reward => &self.reward,
+                Stage::Q => &self.q,
+                Stage::Policy => &self.policy,
+            };
+            mp(layer, batch, x)
+        })
     }
 }

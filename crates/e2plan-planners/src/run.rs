@@ -23,21 +23,21 @@ use e2plan_worlds::npz::write_atomically;
 use e2plan_worlds::{Dataset, Sample};
 use serde::{Deserialize, Serialize};
 
-use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
+use crate::planner::{Planner, PlannerConfig};
 use crate::train::{OptimizerSettings, Trainer, predict};
 use crate::{Error, Result};
 
 /// Everything that defines a run.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RunConfig {
-    /// Model family (`mp-vin`).
+    /// Model family (`mp-vin`, `gcn-vin`, `gat-vin`, `vin`).
     pub model: String,
-    /// Paper variant (`no-sym` or `r2`).
+    /// Paper variant (`no-sym` or `r2` for MP-VIN; `-` for the others).
     pub variant: String,
     /// Preset name the hyperparameters came from.
     pub preset: String,
     /// The planner's hyperparameters.
-    pub mp_vin: MpVinConfig,
+    pub planner: PlannerConfig,
     /// The optimizer's hyperparameters.
     pub optimizer: OptimizerSettings,
     /// Epochs to train.
@@ -90,7 +90,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
 }
 
 /// Saves model weights as safetensors, atomically.
-pub fn save_weights(model: &MpVin, path: &Path) -> Result<()> {
+pub fn save_weights(model: &Planner, path: &Path) -> Result<()> {
     let mut store = SafetensorsStore::from_file(path).overwrite(true);
     model
         .save_into(&mut store)
@@ -98,7 +98,7 @@ pub fn save_weights(model: &MpVin, path: &Path) -> Result<()> {
 }
 
 /// Builds the planner of `config` on `device` and loads weights from `path`.
-pub fn load_weights(config: &MpVinConfig, path: &Path, device: &Device) -> Result<MpVin> {
+pub fn load_weights(config: &PlannerConfig, path: &Path, device: &Device) -> Result<Planner> {
     if !path.is_file() {
         return Err(io_err(path, "expected a checkpoint", "no such file"));
     }
@@ -110,15 +110,18 @@ pub fn load_weights(config: &MpVinConfig, path: &Path, device: &Device) -> Resul
     Ok(model)
 }
 
-/// The metrics of a model on samples (inference mode).
+/// The metrics of a model on samples (inference mode), always by rollouts on the samples'
+/// own graphs (for VIN on graphs: through the discretisation, SPEC §4.2).
 pub fn score(
-    model: &MpVin,
-    head: PolicyHead,
+    config: &PlannerConfig,
+    model: &Planner,
     samples: &[Sample],
     seed: u64,
     device: &Device,
 ) -> Result<EvalReport> {
-    let fields = predict(model, head, samples, 32, device);
+    let inputs = config.prepare(samples, seed)?;
+    let fields = predict(model, config.head(), &inputs, 32, device);
+    let fields = config.fields_on(samples, fields);
     evaluate(samples, &fields, seed, Budget::TwiceNodes).map_err(|e| Error::Run(e.to_string()))
 }
 
@@ -185,9 +188,9 @@ impl Run {
     }
 
     /// The best checkpoint's planner, for inference.
-    pub fn best_model(&self, device: &Device) -> Result<MpVin> {
+    pub fn best_model(&self, device: &Device) -> Result<Planner> {
         load_weights(
-            &self.config.mp_vin,
+            &self.config.planner,
             &self.dir.join("best.safetensors"),
             device,
         )
@@ -205,15 +208,16 @@ impl Run {
         let device = Device::flex().autodiff();
         device.seed(self.config.seed);
         let cfg = &self.config;
-        let head = cfg.mp_vin.head;
+        let head = cfg.planner.head();
+        let train = cfg.planner.prepare(&data.train, cfg.seed)?;
         let state = self.state()?;
         let (model, mut state) = match state {
             Some(s) => (
-                load_weights(&cfg.mp_vin, &self.dir.join("last.safetensors"), &device)?,
+                load_weights(&cfg.planner, &self.dir.join("last.safetensors"), &device)?,
                 s,
             ),
             None => (
-                cfg.mp_vin.init(&device),
+                cfg.planner.init(&device),
                 RunState {
                     epochs_done: 0,
                     best_val_success: -1.0,
@@ -231,11 +235,17 @@ impl Run {
         for epoch in state.epochs_done + 1..=cfg.epochs {
             let started = Instant::now();
             let loss =
-                trainer.epoch_with(&data.train, cfg.seed, epoch as u64, &device, &|b, n, l| {
+                trainer.epoch_with(&train, cfg.seed, epoch as u64, &device, &|b, n, l| {
                     on_step(b, n, l)
                 })?;
             let model = trainer.model.clone();
-            let val = score(&model.valid(), head, &data.val, cfg.seed, &eval_device)?;
+            let val = score(
+                &cfg.planner,
+                &model.valid(),
+                &data.val,
+                cfg.seed,
+                &eval_device,
+            )?;
             let m = EpochMetrics {
                 epoch,
                 train_loss: loss,
@@ -255,7 +265,7 @@ impl Run {
             on_epoch(&m);
         }
         let best = self.best_model(&eval_device)?;
-        let test = score(&best, head, &data.test, cfg.seed, &eval_device)?;
+        let test = score(&cfg.planner, &best, &data.test, cfg.seed, &eval_device)?;
         write_json(
             &self.dir.join("test.json"),
             &serde_json::json!({ "best_epoch": state.best_epoch, "test": test }),

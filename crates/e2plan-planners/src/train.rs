@@ -10,7 +10,9 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::GraphBatch;
-use crate::mp_vin::{MpVin, PlannerOutput, PolicyHead};
+use crate::mp_vin::PolicyHead;
+use crate::planner::Planner;
+use crate::value_iteration::PlannerOutput;
 use crate::{Error, Result};
 
 /// Every optimisation hyperparameter, explicit (no framework default is inherited).
@@ -122,7 +124,7 @@ pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_
 /// The model and its optimizer.
 pub struct Trainer {
     /// The planner being trained.
-    pub model: MpVin,
+    pub model: Planner,
     optimizer: ModuleOptimizer,
     settings: OptimizerSettings,
     head: PolicyHead,
@@ -130,7 +132,7 @@ pub struct Trainer {
 
 impl Trainer {
     /// A trainer for `model`.
-    pub fn new(model: MpVin, settings: OptimizerSettings, head: PolicyHead) -> Self {
+    pub fn new(model: Planner, settings: OptimizerSettings, head: PolicyHead) -> Self {
         Self {
             optimizer: settings.optimizer(),
             model,
@@ -231,7 +233,7 @@ impl Trainer {
 /// Runs the planner (inference mode) on samples, `batch_size` graphs at a time, and returns
 /// one action field per sample for [`e2plan_worlds::metric::evaluate`].
 pub fn predict(
-    model: &MpVin,
+    model: &Planner,
     head: PolicyHead,
     samples: &[Sample],
     batch_size: usize,

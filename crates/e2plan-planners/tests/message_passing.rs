@@ -3,7 +3,9 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
-use e2plan_planners::{GraphBatch, MessagePassing, MessagePassingConfig, PositionMode};
+use e2plan_planners::{
+    Aggregation, GraphBatch, MessagePassing, MessagePassingConfig, PositionMode,
+};
 use e2plan_worlds::{GraphWorldConfig, ObstacleRule, Sample, SplitName, generate};
 
 fn samples(n: usize, nodes: usize) -> Vec<Sample> {
@@ -31,17 +33,25 @@ fn layer(mode: PositionMode, d_in: usize, d_out: usize, device: &Device) -> Mess
     MessagePassingConfig::new(d_in, d_out, 64, mode).init(device)
 }
 
+const AGGREGATIONS: [Aggregation; 3] = [Aggregation::Sum, Aggregation::Mean, Aggregation::Max];
+
 #[test]
 fn fast_equals_reference_outputs_and_gradients() {
     let device = Device::flex().autodiff();
     device.seed(7);
     let data = samples(3, 40);
     let refs: Vec<&Sample> = data.iter().collect();
-    for mode in [PositionMode::Relative, PositionMode::Absolute] {
+    let cases = [PositionMode::Relative, PositionMode::Absolute]
+        .into_iter()
+        .flat_map(|m| AGGREGATIONS.map(|a| (m, a)));
+    for (mode, aggregation) in cases {
         for batch_graphs in [&refs[..1], &refs[..]] {
             let batch = GraphBatch::new(batch_graphs, &device);
             let n = batch.num_nodes();
-            let mp = layer(mode, 5, 3, &device);
+            let mp = MessagePassingConfig::new(5, 3, 64, mode)
+                .with_aggregation(aggregation)
+                .init(&device);
+            let mode = (mode, aggregation);
             let x: Tensor<2> =
                 Tensor::random([n, 5], Distribution::Normal(0.0, 1.0), &device).require_grad();
             let probe: Tensor<2> = Tensor::random([n, 3], Distribution::Normal(0.0, 1.0), &device);

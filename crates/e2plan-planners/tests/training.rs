@@ -5,7 +5,7 @@ use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use e2plan_planners::train::{OptimizerSettings, Trainer, clip_global_norm, predict};
-use e2plan_planners::{MpVinConfig, PolicyHead, PositionMode};
+use e2plan_planners::{MpVinConfig, Planner, PolicyHead, PositionMode};
 use e2plan_worlds::metric::{Budget, evaluate};
 use e2plan_worlds::{GraphWorldConfig, SplitSizes, generate};
 
@@ -91,13 +91,15 @@ fn a_small_planner_learns_graph_world() {
         &|_| {},
     )
     .unwrap();
-    let model = MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
-        .with_l_h(16)
-        .with_l_q(8)
-        .with_mp_h(32)
-        .with_mp_q(32)
-        .with_k(6)
-        .init(&device);
+    let model = Planner::MpVin(
+        MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
+            .with_l_h(16)
+            .with_l_q(8)
+            .with_mp_h(32)
+            .with_mp_q(32)
+            .with_k(6)
+            .init(&device),
+    );
     let settings = OptimizerSettings {
         learning_rate: 3e-3,
         batch_size: 16,
@@ -145,13 +147,15 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_the_model() {
         &|_| {},
     )
     .unwrap();
-    let model = MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
-        .with_l_h(4)
-        .with_l_q(4)
-        .with_mp_h(8)
-        .with_mp_q(8)
-        .with_k(3)
-        .init(&device);
+    let model = Planner::MpVin(
+        MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
+            .with_l_h(4)
+            .with_l_q(4)
+            .with_mp_h(8)
+            .with_mp_q(8)
+            .with_k(3)
+            .init(&device),
+    );
     // A learning rate so large that the weights overflow to infinity within a few steps.
     let settings = OptimizerSettings {
         learning_rate: 1e38,
@@ -172,4 +176,72 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_the_model() {
         err.contains("diverged") && err.contains("last good checkpoint"),
         "{err}"
     );
+}
+
+#[test]
+fn every_baseline_learns_on_small_graphs() {
+    use e2plan_planners::{GnnKind, GnnVinConfig, PlannerConfig, VinConfig};
+    let device = Device::flex().autodiff();
+    device.seed(2);
+    let cfg = GraphWorldConfig {
+        nodes: 36,
+        k: 5,
+        extent: 6.0,
+        ..Default::default()
+    };
+    let data = generate::graph_world(
+        &cfg,
+        SplitSizes {
+            train: 32,
+            val: 0,
+            test: 16,
+        },
+        4,
+        &|_| {},
+    )
+    .unwrap();
+    let planners = [
+        PlannerConfig::GnnVin(
+            GnnVinConfig::new(GnnKind::Gcn, PolicyHead::Continuous)
+                .with_l_h(16)
+                .with_l_q(8)
+                .with_k(6),
+        ),
+        PlannerConfig::GnnVin(
+            GnnVinConfig::new(GnnKind::Gat, PolicyHead::Continuous)
+                .with_l_h(16)
+                .with_l_q(8)
+                .with_k(6),
+        ),
+        PlannerConfig::Vin(
+            VinConfig::new(6)
+                .with_discretise(true)
+                .with_l_h(16)
+                .with_l_q(8)
+                .with_k(8),
+        ),
+    ];
+    for config in planners {
+        let train = config.prepare(&data.train, 0).unwrap();
+        let settings = OptimizerSettings {
+            learning_rate: 1e-2,
+            batch_size: 8,
+            ..OptimizerSettings::paper()
+        };
+        let mut trainer = Trainer::new(config.init(&device), settings, config.head());
+        let first = trainer.epoch(&train, 0, 0, &device);
+        let mut last = first;
+        for e in 1..12 {
+            last = trainer.epoch(&train, 0, e, &device);
+        }
+        assert!(
+            last.is_finite() && last < 0.9 * first,
+            "{}: loss {first} → {last}",
+            config.name()
+        );
+        let report =
+            e2plan_planners::run::score(&config, &trainer.model, &data.test, 0, &Device::flex())
+                .unwrap();
+        assert_eq!(report.graphs, 16, "{}", config.name());
+    }
 }

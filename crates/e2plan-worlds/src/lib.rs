@@ -14,6 +14,7 @@
 //! ```
 
 pub mod dataset;
+pub mod discretise;
 pub mod error;
 pub mod expert;
 pub mod generate;

@@ -19,6 +19,8 @@ pub enum Purpose {
     Import = 4,
     /// The order of training examples in each epoch.
     Batching = 5,
+    /// Grid-expert tie-breaks of graphs discretised for the grid baselines.
+    Discretise = 6,
 }
 
 /// The stream for `(seed, purpose, a, b)`; `a` and `b` are e.g. split and item index.

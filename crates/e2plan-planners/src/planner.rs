@@ -1,0 +1,202 @@
+//! Every planner behind one type: [`PlannerConfig`] (what is saved in a run's
+//! `config.json`) builds a [`Planner`] (what is trained and saved as safetensors).
+
+use std::borrow::Cow;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use e2plan_worlds::discretise::{cell_of, discretise, grid_policy_on_graph};
+use e2plan_worlds::seed::{Purpose, stream};
+use e2plan_worlds::{ActionField, Sample};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::GraphBatch;
+use crate::gnn::{GnnKind, GnnVin, GnnVinConfig};
+use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
+use crate::train::action_fields;
+use crate::value_iteration::PlannerOutput;
+use crate::vin::{Vin, VinConfig};
+use crate::{Error, Result};
+
+/// A planner's full configuration.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "kebab-case")]
+pub enum PlannerConfig {
+    /// MP-VIN (No-Sym or R²).
+    MpVin(MpVinConfig),
+    /// GCN-VIN or GAT-VIN.
+    GnnVin(GnnVinConfig),
+    /// VIN on grids.
+    Vin(VinConfig),
+}
+
+/// A planner.
+// Built once per run and passed by reference: the size of MP-VIN's variant does not matter.
+#[allow(clippy::large_enum_variant)]
+#[derive(Module, Debug)]
+pub enum Planner {
+    /// MP-VIN.
+    MpVin(MpVin),
+    /// GCN-VIN / GAT-VIN.
+    GnnVin(GnnVin),
+    /// VIN.
+    Vin(Vin),
+}
+
+impl PlannerConfig {
+    /// Builds the planner with fresh weights.
+    pub fn init(&self, device: &Device) -> Planner {
+        match self {
+            Self::MpVin(c) => Planner::MpVin(c.init(device)),
+            Self::GnnVin(c) => Planner::GnnVin(c.init(device)),
+            Self::Vin(c) => Planner::Vin(c.init(device)),
+        }
+    }
+
+    /// The model's name on the command line.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::MpVin(_) => "mp-vin",
+            Self::GnnVin(c) if c.kind == GnnKind::Gcn => "gcn-vin",
+            Self::GnnVin(_) => "gat-vin",
+            Self::Vin(_) => "vin",
+        }
+    }
+
+    /// The policy head.
+    pub fn head(&self) -> PolicyHead {
+        match self {
+            Self::MpVin(c) => c.head,
+            Self::GnnVin(c) => c.head,
+            Self::Vin(_) => PolicyHead::Discrete,
+        }
+    }
+
+    /// Value-iteration steps K.
+    pub fn k(&self) -> usize {
+        match self {
+            Self::MpVin(c) => c.k,
+            Self::GnnVin(c) => c.k,
+            Self::Vin(c) => c.k,
+        }
+    }
+
+    /// The samples the planner reads for `samples`: the samples themselves, or for VIN on
+    /// graphs their discretisations (SPEC §4.2; grid-expert ties seeded by `seed` and the
+    /// sample's index).
+    ///
+    /// # Errors
+    /// [`Error::Input`] when VIN is given something other than its `m×m` grids.
+    pub fn prepare<'a>(&self, samples: &'a [Sample], seed: u64) -> Result<Cow<'a, [Sample]>> {
+        let Self::Vin(c) = self else {
+            return Ok(Cow::Borrowed(samples));
+        };
+        let m = c.grid_size;
+        if c.discretise {
+            return Ok(Cow::Owned(
+                samples
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| {
+                        discretise(s, m, &mut stream(seed, Purpose::Discretise, i as u64, 0))
+                    })
+                    .collect(),
+            ));
+        }
+        for (i, s) in samples.iter().enumerate() {
+            let g = s.graph();
+            let is_grid = g.num_nodes() == m * m
+                && g.positions()
+                    .iter()
+                    .enumerate()
+                    .all(|(k, p)| *p == [(k / m) as f32, (k % m) as f32]);
+            if !is_grid {
+                return Err(Error::Input(format!(
+                    "VIN expects {m}×{m} Grid World mazes (node r·{m}+c at (r, c)); graph {i} has {} nodes that are not laid out so (train VIN on Graph World data with its discretisation instead)",
+                    g.num_nodes()
+                )));
+            }
+        }
+        Ok(Cow::Borrowed(samples))
+    }
+
+    /// Turns the planner's action fields on the prepared samples back into fields on the
+    /// original samples (for VIN on graphs: each node takes its cell's action).
+    pub fn fields_on(&self, samples: &[Sample], fields: Vec<ActionField>) -> Vec<ActionField> {
+        match self {
+            Self::Vin(c) if c.discretise => samples
+                .iter()
+                .zip(&fields)
+                .map(|(s, f)| grid_policy_on_graph(s, c.grid_size, f))
+                .collect(),
+            _ => fields,
+        }
+    }
+}
+
+impl PlannerConfig {
+    /// Runs `model` (inference mode) on one sample: its action field and one value per node
+    /// of the sample's own graph (for VIN on graphs: the values and actions of each node's
+    /// cell).
+    ///
+    /// # Errors
+    /// As [`PlannerConfig::prepare`].
+    pub fn plan(
+        &self,
+        model: &Planner,
+        sample: &Sample,
+        device: &Device,
+    ) -> Result<(ActionField, Vec<f32>)> {
+        let samples = std::slice::from_ref(sample);
+        let inputs = self.prepare(samples, 0)?;
+        let refs: Vec<&Sample> = inputs.iter().collect();
+        let batch = GraphBatch::new(&refs, device);
+        let out = model.valid().forward(&batch);
+        let cell_values = out
+            .values
+            .clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 output");
+        let fields = action_fields(&out, self.head(), &batch.node_offsets);
+        let field = self.fields_on(samples, fields).remove(0);
+        let values = match self {
+            Self::Vin(c) if c.discretise => sample
+                .graph()
+                .positions()
+                .iter()
+                .map(|&p| {
+                    let (r, col) = cell_of(p, c.grid_size);
+                    cell_values[r * c.grid_size + col]
+                })
+                .collect(),
+            _ => cell_values,
+        };
+        Ok((field, values))
+    }
+}
+
+impl Planner {
+    /// Plans on a batch (of prepared samples).
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        match self {
+            Self::MpVin(m) => m.forward(batch),
+            Self::GnnVin(m) => m.forward(batch),
+            Self::Vin(m) => m.forward(batch),
+        }
+    }
+
+    /// Plans with MP-VIN's per-edge reference message passing (the other planners have a
+    /// single form and run [`Planner::forward`]).
+    pub fn forward_reference(&self, batch: &GraphBatch) -> PlannerOutput {
+        match self {
+            Self::MpVin(m) => m.forward_reference(batch),
+            _ => self.forward(batch),
+        }
+    }
+
+    /// The number of learned scalars.
+    pub fn num_parameters(&self) -> usize {
+        Module::num_params(self)
+    }
+}
