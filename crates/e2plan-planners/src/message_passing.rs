@@ -79,10 +79,17 @@ pub(crate) const BIAS_INIT: f32 = 0.01;
 /// The same function as `bn.forward(x)` (biased batch variance, also for the running
 /// statistics, as burn does), but burn's generic training path transposes its input to `[channels, rows]` twice forward and
 /// twice backward; on the per-edge activations (≈ 50 k × 256 per batch) those copies cost
-/// more than the layer's matrix product. Inference mode is burn's own.
+/// more than the layer's matrix product.
 pub(crate) fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
     if !(x.device().is_autodiff() && bn.training.is_enabled()) {
-        return bn.forward(x);
+        // Inference: `x · s + t` with `s = γ / sqrt(σ² + ε)`, `t = β − μ s` per channel — two
+        // passes over the rows instead of burn's four (subtract, divide, multiply, add).
+        let device = x.device();
+        let mean = bn.running_mean.value().to_device(&device);
+        let var = bn.running_var.value().to_device(&device);
+        let scale = (var + bn.epsilon).sqrt().recip() * bn.gamma.val();
+        let shift = bn.beta.val() - mean * scale.clone();
+        return x * scale.unsqueeze_dim(0) + shift.unsqueeze_dim(0);
     }
     let mean = x.clone().mean_dim(0); // [1, C]
     // Centred first: E[x²] − E[x]² saves a pass but cancels catastrophically when a channel's
@@ -235,5 +242,59 @@ impl MessagePassing {
         } else {
             p_j - p_i
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn vec(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+    }
+
+    #[test]
+    fn row_batch_norm_is_burns_batch_norm_in_both_modes() {
+        let device = Device::flex().autodiff();
+        device.seed(1);
+        let mine = BatchNormConfig::new(5).init(&device);
+        let burns = mine.clone();
+        // Shifted, scaled data, as absolute positions give.
+        for step in 0..3 {
+            let x: Tensor<2> = Tensor::random(
+                [40, 5],
+                Distribution::Normal(7.0, 0.5 + step as f64),
+                &device,
+            );
+            let a = vec(batch_norm_rows(&mine, x.clone()));
+            let b = vec(burns.forward(x));
+            assert!(max_diff(&a, &b) < 1e-4, "training output, step {step}");
+        }
+        let rm = |bn: &BatchNorm| {
+            bn.running_mean
+                .value()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        let rv = |bn: &BatchNorm| {
+            bn.running_var
+                .value()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        assert!(max_diff(&rm(&mine), &rm(&burns)) < 1e-5);
+        assert!(max_diff(&rv(&mine), &rv(&burns)) < 1e-5);
+        let (mine, burns) = (mine.valid(), burns.valid());
+        let x: Tensor<2> = Tensor::random([30, 5], Distribution::Normal(3.0, 2.0), &Device::flex());
+        let a = vec(batch_norm_rows(&mine, x.clone()));
+        let b = vec(burns.forward(x));
+        assert!(max_diff(&a, &b) < 1e-4, "inference output");
     }
 }
