@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::batch::GraphBatch;
 use crate::message_passing::BIAS_INIT;
 use crate::mp_vin::PolicyHead;
-use crate::value_iteration::{PlannerOutput, Stage, value_iteration};
+use crate::value_iteration::{PlannerOutput, value_iteration};
 
 /// Which convolution the layers use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -85,6 +85,21 @@ fn xavier(shape: [usize; 2], fan: (usize, usize), device: &Device) -> Param<Tens
     Initializer::XavierUniform { gain: 1.0 }.init_with(shape, Some(fan.0), Some(fan.1), device)
 }
 
+/// `propagate(x W)` — the same linear map as `propagate(x) W` for a per-channel linear
+/// `propagate` — computed in whichever order moves the narrower tensor along the edges.
+fn propagate_narrower(
+    x: Tensor<2>,
+    w: Tensor<2>,
+    propagate: impl FnOnce(Tensor<2>) -> Tensor<2>,
+) -> Tensor<2> {
+    let [d_in, d_out] = w.dims();
+    if d_out < d_in {
+        propagate(x.matmul(w))
+    } else {
+        propagate(x).matmul(w)
+    }
+}
+
 fn bias(d: usize, device: &Device) -> Param<Tensor<1>> {
     Param::from_tensor(Tensor::full([d], BIAS_INIT, device))
 }
@@ -101,17 +116,10 @@ impl GcnConv {
     /// `[nodes, d_in] → [nodes, d_out]`.
     pub fn forward(&self, batch: &GraphBatch, x: Tensor<2>) -> Tensor<2> {
         let w = self.weight.val();
-        let [d_in, d_out] = w.dims();
         let propagate = |x: Tensor<2>| {
             batch.scatter_sum(x.select(0, batch.src.clone()) * batch.gcn_norm.clone())
         };
-        // Both orders compute the same linear map; move the narrower tensor along the edges.
-        let out = if d_out < d_in {
-            propagate(x.matmul(w))
-        } else {
-            propagate(x).matmul(w)
-        };
-        out + self.bias.val().unsqueeze_dim(0)
+        propagate_narrower(x, w, propagate) + self.bias.val().unsqueeze_dim(0)
     }
 }
 
@@ -129,7 +137,6 @@ impl GatConv {
     /// `[nodes, d_in] → [nodes, d_out]`.
     pub fn forward(&self, batch: &GraphBatch, x: Tensor<2>) -> Tensor<2> {
         let w = self.weight.val();
-        let [d_in, d_out] = w.dims();
         // a·(x W) = x (W a): the attention logits need only node-level products.
         let a_src = x.clone().matmul(w.clone().matmul(self.att_src.val())); // [N, 1]
         let a_dst = x.clone().matmul(w.clone().matmul(self.att_dst.val()));
@@ -141,14 +148,9 @@ impl GatConv {
         let shift = batch.segment_max(e.clone()).detach();
         let ex = (e - shift.select(0, batch.dst.clone())).exp();
         let alpha = ex.clone() / batch.scatter_sum(ex).select(0, batch.dst.clone());
+        // Σ_j α_ij (x_j W) = (Σ_j α_ij x_j) W.
         let propagate = |t: Tensor<2>| batch.scatter_sum(t.select(0, batch.src.clone()) * alpha);
-        // Σ_j α_ij (x_j W) = (Σ_j α_ij x_j) W: move the narrower tensor along the edges.
-        let out = if d_out < d_in {
-            propagate(x.matmul(w))
-        } else {
-            propagate(x).matmul(w)
-        };
-        out + self.bias.val().unsqueeze_dim(0)
+        propagate_narrower(x, w, propagate) + self.bias.val().unsqueeze_dim(0)
     }
 }
 
@@ -192,12 +194,7 @@ impl GnnVin {
     /// Plans on a batch.
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
         value_iteration(self.k, batch.features.clone(), |stage, x| {
-            let layer = match stage {
-                Stage::Embed => &self.embed,
-                Stage::Reward => &self.reward,
-                Stage::Q => &self.q,
-                Stage::Policy => &self.policy,
-            };
+            let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
             layer.forward(batch, Tensor::cat(vec![batch.positions.clone(), x], 1))
         })
     }

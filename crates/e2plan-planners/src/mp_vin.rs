@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
 use crate::message_passing::{MessagePassing, MessagePassingConfig, PositionMode};
-use crate::value_iteration::{PlannerOutput, Stage, value_iteration};
+use crate::value_iteration::{PlannerOutput, value_iteration};
 
 /// The policy head's output.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -105,12 +105,7 @@ impl MpVin {
         mp: fn(&MessagePassing, &GraphBatch, Tensor<2>) -> Tensor<2>,
     ) -> PlannerOutput {
         value_iteration(self.k, batch.features.clone(), |stage, x| {
-            let layer = match stage {
-                Stage::Embed => &self.embed,
-                Stage::Reward => &self.reward,
-                Stage::Q => &self.q,
-                Stage::Policy => &self.policy,
-            };
+            let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
             mp(layer, batch, x)
         })
     }

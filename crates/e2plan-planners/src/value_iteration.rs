@@ -30,6 +30,18 @@ pub enum Stage {
     Policy,
 }
 
+impl Stage {
+    /// The one of the four layers (given in skeleton order) that this stage applies.
+    pub fn pick<T>(self, embed: T, reward: T, q: T, policy: T) -> T {
+        match self {
+            Self::Embed => embed,
+            Self::Reward => reward,
+            Self::Q => q,
+            Self::Policy => policy,
+        }
+    }
+}
+
 /// The values and policy output of one value-iteration run.
 pub struct PlannerOutput<const D: usize = 2> {
     /// `V = max_c Q` after the last iteration (one channel).
