@@ -10,6 +10,7 @@ use e2plan_planners::burn::tensor::Device;
 use e2plan_planners::preset::{ModelChoice, preset};
 use e2plan_planners::train::{Trainer, imitation_loss};
 use e2plan_planners::{Aggregation, GraphBatch, Planner, PlannerConfig, PolicyHead};
+use e2plan_symmetry::Group;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
 
 use crate::CliResult;
@@ -36,12 +37,16 @@ pub struct BenchArgs {
     /// Timed repetitions per measurement (after one warm-up); the median is reported.
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
-    /// Also time MP-VIN's per-edge reference implementation (forward + backward).
+    /// Also time the per-edge reference implementation of MP-VIN and Sym-MP-VIN (forward +
+    /// backward).
     #[arg(long)]
     pub reference: bool,
     /// Print JSON lines instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// The group of sym-mp-vin (c4, d4, c8, d8, …).
+    #[arg(long, default_value = "d8")]
+    pub group: Group,
 }
 
 /// Median seconds of `reps` runs of `f` after one warm-up run.
@@ -82,6 +87,7 @@ fn config(args: &BenchArgs, model: &str, extent: f32) -> CliResult<PlannerConfig
         head: PolicyHead::Continuous,
         aggregation: Aggregation::Sum,
         grid: (model == "vin").then_some((extent.ceil() as usize, true)),
+        group: (model == "sym-mp-vin").then_some(args.group),
     };
     Ok(preset(&args.preset, &choice)?.0)
 }
@@ -128,7 +134,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let samples = graphs(nodes, count)?;
             let inputs = cfg.prepare(&samples, 0)?;
             let refs: Vec<&Sample> = inputs.iter().collect();
-            let planner = cfg.init(&train_device);
+            let planner = cfg.init(&train_device)?;
             let params = planner.num_parameters();
             let train_batch = GraphBatch::new(&refs, &train_device);
             let edges: usize = samples.iter().map(|s| s.graph().num_edges()).sum();
@@ -177,7 +183,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
                     fmt(infer_batch)
                 );
             }
-            if args.reference && model == "mp-vin" && !large {
+            if args.reference && (model == "mp-vin" || model == "sym-mp-vin") && !large {
                 let backward = |reference: bool| {
                     median_seconds(args.reps, || {
                         let out = if reference {

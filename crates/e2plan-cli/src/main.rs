@@ -78,6 +78,7 @@ unsafe impl std::alloc::GlobalAlloc for ReusingAllocator {
 pub static malloc_conf: &[u8; 57] = b"oversize_threshold:0,dirty_decay_ms:-1,muzzy_decay_ms:-1\0";
 
 mod bench;
+mod check;
 mod demo;
 mod generate;
 mod inspect;
@@ -117,6 +118,9 @@ enum Command {
     /// Time training steps and inference per model (medians), and MP-VIN's fast message
     /// passing against its per-edge reference.
     Bench(bench::BenchArgs),
+    /// Check a planner's equivariance: every group element (and translations for R²
+    /// variants) applied to the input graph, compared with the transformed output.
+    CheckEquivariance(check::CheckArgs),
 }
 
 #[derive(Subcommand)]
@@ -190,6 +194,7 @@ fn main() -> ExitCode {
         Command::Plan(args) => train::plan(args),
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::CheckEquivariance(args) => check::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,7 @@ use clap::Args;
 use e2plan_planners::preset::{MODELS, ModelChoice, preset};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
 use e2plan_planners::{Aggregation, PolicyHead};
+use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -19,10 +20,14 @@ pub struct TrainArgs {
     /// The planner.
     #[arg(long, default_value = "mp-vin", value_parser = MODELS)]
     pub model: String,
-    /// MP-VIN: no-sym (absolute positions in the messages) or r2 (relative positions only).
-    #[arg(long, default_value = "r2", value_parser = ["no-sym", "r2"])]
+    /// MP-VIN: no-sym (absolute positions in the messages) or r2 (relative positions only);
+    /// Sym-MP-VIN: r2 (R²⋊G, relative positions) or g (absolute positions).
+    #[arg(long, default_value = "r2", value_parser = ["no-sym", "r2", "g"])]
     pub variant: String,
-    /// MP-VIN: how messages are combined at a node.
+    /// Sym-MP-VIN: the symmetry group (c4, d4, c8, d8, …).
+    #[arg(long, default_value = "d8")]
+    pub group: Group,
+    /// MP-VIN and Sym-MP-VIN: how messages are combined at a node.
     #[arg(long, default_value = "sum", value_parser = ["sum", "mean", "max"])]
     pub aggregation: String,
     /// The dataset file (default with --resume: the run's own).
@@ -111,12 +116,15 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
             } else {
                 None
             },
+            group: (args.model == "sym-mp-vin").then_some(args.group),
         };
         let (planner, optimizer, epochs) = preset(&args.preset, &choice)?;
         let config = RunConfig {
             model: args.model.clone(),
             variant: if args.model == "mp-vin" {
                 args.variant.clone()
+            } else if args.model == "sym-mp-vin" {
+                format!("{}-{}", args.variant, args.group)
             } else {
                 "-".into()
             },

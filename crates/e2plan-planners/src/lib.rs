@@ -7,22 +7,26 @@
 pub use burn;
 
 pub mod batch;
+pub mod equivariance;
+pub mod equivariant;
 pub mod gnn;
 pub mod message_passing;
 pub mod mp_vin;
 pub mod planner;
 pub mod preset;
 pub mod run;
+pub mod sym_mp_vin;
 pub mod train;
 pub mod value_iteration;
 pub mod vin;
 
 pub use batch::{Aggregation, GraphBatch};
 pub use gnn::{GnnKind, GnnVin, GnnVinConfig};
-pub use message_passing::{MessagePassing, MessagePassingConfig, PositionMode};
+pub use message_passing::{EdgeMlp, MessagePassing, MessagePassingConfig, PositionMode};
 pub use mp_vin::{MpVin, MpVinConfig, PolicyHead};
 pub use planner::{Planner, PlannerConfig};
-pub use value_iteration::{PlannerOutput, Stage, value_iteration};
+pub use sym_mp_vin::{SymMpVin, SymMpVinConfig};
+pub use value_iteration::{PlannerOutput, Stage, value_iteration, value_iteration_pooled};
 pub use vin::{Vin, VinConfig};
 
 /// Errors of training, checkpoints and runs: one line naming the file and what went wrong.

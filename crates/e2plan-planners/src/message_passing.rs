@@ -126,32 +126,58 @@ impl Mlp {
             l3: linear(hidden, d_out, device),
         }
     }
+}
+
+/// A weight `[d_in, d_out]` and an optional bias `[d_out]`.
+pub type Affine = (Tensor<2>, Option<Tensor<1>>);
+
+/// `x W + b`.
+pub fn apply_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
+    let y = x.matmul(w.clone());
+    match b {
+        Some(b) => y + b.clone().unsqueeze_dim(0),
+        None => y,
+    }
+}
+
+/// The MLPs ψ and φ of a [`MessagePassing`] layer as the fast form needs them: a first
+/// affine layer, a nonlinear middle, and a last affine layer, `last(middle(first(x)))`.
+/// The plain [`Mlp`] and the equivariant [`crate::sym_mp_vin::SymMlp`] implement it, so both
+/// planners run the same fast message passing.
+pub trait EdgeMlp: Module + core::fmt::Debug {
+    /// The first layer's weight `[d_in, hidden]` and bias.
+    fn first(&self) -> Affine;
+    /// From the first layer's output to the input of the last layer.
+    fn middle(&self, pre: Tensor<2>) -> Tensor<2>;
+    /// The last layer's weight `[hidden, d_out]` and bias.
+    fn last(&self) -> Affine;
 
     /// `[rows, d_in] → [rows, d_out]`.
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.l3.forward(self.middle(self.l1.forward(x)))
+        apply_affine(self.middle(apply_affine(x, &self.first())), &self.last())
+    }
+}
+
+impl EdgeMlp for Mlp {
+    fn first(&self) -> Affine {
+        (self.l1.weight.val(), self.l1.bias.as_ref().map(|b| b.val()))
     }
 
-    /// From the first linear layer's output to the input of the last linear layer.
     fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
         let h = relu(batch_norm_rows(&self.n1, pre));
         relu(batch_norm_rows(&self.n2, self.l2.forward(h)))
     }
 
-    /// The first layer's bias added to `pre`.
-    fn add_l1_bias(&self, pre: Tensor<2>) -> Tensor<2> {
-        match &self.l1.bias {
-            Some(b) => pre + b.val().unsqueeze_dim(0),
-            None => pre,
-        }
+    fn last(&self) -> Affine {
+        (self.l3.weight.val(), self.l3.bias.as_ref().map(|b| b.val()))
     }
 }
 
 /// A message-passing layer with MLPs ψ (messages) and φ (update).
 #[derive(Module, Debug)]
-pub struct MessagePassing {
-    psi: Mlp,
-    phi: Mlp,
+pub struct MessagePassing<M: EdgeMlp = Mlp> {
+    psi: M,
+    phi: M,
     d_input: usize,
     absolute: bool,
     #[module(skip)]
@@ -161,28 +187,53 @@ pub struct MessagePassing {
 impl MessagePassingConfig {
     /// Builds the layer (Xavier-uniform weights, as SPEC §6).
     pub fn init(&self, device: &Device) -> MessagePassing {
-        let pos = match self.positions {
-            PositionMode::Relative => 2,
-            PositionMode::Absolute => 4,
-        };
-        MessagePassing {
-            psi: Mlp::new(pos + 2 * self.d_input, self.hidden, self.d_input, device),
-            phi: Mlp::new(2 * self.d_input, self.hidden, self.d_output, device),
-            d_input: self.d_input,
-            absolute: self.positions == PositionMode::Absolute,
-            aggregation: self.aggregation,
+        let pos = 2 * self.positions.fields();
+        MessagePassing::from_mlps(
+            Mlp::new(pos + 2 * self.d_input, self.hidden, self.d_input, device),
+            Mlp::new(2 * self.d_input, self.hidden, self.d_output, device),
+            self.d_input,
+            self.positions,
+            self.aggregation,
+        )
+    }
+}
+
+impl PositionMode {
+    /// How many 2-d position vectors each message sees: `p_j − p_i`, or `p_i` and `p_j`.
+    pub fn fields(self) -> usize {
+        match self {
+            Self::Relative => 1,
+            Self::Absolute => 2,
         }
     }
 }
 
-impl MessagePassing {
+impl<M: EdgeMlp> MessagePassing<M> {
+    /// A layer from its MLPs: ψ on `[positions, f_i, f_j]` (positions first, as
+    /// [`PositionMode::fields`] says), φ on `[f_i, m_i]`; `d_input` is the width of `f`.
+    pub fn from_mlps(
+        psi: M,
+        phi: M,
+        d_input: usize,
+        positions: PositionMode,
+        aggregation: Aggregation,
+    ) -> Self {
+        Self {
+            psi,
+            phi,
+            d_input,
+            absolute: positions == PositionMode::Absolute,
+            aggregation,
+        }
+    }
+
     /// The fast exact form.
     ///
     /// # Shapes
     /// - features: `[num_nodes, d_input]`
     /// - returns: `[num_nodes, d_output]`
     pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>) -> Tensor<2> {
-        let w = self.psi.l1.weight.val(); // rows: positions, f_i, f_j
+        let (w, b1) = self.psi.first(); // rows: positions, f_i, f_j
         let d = self.d_input;
         let pos = w.dims()[0] - 2 * d;
         // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
@@ -195,19 +246,20 @@ impl MessagePassing {
             let q = rows_matmul(p, &w, 0..pos);
             (q.clone().neg(), q)
         };
-        let u = self
-            .psi
-            .add_l1_bias(rows_matmul(features.clone(), &w, pos..pos + d) + p_dst);
+        let mut u = rows_matmul(features.clone(), &w, pos..pos + d) + p_dst;
+        if let Some(b) = b1 {
+            u = u + b.unsqueeze_dim(0);
+        }
         let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
         let pre = u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone());
         let h = self.psi.middle(pre); // [E, hidden]
-        let l3 = &self.psi.l3;
+        let (w_last, b_last) = self.psi.last();
         let messages = match self.aggregation {
-            Aggregation::Max => batch.segment_max(l3.forward(h)),
+            Aggregation::Max => batch.segment_max(apply_affine(h, &(w_last, b_last))),
             Aggregation::Sum | Aggregation::Mean => {
-                let mut m = batch.scatter_sum(h).matmul(l3.weight.val());
-                if let Some(bias) = &l3.bias {
-                    m = m + batch.degree.clone().matmul(bias.val().unsqueeze_dim(0));
+                let mut m = batch.scatter_sum(h).matmul(w_last);
+                if let Some(bias) = b_last {
+                    m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
                 }
                 if self.aggregation == Aggregation::Mean {
                     m = m / batch.degree.clone();
@@ -216,11 +268,14 @@ impl MessagePassing {
             }
         };
         // φ's first layer on [f_i, m_i] without the concatenation.
-        let v = self.phi.l1.weight.val();
-        let pre = rows_matmul(features, &v, 0..d) + rows_matmul(messages, &v, d..2 * d);
-        self.phi
-            .l3
-            .forward(self.phi.middle(self.phi.add_l1_bias(pre)))
+        let (v, b1) = self.phi.first();
+        let rows = v.dims()[0];
+        let pre = rows_matmul(features, &v, 0..d) + rows_matmul(messages, &v, d..rows);
+        let pre = match b1 {
+            Some(b) => pre + b.unsqueeze_dim(0),
+            None => pre,
+        };
+        apply_affine(self.phi.middle(pre), &self.phi.last())
     }
 
     /// The plain per-edge form: the oracle for [`MessagePassing::forward`].

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::batch::GraphBatch;
 use crate::gnn::{GnnKind, GnnVin, GnnVinConfig};
 use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
+use crate::sym_mp_vin::{SymMpVin, SymMpVinConfig};
 use crate::train::action_fields;
 use crate::value_iteration::PlannerOutput;
 use crate::vin::{Vin, VinConfig};
@@ -28,6 +29,8 @@ pub enum PlannerConfig {
     GnnVin(GnnVinConfig),
     /// VIN on grids.
     Vin(VinConfig),
+    /// Sym-MP-VIN (R²⋊G or G).
+    SymMpVin(SymMpVinConfig),
 }
 
 /// A planner.
@@ -41,16 +44,26 @@ pub enum Planner {
     GnnVin(GnnVin),
     /// VIN.
     Vin(Vin),
+    /// Sym-MP-VIN.
+    SymMpVin(SymMpVin),
 }
 
 impl PlannerConfig {
     /// Builds the planner with fresh weights.
-    pub fn init(&self, device: &Device) -> Planner {
-        match self {
+    ///
+    /// # Errors
+    /// [`Error::Input`] when an equivariant configuration has no valid field types (a
+    /// discrete head on a group whose rotation order is not a multiple of 4).
+    pub fn init(&self, device: &Device) -> Result<Planner> {
+        Ok(match self {
             Self::MpVin(c) => Planner::MpVin(c.init(device)),
             Self::GnnVin(c) => Planner::GnnVin(c.init(device)),
             Self::Vin(c) => Planner::Vin(c.init(device)),
-        }
+            Self::SymMpVin(c) => Planner::SymMpVin(
+                c.init(device)
+                    .map_err(|e| Error::Input(format!("sym-mp-vin {}: {e}", c.group)))?,
+            ),
+        })
     }
 
     /// The model's name on the command line.
@@ -60,6 +73,7 @@ impl PlannerConfig {
             Self::GnnVin(c) if c.kind == GnnKind::Gcn => "gcn-vin",
             Self::GnnVin(_) => "gat-vin",
             Self::Vin(_) => "vin",
+            Self::SymMpVin(_) => "sym-mp-vin",
         }
     }
 
@@ -69,6 +83,7 @@ impl PlannerConfig {
             Self::MpVin(c) => c.head,
             Self::GnnVin(c) => c.head,
             Self::Vin(_) => PolicyHead::Discrete,
+            Self::SymMpVin(c) => c.head,
         }
     }
 
@@ -78,6 +93,17 @@ impl PlannerConfig {
             Self::MpVin(c) => c.k,
             Self::GnnVin(c) => c.k,
             Self::Vin(c) => c.k,
+            Self::SymMpVin(c) => c.k,
+        }
+    }
+
+    /// Sets the value-iteration steps K.
+    pub fn set_k(&mut self, k: usize) {
+        match self {
+            Self::MpVin(c) => c.k = k,
+            Self::GnnVin(c) => c.k = k,
+            Self::Vin(c) => c.k = k,
+            Self::SymMpVin(c) => c.k = k,
         }
     }
 
@@ -152,9 +178,12 @@ impl PlannerConfig {
         let refs: Vec<&Sample> = inputs.iter().collect();
         let batch = GraphBatch::new(&refs, device);
         let out = model.valid().forward(&batch);
+        // One value per node: V itself, or for an equivariant planner the max over V's group
+        // channels (invariant).
         let cell_values = out
             .values
             .clone()
+            .max_dim(1)
             .into_data()
             .try_to_vec::<f32>()
             .expect("f32 output");
@@ -183,14 +212,16 @@ impl Planner {
             Self::MpVin(m) => m.forward(batch),
             Self::GnnVin(m) => m.forward(batch),
             Self::Vin(m) => m.forward(batch),
+            Self::SymMpVin(m) => m.forward(batch),
         }
     }
 
-    /// Plans with MP-VIN's per-edge reference message passing (the other planners have a
+    /// Plans with MP-VIN's (or Sym-MP-VIN's) per-edge reference message passing (the other planners have a
     /// single form and run [`Planner::forward`]).
     pub fn forward_reference(&self, batch: &GraphBatch) -> PlannerOutput {
         match self {
             Self::MpVin(m) => m.forward_reference(batch),
+            Self::SymMpVin(m) => m.forward_reference(batch),
             _ => self.forward(batch),
         }
     }

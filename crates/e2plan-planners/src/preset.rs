@@ -3,16 +3,19 @@
 //! - `paper`: the paper's widths (SPEC §5.2, §5.4, §5.5) and recipe (SPEC §6), 30 epochs.
 //! - `cpu`: for a 2-core CPU. MP-VIN gets narrower latents and MLPs (l_h 32, l_q 16,
 //!   mp_h = mp_q 64; same K 20 and recipe), 10 epochs. GCN-VIN, GAT-VIN and VIN are already
-//!   small and keep the paper's widths; only the epochs drop to 10.
+//!   small and keep the paper's widths; only the epochs drop to 10. Sym-MP-VIN takes
+//!   MP-VIN's plain widths and turns each into `int(w / √|G|) + 1` regular fields.
 
 use crate::batch::Aggregation;
 use crate::gnn::{GnnKind, GnnVinConfig};
 use crate::message_passing::PositionMode;
 use crate::mp_vin::{MpVinConfig, PolicyHead};
 use crate::planner::PlannerConfig;
+use crate::sym_mp_vin::SymMpVinConfig;
 use crate::train::OptimizerSettings;
 use crate::vin::VinConfig;
 use crate::{Error, Result};
+use e2plan_symmetry::Group;
 
 /// What a user asks for.
 #[derive(Clone, Debug)]
@@ -27,10 +30,12 @@ pub struct ModelChoice {
     pub aggregation: Aggregation,
     /// For VIN: the grid side, and whether the data are graphs to discretise.
     pub grid: Option<(usize, bool)>,
+    /// For the equivariant models: the group.
+    pub group: Option<Group>,
 }
 
 /// The models `e2plan train --model` accepts.
-pub const MODELS: [&str; 4] = ["mp-vin", "gcn-vin", "gat-vin", "vin"];
+pub const MODELS: [&str; 5] = ["mp-vin", "gcn-vin", "gat-vin", "vin", "sym-mp-vin"];
 
 /// A preset's planner, optimizer settings and epoch count.
 ///
@@ -61,21 +66,41 @@ pub fn preset(
                     )));
                 }
             };
-            let c = MpVinConfig::new(positions, choice.head).with_aggregation(choice.aggregation);
-            let c = if paper {
-                c.with_l_h(150)
-                    .with_l_q(40)
-                    .with_mp_h(256)
-                    .with_mp_q(256)
-                    .with_k(20)
-            } else {
-                c.with_l_h(32)
-                    .with_l_q(16)
-                    .with_mp_h(64)
-                    .with_mp_q(64)
-                    .with_k(20)
+            let [l_h, l_q, mp_h, mp_q, k] = mp_widths(paper);
+            PlannerConfig::MpVin(
+                MpVinConfig::new(positions, choice.head)
+                    .with_aggregation(choice.aggregation)
+                    .with_l_h(l_h)
+                    .with_l_q(l_q)
+                    .with_mp_h(mp_h)
+                    .with_mp_q(mp_q)
+                    .with_k(k),
+            )
+        }
+        "sym-mp-vin" => {
+            let positions = match choice.variant.as_str() {
+                "r2" => PositionMode::Relative,
+                "g" => PositionMode::Absolute,
+                other => {
+                    return Err(Error::Input(format!(
+                        "expected the Sym-MP-VIN variant r2 (R²⋊G) or g, found {other}"
+                    )));
+                }
             };
-            PlannerConfig::MpVin(c)
+            let group = choice.group.ok_or_else(|| {
+                Error::Input("sym-mp-vin expected a group (c4, d4, c8, d8, …), found none".into())
+            })?;
+            let [l_h, l_q, mp_h, mp_q, k] = mp_widths(paper);
+            let c = SymMpVinConfig::new(group, positions, choice.head)
+                .with_aggregation(choice.aggregation)
+                .with_l_h(l_h)
+                .with_l_q(l_q)
+                .with_mp_h(mp_h)
+                .with_mp_q(mp_q)
+                .with_k(k);
+            c.types()
+                .map_err(|e| Error::Input(format!("sym-mp-vin {group}: {e}")))?;
+            PlannerConfig::SymMpVin(c)
         }
         "gcn-vin" | "gat-vin" => {
             let kind = if choice.model == "gcn-vin" {
@@ -110,4 +135,14 @@ pub fn preset(
         }
     };
     Ok((planner, OptimizerSettings::paper(), epochs))
+}
+
+/// `[l_h, l_q, mp_h, mp_q, K]` of MP-VIN and Sym-MP-VIN (whose widths are the plain ones,
+/// converted to regular fields).
+fn mp_widths(paper: bool) -> [usize; 5] {
+    if paper {
+        [150, 40, 256, 256, 20]
+    } else {
+        [32, 16, 64, 64, 20]
+    }
 }

@@ -102,7 +102,7 @@ pub fn load_weights(config: &PlannerConfig, path: &Path, device: &Device) -> Res
     if !path.is_file() {
         return Err(io_err(path, "expected a checkpoint", "no such file"));
     }
-    let mut model = config.init(device);
+    let mut model = config.init(device)?;
     let mut store = SafetensorsStore::from_file(path);
     model
         .load_from(&mut store)
@@ -217,7 +217,7 @@ impl Run {
                 s,
             ),
             None => (
-                cfg.planner.init(&device),
+                cfg.planner.init(&device)?,
                 RunState {
                     epochs_done: 0,
                     best_val_success: -1.0,

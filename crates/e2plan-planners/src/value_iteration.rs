@@ -42,29 +42,50 @@ impl Stage {
     }
 }
 
-/// The values and policy output of one value-iteration run.
+/// The quantities of one value-iteration run (channels in dimension 1).
 pub struct PlannerOutput<const D: usize = 2> {
-    /// `V = max_c Q` after the last iteration (one channel).
+    /// `R`, the reward.
+    pub reward: Tensor<D>,
+    /// `V`, the pooled last `Q` (one channel; for equivariant planners one group field).
     pub values: Tensor<D>,
+    /// The last `Q`.
+    pub q: Tensor<D>,
     /// The policy head's output.
     pub actions: Tensor<D>,
 }
 
-/// Runs `K` steps of value iteration with the given layers.
+/// Runs `K` steps of value iteration with the given layers, `V = max_c Q`.
 pub fn value_iteration<const D: usize>(
     k: usize,
     input: Tensor<D>,
+    layer: impl FnMut(Stage, Tensor<D>) -> Tensor<D>,
+) -> PlannerOutput<D> {
+    value_iteration_pooled(k, input, layer, |q| q.max_dim(1))
+}
+
+/// [`value_iteration`] with another pooling `V = pool(Q)` (for equivariant planners: the
+/// max over `Q`'s field copies, keeping the group channels). `V` starts at zero, shaped as
+/// `R`.
+pub fn value_iteration_pooled<const D: usize>(
+    k: usize,
+    input: Tensor<D>,
     mut layer: impl FnMut(Stage, Tensor<D>) -> Tensor<D>,
+    pool: impl Fn(Tensor<D>) -> Tensor<D>,
 ) -> PlannerOutput<D> {
     let h = layer(Stage::Embed, input);
     let r = layer(Stage::Reward, h);
     let mut v = r.zeros_like();
     for _ in 1..k {
         let q = layer(Stage::Q, Tensor::cat(vec![r.clone(), v], 1));
-        v = q.max_dim(1);
+        v = pool(q);
     }
-    let q = layer(Stage::Q, Tensor::cat(vec![r, v], 1));
-    let values = q.clone().max_dim(1);
-    let actions = layer(Stage::Policy, q);
-    PlannerOutput { values, actions }
+    let q = layer(Stage::Q, Tensor::cat(vec![r.clone(), v], 1));
+    let values = pool(q.clone());
+    let actions = layer(Stage::Policy, q.clone());
+    PlannerOutput {
+        reward: r,
+        values,
+        q,
+        actions,
+    }
 }

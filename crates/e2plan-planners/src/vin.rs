@@ -111,7 +111,9 @@ impl Vin {
             t.permute([0, 2, 3, 1]).reshape([graphs * m * m, c])
         };
         PlannerOutput {
+            reward: per_node(out.reward),
             values: per_node(out.values),
+            q: per_node(out.q),
             actions: per_node(out.actions),
         }
     }

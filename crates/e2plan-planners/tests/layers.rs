@@ -189,8 +189,9 @@ fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
             head: PolicyHead::Continuous,
             aggregation: Aggregation::Sum,
             grid: None,
+            group: None,
         };
         let (cfg, _, _) = preset("paper", &choice).unwrap();
-        assert_eq!(cfg.init(&device).num_parameters(), want, "{model}");
+        assert_eq!(cfg.init(&device).unwrap().num_parameters(), want, "{model}");
     }
 }

@@ -179,7 +179,7 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_the_model() {
 }
 
 #[test]
-fn every_baseline_learns_on_small_graphs() {
+fn every_baseline_and_sym_mp_vin_learn_on_small_graphs() {
     use e2plan_planners::{GnnKind, GnnVinConfig, PlannerConfig, VinConfig};
     let device = Device::flex().autodiff();
     device.seed(2);
@@ -201,6 +201,18 @@ fn every_baseline_learns_on_small_graphs() {
     )
     .unwrap();
     let planners = [
+        PlannerConfig::SymMpVin(
+            e2plan_planners::SymMpVinConfig::new(
+                "d4".parse().unwrap(),
+                PositionMode::Relative,
+                PolicyHead::Continuous,
+            )
+            .with_l_h(8)
+            .with_l_q(6)
+            .with_mp_h(16)
+            .with_mp_q(16)
+            .with_k(6),
+        ),
         PlannerConfig::GnnVin(
             GnnVinConfig::new(GnnKind::Gcn, PolicyHead::Continuous)
                 .with_l_h(16)
@@ -228,7 +240,7 @@ fn every_baseline_learns_on_small_graphs() {
             batch_size: 8,
             ..OptimizerSettings::paper()
         };
-        let mut trainer = Trainer::new(config.init(&device), settings, config.head());
+        let mut trainer = Trainer::new(config.init(&device).unwrap(), settings, config.head());
         let first = trainer.epoch(&train, 0, 0, &device);
         let mut last = first;
         for e in 1..12 {

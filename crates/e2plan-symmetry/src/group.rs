@@ -245,6 +245,20 @@ impl FromStr for Group {
     }
 }
 
+/// Serialised by name (`"D8"`), as written and parsed by `Display` / `FromStr`.
+impl serde::Serialize for Group {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Group {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(deserializer)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 impl fmt::Display for Element {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match (self.rotation, self.flip) {
@@ -543,6 +557,13 @@ mod tests {
         assert!("x4".parse::<Group>().is_err());
         assert!("c0".parse::<Group>().is_err());
         assert!("d".parse::<Group>().is_err());
+        let d8 = Group::dihedral(8).unwrap();
+        assert_eq!(serde_json::to_string(&d8).unwrap(), "\"D8\"");
+        assert_eq!(serde_json::from_str::<Group>("\"d8\"").unwrap(), d8);
+        let err = serde_json::from_str::<Group>("\"q8\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("expected a group name"), "{err}");
         assert_eq!(Group::dihedral(8).unwrap().to_string(), "D8");
     }
 }

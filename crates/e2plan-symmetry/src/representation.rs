@@ -177,6 +177,33 @@ impl Representation {
         })
     }
 
+    /// How the group acts on the 4 grid actions in the 4abs-cc order (`N, W, S, E`, SPEC
+    /// §2.1): the quotient by `⟨r^4⟩` (index 4) for `C_N` and by `⟨r^4, f⟩` for `D_N`, so the
+    /// rotation `r` shifts action `a` to `a + 1 mod 4`, and `f` (which flips the column
+    /// coordinate) swaps W and E. For C4 this is the regular representation and for D4 the
+    /// geometric action on the four moves; for C8 and D8 the 45° rotation acts as a quarter
+    /// turn of the actions (the structure of the quotient, not a geometric rotation — a 45°
+    /// move is not one of the four).
+    ///
+    /// # Errors
+    /// [`SymmetryError::InvalidRepresentation`] when `N` is not a multiple of 4.
+    pub fn grid_actions(group: Group) -> Result<Self, SymmetryError> {
+        let n = group.rotation_order();
+        if !n.is_multiple_of(4) {
+            return Err(SymmetryError::InvalidRepresentation(format!(
+                "4 grid actions need a group whose rotation order is a multiple of 4 (C4, D4, \
+                 C8, D8, …), found {group}"
+            )));
+        }
+        let mut generators = vec![group.rotation(4 % n)];
+        if group.is_dihedral() {
+            generators.push(group.reflection(0)?);
+        }
+        let rep = Self::quotient(&crate::Subgroup::generated_by(group, &generators));
+        debug_assert_eq!(rep.dim(), 4);
+        Ok(rep)
+    }
+
     /// The direct sum `ρ_1 ⊕ … ⊕ ρ_n` (block-diagonal matrices).
     ///
     /// # Errors
@@ -458,5 +485,57 @@ mod tests {
         let mixed =
             Representation::direct_sum(&[Representation::trivial(c4), Representation::trivial(d4)]);
         assert!(matches!(mixed, Err(SymmetryError::GroupMismatch { .. })));
+    }
+
+    /// The action permutation of `ρ(g)`: `perm[a]` is the action that `a` becomes.
+    fn permutation(m: &DMatrix<f64>) -> Vec<usize> {
+        (0..m.ncols())
+            .map(|a| (0..m.nrows()).find(|&b| m[(b, a)] == 1.0).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn grid_actions_turn_with_the_rotation_and_flip_with_the_reflection() {
+        // The moves of SPEC §2.1 in (Δrow, Δcol).
+        let moves = [[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]];
+        for name in ["c4", "d4", "c8", "d8", "c12", "d16"] {
+            let g: Group = name.parse().unwrap();
+            let rep = Representation::grid_actions(g).unwrap();
+            assert_eq!(rep.dim(), 4, "{name}");
+            assert!(rep.is_permutation());
+            assert_eq!(
+                permutation(rep.matrix(g.rotation(1))),
+                [1, 2, 3, 0],
+                "{name}"
+            );
+            if g.is_dihedral() {
+                // f: (row, col) ↦ (row, −col) keeps N and S and swaps W and E.
+                let f = g.reflection(0).unwrap();
+                assert_eq!(permutation(rep.matrix(f)), [0, 3, 2, 1], "{name}");
+            }
+            // For the 90° groups the permutation is the geometric action on the moves.
+            if g.rotation_order() == 4 {
+                for e in g.elements() {
+                    let perm = permutation(rep.matrix(e));
+                    for (a, m) in moves.iter().enumerate() {
+                        let turned = g.act(e, *m);
+                        assert_eq!(turned, moves[perm[a]], "{name}: {e} on action {a}");
+                    }
+                }
+            }
+        }
+        // For C4 it is the regular representation itself.
+        let c4: Group = "c4".parse().unwrap();
+        let (actions, regular) = (
+            Representation::grid_actions(c4).unwrap(),
+            Representation::regular(c4),
+        );
+        for e in c4.elements() {
+            assert_eq!(actions.matrix(e), regular.matrix(e));
+        }
+        for name in ["c3", "d6", "c2"] {
+            let g: Group = name.parse().unwrap();
+            assert!(Representation::grid_actions(g).is_err(), "{name}");
+        }
     }
 }

@@ -21,6 +21,8 @@ pub enum Purpose {
     Batching = 5,
     /// Grid-expert tie-breaks of graphs discretised for the grid baselines.
     Discretise = 6,
+    /// Centres and translations of the equivariance checker.
+    EquivarianceCheck = 7,
 }
 
 /// The stream for `(seed, purpose, a, b)`; `a` and `b` are e.g. split and item index.

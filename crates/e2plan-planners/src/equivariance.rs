@@ -1,0 +1,450 @@
+//! The equivariance checker (SPEC §8): for every element `g` of a finite group, transform
+//! the input graph, run the planner, and compare with the transformed output.
+//!
+//! * Positions: `p ↦ R(g)(p − c) + c + t`, with `c = t = 0` for absolute-position planners
+//!   (rotations about the origin) and a random centre `c` for relative-position (R²)
+//!   planners; goal and obstacle features are trivial; the edge list is unchanged (a kNN
+//!   graph is E(2)-invariant).
+//! * Outputs: `R`, `V`, `Q` by their field types and the action by the standard
+//!   representation (continuous) or the 4-action permutation (discrete). A plain planner's
+//!   channels are claimed invariant (trivial), so the checker shows where it is not
+//!   equivariant.
+//! * R² planners are also shifted by random translations (`g = e`, `t ≠ 0`), and continuous
+//!   heads are swept over angles outside the group, comparing the actions (rotated by the
+//!   angle) and the invariant node values — how far a finite `G` is from O(2).
+//!
+//! Errors are the maximum absolute difference and that maximum divided by the largest
+//! entry of the expected output, per quantity; a check's error is its worst quantity's.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use e2plan_symmetry::{Element, FieldType, Group, Representation};
+use e2plan_worlds::Sample;
+use e2plan_worlds::seed::{Purpose, stream};
+use rand::Rng;
+use serde::Serialize;
+
+use crate::batch::GraphBatch;
+use crate::message_passing::PositionMode;
+use crate::mp_vin::PolicyHead;
+use crate::planner::{Planner, PlannerConfig};
+use crate::{Error, Result};
+
+/// Batch statistics (training) or running statistics (evaluation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// Training mode: batch normalisation on the batch's statistics.
+    Train,
+    /// Evaluation mode: running statistics.
+    Eval,
+}
+
+/// What the checker does besides the group elements.
+#[derive(Clone, Debug)]
+pub struct CheckOptions {
+    /// Random translations for relative-position planners.
+    pub translations: usize,
+    /// Angles (degrees) of the continuous sweep; empty for none.
+    pub angles: Vec<f64>,
+    /// Seed of the random centres and translations.
+    pub seed: u64,
+    /// Run the per-edge reference message passing instead of the fast form.
+    pub reference: bool,
+}
+
+impl Default for CheckOptions {
+    fn default() -> Self {
+        Self {
+            translations: 3,
+            angles: (0..12).map(|k| 7.5 + 30.0 * k as f64).collect(),
+            seed: 0,
+            reference: false,
+        }
+    }
+}
+
+/// What was compared.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum Transform {
+    /// A group element about the centre.
+    Element {
+        /// The element, as `r^k f`.
+        element: String,
+    },
+    /// A translation of every position.
+    Translation {
+        /// The shift.
+        shift: [f64; 2],
+    },
+    /// A rotation by an angle outside the group (continuous heads).
+    Angle {
+        /// Degrees.
+        degrees: f64,
+    },
+}
+
+/// One comparison.
+#[derive(Clone, Debug, Serialize)]
+pub struct Check {
+    /// The transformation.
+    pub transform: Transform,
+    /// Largest absolute difference over the compared quantities.
+    pub max_abs: f64,
+    /// Largest relative difference over the compared quantities.
+    pub max_rel: f64,
+    /// The quantity with the largest relative difference.
+    pub worst_quantity: &'static str,
+}
+
+/// The checker's findings.
+#[derive(Clone, Debug, Serialize)]
+pub struct EquivarianceReport {
+    /// The planner (`mp-vin`, `sym-mp-vin`, …).
+    pub model: String,
+    /// The group checked.
+    pub group: Group,
+    /// Training or evaluation mode.
+    pub mode: Mode,
+    /// One check per group element, translation and angle.
+    pub checks: Vec<Check>,
+}
+
+impl EquivarianceReport {
+    /// The group-element and translation checks (those exact equivariance must pass).
+    pub fn exact(&self) -> impl Iterator<Item = &Check> {
+        self.checks
+            .iter()
+            .filter(|c| !matches!(c.transform, Transform::Angle { .. }))
+    }
+
+    /// The exact check with the largest relative error.
+    pub fn worst(&self) -> Option<&Check> {
+        self.exact().max_by(|a, b| a.max_rel.total_cmp(&b.max_rel))
+    }
+
+    /// Whether every group element and translation is within `tolerance` (relative).
+    pub fn passes(&self, tolerance: f64) -> bool {
+        self.exact().all(|c| c.max_rel <= tolerance)
+    }
+}
+
+/// How each output transforms.
+struct OutputTypes {
+    reward: FieldType,
+    values: FieldType,
+    q: FieldType,
+    actions: FieldType,
+}
+
+fn output_types(config: &PlannerConfig, group: Group) -> Result<(OutputTypes, bool)> {
+    let trivial = |n| FieldType::repeated(&Representation::trivial(group), n);
+    let action = |head: PolicyHead| -> Result<FieldType> {
+        let rep = match head {
+            PolicyHead::Continuous => Representation::standard(group),
+            PolicyHead::Discrete => Representation::grid_actions(group)
+                .map_err(|e| Error::Input(format!("check-equivariance: {e}")))?,
+        };
+        Ok(FieldType::repeated(&rep, 1))
+    };
+    Ok(match config {
+        PlannerConfig::SymMpVin(c) => {
+            if c.group != group {
+                return Err(Error::Input(format!(
+                    "check-equivariance: expected the planner's own group {}, found {group} (a Sym-MP-VIN is checked under its group)",
+                    c.group
+                )));
+            }
+            let t = c
+                .types()
+                .map_err(|e| Error::Input(format!("check-equivariance: {e}")))?;
+            (
+                OutputTypes {
+                    reward: t.value.clone(),
+                    values: t.value,
+                    q: t.q,
+                    actions: t.action,
+                },
+                c.positions == PositionMode::Relative,
+            )
+        }
+        PlannerConfig::MpVin(c) => (
+            OutputTypes {
+                reward: trivial(1),
+                values: trivial(1),
+                q: trivial(c.l_q),
+                actions: action(c.head)?,
+            },
+            c.positions == PositionMode::Relative,
+        ),
+        PlannerConfig::GnnVin(c) => (
+            OutputTypes {
+                reward: trivial(1),
+                values: trivial(1),
+                q: trivial(c.l_q),
+                actions: action(c.head)?,
+            },
+            false,
+        ),
+        PlannerConfig::Vin(_) => {
+            return Err(Error::Input(
+                "check-equivariance expected a graph planner (mp-vin, sym-mp-vin, gcn-vin, gat-vin), found vin (a grid planner: its inputs cannot be rotated off the grid)".into(),
+            ));
+        }
+    })
+}
+
+/// The outputs of one forward pass, on the host.
+struct Outputs {
+    reward: Vec<f32>,
+    values: Vec<f32>,
+    q: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+fn host(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().expect("f32 output")
+}
+
+/// A rigid motion of the plane, `p ↦ M (p − c) + c + t`.
+#[derive(Clone, Copy)]
+struct Motion {
+    matrix: [[f64; 2]; 2],
+    centre: [f64; 2],
+    shift: [f64; 2],
+}
+
+impl Motion {
+    fn apply(&self, p: [f64; 2]) -> [f64; 2] {
+        let (m, c) = (self.matrix, self.centre);
+        let d = [p[0] - c[0], p[1] - c[1]];
+        [
+            m[0][0] * d[0] + m[0][1] * d[1] + c[0] + self.shift[0],
+            m[1][0] * d[0] + m[1][1] * d[1] + c[1] + self.shift[1],
+        ]
+    }
+}
+
+fn rotation(degrees: f64) -> [[f64; 2]; 2] {
+    let (s, c) = degrees.to_radians().sin_cos();
+    [[c, -s], [s, c]]
+}
+
+/// Checks `model` (built from `config`) on `samples` under every element of `group`.
+///
+/// # Errors
+/// [`Error::Input`] for a grid planner, or a Sym-MP-VIN checked under another group, or a
+/// discrete head with a group that cannot act on 4 actions.
+pub fn check_equivariance(
+    config: &PlannerConfig,
+    model: &Planner,
+    samples: &[Sample],
+    group: Group,
+    mode: Mode,
+    options: &CheckOptions,
+) -> Result<EquivarianceReport> {
+    let (types, relative) = output_types(config, group)?;
+    if samples.is_empty() {
+        return Err(Error::Input(
+            "check-equivariance expected at least one graph, found none".into(),
+        ));
+    }
+    let refs: Vec<&Sample> = samples.iter().collect();
+    let (device, model) = match mode {
+        Mode::Train => {
+            let device = Device::flex().autodiff();
+            let model = model.clone().fork(&device).train();
+            (device, model)
+        }
+        Mode::Eval => (Device::flex(), model.clone().valid()),
+    };
+    let positions: Vec<[f64; 2]> = samples
+        .iter()
+        .flat_map(|s| s.graph().positions().iter())
+        .map(|p| [f64::from(p[0]), f64::from(p[1])])
+        .collect();
+    let run = |motion: Option<Motion>| -> Outputs {
+        let mut batch = GraphBatch::new(&refs, &device);
+        if let Some(m) = motion {
+            let moved: Vec<f32> = positions
+                .iter()
+                .flat_map(|&p| {
+                    let q = m.apply(p);
+                    [q[0] as f32, q[1] as f32]
+                })
+                .collect();
+            batch.positions =
+                Tensor::from_data(TensorData::new(moved, [positions.len(), 2]), &device);
+        }
+        let out = if options.reference {
+            model.forward_reference(&batch)
+        } else {
+            model.forward(&batch)
+        };
+        Outputs {
+            reward: host(out.reward),
+            values: host(out.values),
+            q: host(out.q),
+            actions: host(out.actions),
+        }
+    };
+    let base = run(None);
+    let mut rng = stream(options.seed, Purpose::EquivarianceCheck, 0, 0);
+    let mut point = |scale: f64| {
+        [
+            rng.random_range(-scale..scale),
+            rng.random_range(-scale..scale),
+        ]
+    };
+    let centre = if relative { point(10.0) } else { [0.0, 0.0] };
+    let mut checks = Vec::new();
+    for g in group.elements() {
+        let motion = Motion {
+            matrix: group.matrix(g),
+            centre,
+            shift: [0.0, 0.0],
+        };
+        let moved = run(Some(motion));
+        checks.push(compare_element(&types, g, &base, &moved));
+    }
+    if relative {
+        for _ in 0..options.translations {
+            let shift = point(10.0);
+            let motion = Motion {
+                matrix: [[1.0, 0.0], [0.0, 1.0]],
+                centre: [0.0, 0.0],
+                shift,
+            };
+            let moved = run(Some(motion));
+            let mut check = compare_element(&types, group.identity(), &base, &moved);
+            check.transform = Transform::Translation { shift };
+            checks.push(check);
+        }
+    }
+    if config.head() == PolicyHead::Continuous {
+        for &degrees in &options.angles {
+            let matrix = rotation(degrees);
+            let moved = run(Some(Motion {
+                matrix,
+                centre,
+                shift: [0.0, 0.0],
+            }));
+            checks.push(compare_angle(&types, degrees, matrix, &base, &moved));
+        }
+    }
+    Ok(EquivarianceReport {
+        model: config.name().into(),
+        group,
+        mode,
+        checks,
+    })
+}
+
+/// `(max |a − b|, max |b|)`.
+fn difference(found: &[f32], expected: &[f64]) -> (f64, f64) {
+    found
+        .iter()
+        .zip(expected)
+        .fold((0.0, 0.0), |(d, s), (&f, &e)| {
+            (f64::max(d, (f64::from(f) - e).abs()), f64::max(s, e.abs()))
+        })
+}
+
+/// `ρ(g) x` for every row of `x` (`[rows, dim]`).
+fn transform_rows(t: &FieldType, g: Element, x: &[f32]) -> Vec<f64> {
+    let m = t.matrix(g);
+    let d = t.dim();
+    let mut out = vec![0.0; x.len()];
+    for (row, o) in x.chunks(d).zip(out.chunks_mut(d)) {
+        for (a, oa) in o.iter_mut().enumerate() {
+            *oa = (0..d).map(|c| m[(a, c)] * f64::from(row[c])).sum();
+        }
+    }
+    out
+}
+
+struct Tally {
+    max_abs: f64,
+    max_rel: f64,
+    worst: &'static str,
+}
+
+impl Tally {
+    fn new() -> Self {
+        Self {
+            max_abs: 0.0,
+            max_rel: -1.0,
+            worst: "none",
+        }
+    }
+
+    fn add(&mut self, name: &'static str, found: &[f32], expected: &[f64]) {
+        let (d, scale) = difference(found, expected);
+        let rel = d / scale.max(1e-12);
+        self.max_abs = self.max_abs.max(d);
+        if rel > self.max_rel {
+            self.max_rel = rel;
+            self.worst = name;
+        }
+    }
+
+    fn into_check(self, transform: Transform) -> Check {
+        Check {
+            transform,
+            max_abs: self.max_abs,
+            max_rel: self.max_rel.max(0.0),
+            worst_quantity: self.worst,
+        }
+    }
+}
+
+fn compare_element(types: &OutputTypes, g: Element, base: &Outputs, moved: &Outputs) -> Check {
+    let mut tally = Tally::new();
+    for (name, t, b, m) in [
+        ("R", &types.reward, &base.reward, &moved.reward),
+        ("V", &types.values, &base.values, &moved.values),
+        ("Q", &types.q, &base.q, &moved.q),
+        ("action", &types.actions, &base.actions, &moved.actions),
+    ] {
+        tally.add(name, m, &transform_rows(t, g, b));
+    }
+    tally.into_check(Transform::Element {
+        element: g.to_string(),
+    })
+}
+
+fn compare_angle(
+    types: &OutputTypes,
+    degrees: f64,
+    matrix: [[f64; 2]; 2],
+    base: &Outputs,
+    moved: &Outputs,
+) -> Check {
+    let mut tally = Tally::new();
+    // Node values: the max over V's channels (invariant under any permutation of them).
+    let d = types.values.dim();
+    let node_max = |v: &[f32]| -> Vec<f32> {
+        v.chunks(d)
+            .map(|r| r.iter().copied().fold(f32::MIN, f32::max))
+            .collect()
+    };
+    let expected: Vec<f64> = node_max(&base.values)
+        .iter()
+        .map(|&x| f64::from(x))
+        .collect();
+    tally.add("V", &node_max(&moved.values), &expected);
+    let turned: Vec<f64> = base
+        .actions
+        .chunks(2)
+        .flat_map(|a| {
+            let (x, y) = (f64::from(a[0]), f64::from(a[1]));
+            [
+                matrix[0][0] * x + matrix[0][1] * y,
+                matrix[1][0] * x + matrix[1][1] * y,
+            ]
+        })
+        .collect();
+    tally.add("action", &moved.actions, &turned);
+    tally.into_check(Transform::Angle { degrees })
+}

@@ -1,0 +1,471 @@
+//! Equivariant layers on burn (SPEC §2.2, §5.3), built from the symmetry crate's cached
+//! bases of `Hom_G(ρ_in, ρ_out)`.
+//!
+//! * [`EquivariantLinear`]: a linear map between two [`FieldType`]s that commutes with the
+//!   group, `W ρ_in(g) = ρ_out(g) W`. The learned scalars are basis coefficients; the dense
+//!   weight is assembled from them once per forward call, differentiably. Regular → regular
+//!   blocks are group convolutions `W[g, h] = w(g⁻¹h)`, assembled by one gather from the
+//!   parameter vector; other blocks by one small product of coefficients and basis.
+//! * [`FieldBatchNorm`]: batch normalisation per field (mean and variance over the batch and
+//!   the field's channels, one scale and one shift per field), for permutation fields.
+//! * [`max_over_copies`]: group pooling over field copies, keeping the group channels.
+//! * `export`: the same layers as plain burn [`Linear`] / [`BatchNorm`] for inference.
+//!
+//! Pointwise nonlinearities (ELU, ReLU) commute with permutation representations only, so
+//! [`FieldBatchNorm`] — which every hidden layer goes through before its nonlinearity —
+//! refuses any other field type.
+
+use std::sync::Arc;
+
+use burn::module::{Flag, Module, Param, RunningState};
+use burn::nn::{BatchNorm, BatchNormConfig, Linear};
+use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
+use e2plan_symmetry::{FieldType, Representation, SymmetryError, hom_basis};
+
+use crate::message_passing::BIAS_INIT;
+
+/// Consecutive fields of one representation.
+#[derive(Clone, Debug)]
+struct Run {
+    rep: Representation,
+    count: usize,
+}
+
+impl Run {
+    fn channels(&self) -> usize {
+        self.count * self.rep.dim()
+    }
+}
+
+fn runs(t: &FieldType) -> Vec<Run> {
+    let mut out: Vec<Run> = Vec::new();
+    for f in t.fields() {
+        match out.last_mut() {
+            Some(r) if &r.rep == f => r.count += 1,
+            _ => out.push(Run {
+                rep: f.clone(),
+                count: 1,
+            }),
+        }
+    }
+    out
+}
+
+/// How one (output run, input run) block of the weight is assembled.
+#[derive(Clone, Debug)]
+enum BlockKind {
+    /// Regular → regular: `W[g, h] = w[index(g⁻¹h)]`, indices `[|G|²]`.
+    Convolution { indices: Vec<i64> },
+    /// `Σ_k c_k B_k` with the orthonormal basis `[b, d_out·d_in]` (row-major `B_k[a, c]`).
+    Basis { basis: Vec<f32>, len: usize },
+}
+
+#[derive(Clone, Debug)]
+struct Block {
+    out_run: usize,
+    in_run: usize,
+    kind: BlockKind,
+}
+
+/// The fixed structure of an [`EquivariantLinear`]: which blocks exist and their bases.
+#[derive(Clone, Debug)]
+pub struct LinearLayout {
+    in_type: FieldType,
+    out_type: FieldType,
+    in_runs: Vec<Run>,
+    out_runs: Vec<Run>,
+    blocks: Vec<Block>,
+    /// Per output run: its invariant vectors `[t, d]` (row-major) when `t > 0`.
+    bias: Vec<Option<(Vec<f32>, usize)>>,
+}
+
+/// A `G`-equivariant linear layer between two field types.
+#[derive(Module, Debug)]
+pub struct EquivariantLinear {
+    /// One coefficient tensor `[n_out, n_in, basis]` per non-empty block (for a group
+    /// convolution, `basis = |G|` raw kernel entries).
+    pub weights: Vec<Param<Tensor<3>>>,
+    /// One tensor `[n_out, t]` per output run with `t > 0` invariant directions.
+    pub biases: Vec<Param<Tensor<2>>>,
+    #[module(skip)]
+    layout: Arc<LinearLayout>,
+}
+
+/// Where an equivariant layer cannot be built.
+fn no_map(in_type: &FieldType, out_type: &FieldType) -> SymmetryError {
+    SymmetryError::InvalidRepresentation(format!(
+        "no non-zero equivariant linear map from {} to {}",
+        describe(in_type),
+        describe(out_type)
+    ))
+}
+
+/// `2×trivial + 1×standard`-style summary of a field type.
+pub fn describe(t: &FieldType) -> String {
+    let parts: Vec<String> = runs(t)
+        .iter()
+        .map(|r| format!("{}×{}", r.count, r.rep.name()))
+        .collect();
+    format!("[{}] of {}", parts.join(" + "), t.group())
+}
+
+impl EquivariantLinear {
+    /// A layer from `in_type` to `out_type` with the fan-in normalised initialisation of
+    /// SPEC §6: every coefficient is uniform with variance `1 / E`, where `E` sums
+    /// `n_in · dim Hom(ρ_in, ρ_out) / d_out` over the blocks feeding an output field, so each
+    /// output channel has unit variance for unit-variance independent inputs. Biases start at
+    /// the projection of `0.01 · 1` onto the invariant directions (0.01 on every channel of a
+    /// trivial or regular field, as the plain layers).
+    ///
+    /// # Errors
+    /// [`SymmetryError::GroupMismatch`] for types of different groups;
+    /// [`SymmetryError::InvalidRepresentation`] when no non-zero equivariant map exists.
+    pub fn new(
+        in_type: &FieldType,
+        out_type: &FieldType,
+        device: &Device,
+    ) -> Result<Self, SymmetryError> {
+        if in_type.group() != out_type.group() {
+            return Err(SymmetryError::GroupMismatch {
+                expected: in_type.group(),
+                found: out_type.group(),
+            });
+        }
+        let group = in_type.group();
+        let regular = Representation::regular(group);
+        let (in_runs, out_runs) = (runs(in_type), runs(out_type));
+        let mut blocks = Vec::new();
+        let mut weights = Vec::new();
+        let mut biases = Vec::new();
+        let mut bias_layout = Vec::new();
+        for (o, out) in out_runs.iter().enumerate() {
+            let d_out = out.rep.dim();
+            let mut fan_in = 0.0;
+            let mut pending = Vec::new();
+            for (i, inp) in in_runs.iter().enumerate() {
+                let basis = hom_basis(&inp.rep, &out.rep)?;
+                if basis.is_empty() {
+                    continue;
+                }
+                fan_in += (inp.count * basis.len()) as f64 / d_out as f64;
+                let kind = if inp.rep == regular && out.rep == regular {
+                    let indices = e2plan_symmetry::regular_convolution_indices(group)
+                        .into_iter()
+                        .map(|k| k as i64)
+                        .collect();
+                    BlockKind::Convolution { indices }
+                } else {
+                    let basis_flat = basis
+                        .iter()
+                        .flat_map(|b| {
+                            // nalgebra is column-major: write B[a, c] row by row.
+                            (0..b.nrows())
+                                .flat_map(move |a| (0..b.ncols()).map(move |c| b[(a, c)] as f32))
+                        })
+                        .collect();
+                    BlockKind::Basis {
+                        basis: basis_flat,
+                        len: basis.len(),
+                    }
+                };
+                let len = match &kind {
+                    BlockKind::Convolution { .. } => group.order(),
+                    BlockKind::Basis { len, .. } => *len,
+                };
+                pending.push((i, kind, [out.count, inp.count, len]));
+            }
+            let variance = 1.0 / fan_in.max(f64::MIN_POSITIVE);
+            for (i, kind, shape) in pending {
+                // A group convolution stores raw entries `W = Σ_k w_k P_k` with permutation
+                // matrices of norm √|G|: the orthonormal coefficient is `w_k √|G|`.
+                let var = match kind {
+                    BlockKind::Convolution { .. } => variance / group.order() as f64,
+                    BlockKind::Basis { .. } => variance,
+                };
+                let a = (3.0 * var).sqrt();
+                weights.push(Param::from_tensor(Tensor::random(
+                    shape,
+                    Distribution::Uniform(-a, a),
+                    device,
+                )));
+                blocks.push(Block {
+                    out_run: o,
+                    in_run: i,
+                    kind,
+                });
+            }
+            let invariant = hom_basis(&Representation::trivial(group), &out.rep)?;
+            if invariant.is_empty() {
+                bias_layout.push(None);
+            } else {
+                let vectors: Vec<f32> = invariant
+                    .iter()
+                    .flat_map(|v| v.iter().map(|&x| x as f32).collect::<Vec<_>>())
+                    .collect();
+                // Projection of 0.01·1 onto each orthonormal invariant vector.
+                let init: Vec<f32> = invariant
+                    .iter()
+                    .map(|v| BIAS_INIT * v.iter().sum::<f64>() as f32)
+                    .collect();
+                let t = invariant.len();
+                let data: Vec<f32> = (0..out.count).flat_map(|_| init.clone()).collect();
+                biases.push(Param::from_tensor(Tensor::from_data(
+                    TensorData::new(data, [out.count, t]),
+                    device,
+                )));
+                bias_layout.push(Some((vectors, t)));
+            }
+        }
+        if weights.is_empty() {
+            return Err(no_map(in_type, out_type));
+        }
+        Ok(Self {
+            weights,
+            biases,
+            layout: Arc::new(LinearLayout {
+                in_type: in_type.clone(),
+                out_type: out_type.clone(),
+                in_runs,
+                out_runs,
+                blocks,
+                bias: bias_layout,
+            }),
+        })
+    }
+
+    /// The input field type.
+    pub fn in_type(&self) -> &FieldType {
+        &self.layout.in_type
+    }
+
+    /// The output field type.
+    pub fn out_type(&self) -> &FieldType {
+        &self.layout.out_type
+    }
+
+    fn device(&self) -> Device {
+        self.weights[0].val().device()
+    }
+
+    /// The dense weight `[d_in, d_out]` (burn's layout: `y = x W + b`).
+    pub fn weight(&self) -> Tensor<2> {
+        let layout = &self.layout;
+        let device = self.device();
+        let mut columns = Vec::with_capacity(layout.out_runs.len());
+        for (o, out) in layout.out_runs.iter().enumerate() {
+            let mut rows = Vec::with_capacity(layout.in_runs.len());
+            for (i, inp) in layout.in_runs.iter().enumerate() {
+                let found = layout
+                    .blocks
+                    .iter()
+                    .position(|b| b.out_run == o && b.in_run == i);
+                rows.push(match found {
+                    Some(k) => self.block(k, out, inp, &device),
+                    None => Tensor::zeros([inp.channels(), out.channels()], &device),
+                });
+            }
+            columns.push(cat_or_single(rows, 0));
+        }
+        cat_or_single(columns, 1)
+    }
+
+    /// Block `k` as `[n_in·d_in, n_out·d_out]`.
+    fn block(&self, k: usize, out: &Run, inp: &Run, device: &Device) -> Tensor<2> {
+        let c = self.weights[k].val(); // [n_o, n_i, len]
+        let (n_o, n_i) = (out.count, inp.count);
+        let (d_o, d_i) = (out.rep.dim(), inp.rep.dim());
+        let entries = match &self.layout.blocks[k].kind {
+            BlockKind::Convolution { indices } => {
+                let idx: Tensor<1, Int> =
+                    Tensor::from_data(TensorData::new(indices.clone(), [indices.len()]), device);
+                c.reshape([n_o * n_i, d_o]).select(1, idx)
+            }
+            BlockKind::Basis { basis, len } => {
+                let b: Tensor<2> =
+                    Tensor::from_data(TensorData::new(basis.clone(), [*len, d_o * d_i]), device);
+                c.reshape([n_o * n_i, *len]).matmul(b)
+            }
+        };
+        // [n_o·n_i, d_o·d_i] = W[(o, a), (i, c)] → [(i, c), (o, a)]
+        entries
+            .reshape([n_o, n_i, d_o, d_i])
+            .permute([1, 3, 0, 2])
+            .reshape([n_i * d_i, n_o * d_o])
+    }
+
+    /// The bias `[d_out]`: one learned scalar per invariant direction of each output field.
+    pub fn bias(&self) -> Option<Tensor<1>> {
+        let layout = &self.layout;
+        if self.biases.is_empty() {
+            return None;
+        }
+        let device = self.device();
+        let mut parts = Vec::with_capacity(layout.out_runs.len());
+        let mut next = self.biases.iter();
+        for (out, b) in layout.out_runs.iter().zip(&layout.bias) {
+            parts.push(match b {
+                Some((vectors, t)) => {
+                    let coef = next.next().expect("one parameter per biased run").val();
+                    let v: Tensor<2> = Tensor::from_data(
+                        TensorData::new(vectors.clone(), [*t, out.rep.dim()]),
+                        &device,
+                    );
+                    coef.matmul(v).reshape([out.channels()])
+                }
+                None => Tensor::zeros([out.channels()], &device),
+            });
+        }
+        Some(cat_or_single(parts, 0))
+    }
+
+    /// `[rows, d_in] → [rows, d_out]`.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let y = x.matmul(self.weight());
+        match self.bias() {
+            Some(b) => y + b.unsqueeze_dim(0),
+            None => y,
+        }
+    }
+
+    /// The same map as a plain [`Linear`] (detached weights), for inference.
+    pub fn export(&self) -> Linear {
+        Linear {
+            weight: Param::from_tensor(self.weight().detach()),
+            bias: self.bias().map(|b| Param::from_tensor(b.detach())),
+        }
+    }
+}
+
+fn cat_or_single<const D: usize>(mut parts: Vec<Tensor<D>>, dim: usize) -> Tensor<D> {
+    if parts.len() == 1 {
+        parts.pop().expect("one part")
+    } else {
+        Tensor::cat(parts, dim)
+    }
+}
+
+/// Batch normalisation per field of `n` copies of one permutation representation (SPEC §5.3):
+/// the mean and the (biased) variance are taken over the batch and the field's channels —
+/// both invariant, since the group only permutes those channels — with one scale and one
+/// shift per field. Running statistics as burn's [`BatchNorm`] (momentum 0.1, ε 1e-5).
+#[derive(Module, Debug)]
+pub struct FieldBatchNorm {
+    /// Scale per field `[n]`.
+    pub gamma: Param<Tensor<1>>,
+    /// Shift per field `[n]`.
+    pub beta: Param<Tensor<1>>,
+    /// Training (batch statistics) or evaluation (running statistics).
+    pub training: Param<Flag>,
+    /// Running mean per field.
+    pub running_mean: RunningState<Tensor<1>>,
+    /// Running variance per field.
+    pub running_var: RunningState<Tensor<1>>,
+    /// Channels per field.
+    pub field_dim: usize,
+    /// Weight of the newest batch in the running statistics.
+    pub momentum: f64,
+    /// Added to the variance.
+    pub epsilon: f64,
+}
+
+impl FieldBatchNorm {
+    /// Normalisation for `field_type`.
+    ///
+    /// # Errors
+    /// [`SymmetryError::InvalidRepresentation`] unless the type is `n` copies of one
+    /// permutation representation (trivial, regular, quotient), the only fields a pointwise
+    /// nonlinearity may follow.
+    pub fn new(field_type: &FieldType, device: &Device) -> Result<Self, SymmetryError> {
+        let r = runs(field_type);
+        if r.len() != 1 || !r[0].rep.is_permutation() {
+            return Err(SymmetryError::InvalidRepresentation(format!(
+                "batch normalisation and pointwise nonlinearities need copies of one \
+                 permutation representation (trivial, regular, quotient), found {}",
+                describe(field_type)
+            )));
+        }
+        let n = r[0].count;
+        Ok(Self {
+            gamma: Param::from_tensor(Tensor::ones([n], device)),
+            beta: Param::from_tensor(Tensor::zeros([n], device)),
+            training: Param::from_bool(true),
+            running_mean: RunningState::new(Tensor::zeros([n], device)),
+            running_var: RunningState::new(Tensor::ones([n], device)),
+            field_dim: r[0].rep.dim(),
+            momentum: 0.1,
+            epsilon: 1e-5,
+        })
+    }
+
+    /// `[rows, n·d] → [rows, n·d]`.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let [rows, c] = x.dims();
+        let d = self.field_dim;
+        let n = c / d;
+        if !(x.device().is_autodiff() && self.training.is_enabled()) {
+            let (scale, shift) = self.inference_affine(&x.device());
+            return x * scale.unsqueeze_dim(0) + shift.unsqueeze_dim(0);
+        }
+        let x = x.reshape([rows, n, d]);
+        let mean = x.clone().mean_dim(2).mean_dim(0); // [1, n, 1]
+        let centred = x - mean.clone();
+        let var = centred.clone().square().mean_dim(2).mean_dim(0);
+        let scale =
+            (var.clone() + self.epsilon).sqrt().recip() * self.gamma.val().reshape([1, n, 1]);
+        let out = centred * scale + self.beta.val().reshape([1, n, 1]);
+        let device = out.device();
+        let momentum = self.momentum;
+        let update = |state: &RunningState<Tensor<1>>, batch: Tensor<3>| {
+            let old = state.value_sync().to_device(&device);
+            let batch: Tensor<1> = batch.detach().reshape([n]);
+            state.update((old * (1.0 - momentum) + batch * momentum).detach());
+        };
+        update(&self.running_mean, mean);
+        update(&self.running_var, var);
+        out.reshape([rows, c])
+    }
+
+    /// Per-channel `x · s + t` of evaluation mode.
+    fn inference_affine(&self, device: &Device) -> (Tensor<1>, Tensor<1>) {
+        let mean = self.running_mean.value().to_device(device);
+        let var = self.running_var.value().to_device(device);
+        let scale = (var + self.epsilon).sqrt().recip() * self.gamma.val();
+        let shift = self.beta.val() - mean * scale.clone();
+        (self.per_channel(scale), self.per_channel(shift))
+    }
+
+    /// `[n] → [n·d]`, each field's value on all its channels.
+    fn per_channel(&self, t: Tensor<1>) -> Tensor<1> {
+        let n = t.dims()[0];
+        t.reshape([n, 1])
+            .repeat_dim(1, self.field_dim)
+            .reshape([n * self.field_dim])
+    }
+
+    /// The same normalisation as a plain per-channel [`BatchNorm`] in evaluation mode
+    /// (running statistics, γ and β repeated over each field's channels).
+    pub fn export(&self) -> BatchNorm {
+        let device = self.gamma.val().device();
+        let n = self.gamma.val().dims()[0];
+        let mut bn = BatchNormConfig::new(n * self.field_dim)
+            .with_epsilon(self.epsilon)
+            .with_momentum(self.momentum)
+            .init(&device);
+        let detached = |t: Tensor<1>| self.per_channel(t).detach();
+        bn.gamma = Param::from_tensor(detached(self.gamma.val()));
+        bn.beta = Param::from_tensor(detached(self.beta.val()));
+        bn.running_mean = RunningState::new(detached(self.running_mean.value()));
+        bn.running_var = RunningState::new(detached(self.running_var.value()));
+        bn.valid()
+    }
+}
+
+/// Group pooling over field copies: `[rows, n·d] → [rows, d]`, the channel-wise max over the
+/// `n` fields. Equivariant when all copies carry one permutation representation (they
+/// permute alike), e.g. `V = max over Q's regular fields` keeping the `|G|` group channels.
+pub fn max_over_copies(x: Tensor<2>, field_dim: usize) -> Tensor<2> {
+    let [rows, c] = x.dims();
+    x.reshape([rows, c / field_dim, field_dim])
+        .max_dim(1)
+        .reshape([rows, field_dim])
+}

@@ -1,0 +1,239 @@
+//! Sym-MP-VIN: the equivariant message-passing planner (SPEC §5.3), variants **R²⋊G**
+//! (relative positions only: the paper's method) and **G** (absolute positions, rotations
+//! and reflections about the origin), for any `C_N` / `D_N`.
+//!
+//! The skeleton and the fast message passing are those of the plain MP-VIN; only the
+//! features are typed:
+//!
+//! | quantity | field type |
+//! |---|---|
+//! | relative / absolute position, continuous action | standard |
+//! | goal, obstacle | trivial each |
+//! | latent `h`, message, MLP hidden | `n` × regular |
+//! | `R`, `V` | 1 × regular |
+//! | `Q` | `n_q` × regular |
+//! | 4 discrete actions | [`Representation::grid_actions`] (regular for C4) |
+//!
+//! A plain width `w` becomes `int(w / √|G|) + 1` regular fields (D8: 256 → 65, 150 → 38,
+//! 40 → 11). ψ and φ are `EqLinear → FieldBatchNorm → ELU → EqLinear`; messages are
+//! hidden-width regular fields; φ never sees positions, so R²⋊G is exactly
+//! translation invariant. `V` is the max over `Q`'s copies, keeping the `|G|` group channels.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::tensor::activation::elu;
+use burn::tensor::{Device, Tensor};
+use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
+
+use crate::batch::{Aggregation, GraphBatch};
+use crate::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_copies};
+use crate::message_passing::{Affine, EdgeMlp, MessagePassing, PositionMode};
+use crate::mp_vin::PolicyHead;
+use crate::value_iteration::{PlannerOutput, value_iteration_pooled};
+
+/// `EqLinear → FieldBatchNorm → ELU → EqLinear`.
+#[derive(Module, Debug)]
+pub struct SymMlp {
+    /// First layer, to the hidden regular fields.
+    pub l1: EquivariantLinear,
+    /// Normalisation of the hidden fields.
+    pub norm: FieldBatchNorm,
+    /// Last layer.
+    pub l2: EquivariantLinear,
+}
+
+impl SymMlp {
+    /// An MLP `input → hidden → output`; `hidden` must be copies of a permutation field.
+    ///
+    /// # Errors
+    /// As [`EquivariantLinear::new`] and [`FieldBatchNorm::new`].
+    pub fn new(
+        input: &FieldType,
+        hidden: &FieldType,
+        output: &FieldType,
+        device: &Device,
+    ) -> Result<Self, SymmetryError> {
+        Ok(Self {
+            l1: EquivariantLinear::new(input, hidden, device)?,
+            norm: FieldBatchNorm::new(hidden, device)?,
+            l2: EquivariantLinear::new(hidden, output, device)?,
+        })
+    }
+}
+
+impl EdgeMlp for SymMlp {
+    fn first(&self) -> Affine {
+        (self.l1.weight(), self.l1.bias())
+    }
+
+    fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
+        elu(self.norm.forward(pre), 1.0)
+    }
+
+    fn last(&self) -> Affine {
+        (self.l2.weight(), self.l2.bias())
+    }
+}
+
+/// The number of regular fields replacing a plain width: `int(width / √|G|) + 1`.
+pub fn regular_fields(width: usize, group: Group) -> usize {
+    (width as f64 / (group.order() as f64).sqrt()) as usize + 1
+}
+
+/// An equivariant message-passing layer `in_type → out_type` with `hidden` regular fields in
+/// ψ and φ and as messages.
+///
+/// # Errors
+/// As [`SymMlp::new`].
+pub fn sym_message_passing(
+    in_type: &FieldType,
+    out_type: &FieldType,
+    hidden: usize,
+    positions: PositionMode,
+    aggregation: Aggregation,
+    device: &Device,
+) -> Result<MessagePassing<SymMlp>, SymmetryError> {
+    let group = in_type.group();
+    let pos = FieldType::repeated(&Representation::standard(group), positions.fields());
+    let hidden = FieldType::repeated(&Representation::regular(group), hidden);
+    let psi_in = pos.concat(in_type)?.concat(in_type)?;
+    let psi = SymMlp::new(&psi_in, &hidden, &hidden, device)?;
+    let phi = SymMlp::new(&in_type.concat(&hidden)?, &hidden, out_type, device)?;
+    Ok(MessagePassing::from_mlps(
+        psi,
+        phi,
+        in_type.dim(),
+        positions,
+        aggregation,
+    ))
+}
+
+/// Sym-MP-VIN hyperparameters; the widths are the plain model's (the paper's defaults),
+/// converted to regular fields by [`regular_fields`].
+#[derive(Config, Debug)]
+pub struct SymMpVinConfig {
+    /// The symmetry group `G` (C_N or D_N).
+    pub group: Group,
+    /// Plain latent width `l_h`.
+    #[config(default = 150)]
+    pub l_h: usize,
+    /// Plain Q width `l_q`.
+    #[config(default = 40)]
+    pub l_q: usize,
+    /// Plain hidden width of H, Rw and Π.
+    #[config(default = 256)]
+    pub mp_h: usize,
+    /// Plain hidden width of Qw.
+    #[config(default = 256)]
+    pub mp_q: usize,
+    /// Value-iteration steps K.
+    #[config(default = 20)]
+    pub k: usize,
+    /// Relative (R²⋊G) or absolute (G) positions.
+    pub positions: PositionMode,
+    /// Continuous (one standard field) or discrete (4 grid actions) policy.
+    pub head: PolicyHead,
+    /// Message aggregation of every layer.
+    #[config(default = "Aggregation::Sum")]
+    pub aggregation: Aggregation,
+}
+
+/// The field types of the planner's quantities.
+#[derive(Clone, Debug)]
+pub struct SymTypes {
+    /// Node input: goal, obstacle (trivial each).
+    pub input: FieldType,
+    /// Latent `h`.
+    pub latent: FieldType,
+    /// `R` and `V`: one regular field.
+    pub value: FieldType,
+    /// `Q`.
+    pub q: FieldType,
+    /// The policy output.
+    pub action: FieldType,
+}
+
+impl SymMpVinConfig {
+    /// The field types for this configuration.
+    ///
+    /// # Errors
+    /// [`SymmetryError::InvalidRepresentation`] for a discrete head on a group whose
+    /// rotation order is not a multiple of 4.
+    pub fn types(&self) -> Result<SymTypes, SymmetryError> {
+        let g = self.group;
+        let regular = Representation::regular(g);
+        let action = match self.head {
+            PolicyHead::Continuous => Representation::standard(g),
+            PolicyHead::Discrete => Representation::grid_actions(g)?,
+        };
+        Ok(SymTypes {
+            input: FieldType::repeated(&Representation::trivial(g), 2),
+            latent: FieldType::repeated(&regular, regular_fields(self.l_h, g)),
+            value: FieldType::repeated(&regular, 1),
+            q: FieldType::repeated(&regular, regular_fields(self.l_q, g)),
+            action: FieldType::repeated(&action, 1),
+        })
+    }
+
+    /// Builds the planner.
+    ///
+    /// # Errors
+    /// As [`SymMpVinConfig::types`].
+    pub fn init(&self, device: &Device) -> Result<SymMpVin, SymmetryError> {
+        let t = self.types()?;
+        let g = self.group;
+        let (h, hq) = (regular_fields(self.mp_h, g), regular_fields(self.mp_q, g));
+        let mp = |i: &FieldType, o: &FieldType, hidden| {
+            sym_message_passing(i, o, hidden, self.positions, self.aggregation, device)
+        };
+        Ok(SymMpVin {
+            embed: mp(&t.input, &t.latent, h)?,
+            reward: mp(&t.latent, &t.value, h)?,
+            q: mp(&t.value.concat(&t.value)?, &t.q, hq)?,
+            policy: mp(&t.q, &t.action, h)?,
+            k: self.k,
+            group_order: g.order(),
+        })
+    }
+}
+
+/// The planner.
+#[derive(Module, Debug)]
+pub struct SymMpVin {
+    embed: MessagePassing<SymMlp>,
+    reward: MessagePassing<SymMlp>,
+    q: MessagePassing<SymMlp>,
+    policy: MessagePassing<SymMlp>,
+    k: usize,
+    group_order: usize,
+}
+
+impl SymMpVin {
+    /// Plans on a batch with the fast message passing. `values` is the regular field `V`
+    /// `[N, |G|]`, `q` the `n_q` regular fields of the last `Q`.
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        self.run(batch, MessagePassing::forward)
+    }
+
+    /// Plans with the per-edge reference message passing (the tests' oracle).
+    pub fn forward_reference(&self, batch: &GraphBatch) -> PlannerOutput {
+        self.run(batch, MessagePassing::forward_reference)
+    }
+
+    fn run(
+        &self,
+        batch: &GraphBatch,
+        mp: fn(&MessagePassing<SymMlp>, &GraphBatch, Tensor<2>) -> Tensor<2>,
+    ) -> PlannerOutput {
+        let order = self.group_order;
+        value_iteration_pooled(
+            self.k,
+            batch.features.clone(),
+            |stage, x| {
+                let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
+                mp(layer, batch, x)
+            },
+            |q| max_over_copies(q, order),
+        )
+    }
+}
