@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::Args;
 use e2plan_planners::burn::tensor::Device;
 use e2plan_planners::equivariance::{
-    CheckOptions, EquivarianceReport, Mode, Transform, check_equivariance,
+    CheckOptions, EquivarianceReport, Mode, Transform, calibrate_batch_norm, check_equivariance,
 };
 use e2plan_planners::preset::{ModelChoice, preset};
 use e2plan_planners::run::Run;
@@ -17,6 +17,10 @@ use e2plan_worlds::{
 };
 
 use crate::{CliError, CliResult};
+
+/// Training-mode passes that set a fresh planner's running statistics (momentum 0.1: the
+/// initial values keep a weight of 0.9³⁰ ≈ 4 %).
+const CALIBRATION_PASSES: usize = 30;
 
 /// `e2plan check-equivariance`.
 #[derive(Args)]
@@ -142,6 +146,16 @@ pub fn run(args: &CheckArgs) -> CliResult {
         }
     };
     let graphs = samples(args, config.head())?;
+    let model = if args.run.is_none() {
+        if !args.json {
+            say!(
+                "fresh weights: batch-norm running statistics estimated by {CALIBRATION_PASSES} training-mode passes over the check graphs"
+            );
+        }
+        calibrate_batch_norm(&model, &graphs, CALIBRATION_PASSES)
+    } else {
+        model
+    };
     let modes: &[Mode] = match args.mode.as_str() {
         "train" => &[Mode::Train],
         "eval" => &[Mode::Eval],
@@ -191,9 +205,10 @@ fn print_report(report: &EquivarianceReport, tolerance: f64, graphs: usize) {
                 format!("translation ({:.2}, {:.2})", shift[0], shift[1])
             }
             Transform::Angle { degrees } => format!("angle {degrees}° (not in the group)"),
+            Transform::RoundOff => "round-off: positions ± 1 ulp".to_string(),
         };
         let verdict = match c.transform {
-            Transform::Angle { .. } => "",
+            Transform::Angle { .. } | Transform::RoundOff => "",
             _ if c.max_rel <= tolerance => "  ok",
             _ => "  FAILS",
         };
@@ -204,6 +219,7 @@ fn print_report(report: &EquivarianceReport, tolerance: f64, graphs: usize) {
             c.worst_quantity
         );
     }
+    let floor = report.round_off().unwrap_or(0.0);
     match report.worst() {
         Some(w) if report.passes(tolerance) => say!(
             "  => equivariant: every element{} within {tolerance:e} (worst {:.3e}, {})",
@@ -218,8 +234,15 @@ fn print_report(report: &EquivarianceReport, tolerance: f64, graphs: usize) {
             w.max_rel,
             w.worst_quantity
         ),
+        // Within a few times what one ulp of input round-off does: float32's limit for this
+        // planner and these weights, not a defect of the symmetry.
+        Some(w) if w.max_rel <= 10.0 * floor => say!(
+            "  => equivariant to float32 round-off, not within {tolerance:e}: worst {:.3e} ({}), while moving every position by 1 ulp already changes the output by {floor:.3e}",
+            w.max_rel,
+            w.worst_quantity
+        ),
         Some(w) => say!(
-            "  => NOT equivariant under {}: worst relative error {:.3e} ({})",
+            "  => NOT equivariant under {}: worst relative error {:.3e} ({}); 1 ulp of position round-off changes the output by {floor:.3e}",
             report.group,
             w.max_rel,
             w.worst_quantity

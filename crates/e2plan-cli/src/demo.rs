@@ -152,7 +152,7 @@ pub fn run(args: &DemoArgs) -> CliResult {
             let (report, run_dir) = crate::train::train(&crate::train::TrainArgs {
                 model: model.into(),
                 variant: "r2".into(),
-                group: e2plan_symmetry::Group::dihedral(8).expect("D8 exists"),
+                group: None,
                 aggregation: "sum".into(),
                 data: Some(dir.join("graph-world-128.npz")),
                 out: Some(out),

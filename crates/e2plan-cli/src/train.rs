@@ -24,9 +24,10 @@ pub struct TrainArgs {
     /// Sym-MP-VIN: r2 (R²⋊G, relative positions) or g (absolute positions).
     #[arg(long, default_value = "r2", value_parser = ["no-sym", "r2", "g"])]
     pub variant: String,
-    /// Sym-MP-VIN: the symmetry group (c4, d4, c8, d8, …).
-    #[arg(long, default_value = "d8")]
-    pub group: Group,
+    /// Sym-MP-VIN: the symmetry group (c4, d4, c8, d8, …; default d8). SymVIN: c4 or d4
+    /// (default d4).
+    #[arg(long)]
+    pub group: Option<Group>,
     /// MP-VIN and Sym-MP-VIN: how messages are combined at a node.
     #[arg(long, default_value = "sum", value_parser = ["sum", "mean", "max"])]
     pub aggregation: String,
@@ -51,6 +52,18 @@ pub struct TrainArgs {
     /// Seed of initialisation, batching and rollout starts.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+}
+
+impl TrainArgs {
+    fn sym_mp_vin_group(&self) -> Group {
+        self.group
+            .unwrap_or_else(|| Group::dihedral(8).expect("D8 exists"))
+    }
+
+    fn sym_vin_group(&self) -> Group {
+        self.group
+            .unwrap_or_else(|| Group::dihedral(4).expect("D4 exists"))
+    }
 }
 
 /// The VIN grid for a dataset: Grid World's own mazes, or Graph World discretised onto
@@ -111,12 +124,17 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
                 "max" => Aggregation::Max,
                 _ => Aggregation::Sum,
             },
-            grid: if args.model == "vin" {
+            grid: if args.model == "vin" || args.model == "sym-vin" {
                 Some(vin_grid(&data, &data_path)?)
             } else {
                 None
             },
-            group: (args.model == "sym-mp-vin").then_some(args.group),
+            group: match args.model.as_str() {
+                "sym-mp-vin" => Some(args.sym_mp_vin_group()),
+                // SymVIN's default is the paper's D4 (D8 has no exact grid convolution).
+                "sym-vin" => Some(args.sym_vin_group()),
+                _ => None,
+            },
         };
         let (planner, optimizer, epochs) = preset(&args.preset, &choice)?;
         let config = RunConfig {
@@ -124,7 +142,9 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
             variant: if args.model == "mp-vin" {
                 args.variant.clone()
             } else if args.model == "sym-mp-vin" {
-                format!("{}-{}", args.variant, args.group)
+                format!("{}-{}", args.variant, args.sym_mp_vin_group())
+            } else if args.model == "sym-vin" {
+                args.sym_vin_group().to_string()
             } else {
                 "-".into()
             },

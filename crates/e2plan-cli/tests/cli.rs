@@ -391,6 +391,7 @@ fn help_exists_for_every_command() {
         vec!["export-graph", "--help"],
         vec!["render", "--help"],
         vec!["demo", "--help"],
+        vec!["check-equivariance", "--help"],
     ] {
         let text = ok(&cmd, dir.path());
         assert!(text.contains("Usage"), "{cmd:?}");
@@ -594,11 +595,13 @@ fn every_baseline_trains_evaluates_and_plans() {
         ok(&["export-graph", "tiny.npz", "--index", "0"], f.path()),
     )
     .unwrap();
-    let runs: [&[&str]; 4] = [
+    let runs: [&[&str]; 6] = [
         &["--model", "gcn-vin"],
         &["--model", "gat-vin"],
         &["--model", "vin"],
         &["--model", "mp-vin", "--aggregation", "max"],
+        &["--model", "sym-mp-vin", "--variant", "r2", "--group", "c4"],
+        &["--model", "sym-vin", "--group", "c4"],
     ];
     for (k, extra) in runs.iter().enumerate() {
         let out = format!("run{k}");
@@ -629,6 +632,11 @@ fn every_baseline_trains_evaluates_and_plans() {
     assert_eq!(config["planner"]["model"], "vin");
     assert_eq!(config["planner"]["discretise"], true);
     assert_eq!(config["planner"]["grid_size"], 6);
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run4/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["planner"]["model"], "sym-mp-vin");
+    assert_eq!(config["planner"]["group"], "C4");
 
     // VIN on its own grids: Grid World mazes, rolled out on the maze.
     ok(
@@ -668,5 +676,64 @@ fn every_baseline_trains_evaluates_and_plans() {
         &["plan", "--run", "vin-grid", "--graph", "g.json"],
         f.path(),
         &["g.json", "VIN expects 15×15"],
+    );
+}
+
+#[test]
+fn check_equivariance_passes_for_sym_mp_vin_and_fails_for_plain_mp_vin() {
+    let dir = tempfile::tempdir().unwrap();
+    let common = ["--k", "3", "--graphs", "1", "--strict"];
+    let mut args = vec![
+        "check-equivariance",
+        "--model",
+        "sym-mp-vin",
+        "--group",
+        "d4",
+    ];
+    args.extend_from_slice(&common);
+    args.push("--json");
+    let text = ok(&args, dir.path());
+    let reports: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(reports.len(), 2, "train and eval mode: {text}");
+    for r in &reports {
+        let checks = r["checks"].as_array().unwrap();
+        let elements = checks.iter().filter(|c| c["kind"] == "element").count();
+        assert_eq!(elements, 8, "every element of D4");
+        assert!(checks.iter().any(|c| c["kind"] == "translation"));
+        assert!(checks.iter().any(|c| c["kind"] == "round-off"));
+        for c in checks
+            .iter()
+            .filter(|c| c["kind"] == "element" || c["kind"] == "translation")
+        {
+            assert!(c["max_rel"].as_f64().unwrap() <= 1e-4, "{c}");
+        }
+    }
+    // The plain R² planner is translation invariant but not rotation equivariant: the
+    // checker says so, and --strict turns that into a failure.
+    let mut args = vec!["check-equivariance", "--model", "mp-vin", "--group", "d4"];
+    args.extend_from_slice(&common);
+    let text = ok(&args[..args.len() - 1], dir.path());
+    assert!(text.contains("NOT equivariant under D4"), "{text}");
+    fails(&args, dir.path(), &["mp-vin", "not equivariant under D4"]);
+    fails(
+        &[
+            "check-equivariance",
+            "--model",
+            "sym-mp-vin",
+            "--group",
+            "c6",
+            "--head",
+            "discrete",
+        ],
+        dir.path(),
+        &["multiple of 4", "C6"],
+    );
+    fails(
+        &["check-equivariance", "--group", "q4"],
+        dir.path(),
+        &["expected a group name"],
     );
 }

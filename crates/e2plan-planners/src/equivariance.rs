@@ -83,12 +83,16 @@ pub enum Transform {
         /// Degrees.
         degrees: f64,
     },
+    /// No transformation, every position moved by one float32 ulp in a random direction: how
+    /// much the planner amplifies round-off of its inputs (the floor any float32 check meets).
+    RoundOff,
 }
 
 /// One comparison.
 #[derive(Clone, Debug, Serialize)]
 pub struct Check {
     /// The transformation.
+    #[serde(flatten)]
     pub transform: Transform,
     /// Largest absolute difference over the compared quantities.
     pub max_abs: f64,
@@ -114,9 +118,20 @@ pub struct EquivarianceReport {
 impl EquivarianceReport {
     /// The group-element and translation checks (those exact equivariance must pass).
     pub fn exact(&self) -> impl Iterator<Item = &Check> {
+        self.checks.iter().filter(|c| {
+            matches!(
+                c.transform,
+                Transform::Element { .. } | Transform::Translation { .. }
+            )
+        })
+    }
+
+    /// The relative output change from a one-ulp change of the positions.
+    pub fn round_off(&self) -> Option<f64> {
         self.checks
             .iter()
-            .filter(|c| !matches!(c.transform, Transform::Angle { .. }))
+            .find(|c| c.transform == Transform::RoundOff)
+            .map(|c| c.max_rel)
     }
 
     /// The exact check with the largest relative error.
@@ -187,10 +202,11 @@ fn output_types(config: &PlannerConfig, group: Group) -> Result<(OutputTypes, bo
             },
             false,
         ),
-        PlannerConfig::Vin(_) => {
-            return Err(Error::Input(
-                "check-equivariance expected a graph planner (mp-vin, sym-mp-vin, gcn-vin, gat-vin), found vin (a grid planner: its inputs cannot be rotated off the grid)".into(),
-            ));
+        PlannerConfig::Vin(_) | PlannerConfig::SymVin(_) => {
+            return Err(Error::Input(format!(
+                "check-equivariance expected a graph planner (mp-vin, sym-mp-vin, gcn-vin, gat-vin), found {} (a grid planner: its inputs cannot be rotated off the grid; its tests rotate the mazes)",
+                config.name()
+            )));
         }
     })
 }
@@ -231,6 +247,21 @@ fn rotation(degrees: f64) -> [[f64; 2]; 2] {
     [[c, -s], [s, c]]
 }
 
+/// Estimates the batch-norm running statistics of a fresh planner on `samples`: `passes`
+/// training-mode forward passes, no weight change. Fresh running statistics (mean 0,
+/// variance 1) leave an untrained planner's evaluation mode unnormalised — its activations
+/// grow to ~1e12 over K iterations — which is not the evaluation mode of any trained model.
+pub fn calibrate_batch_norm(model: &Planner, samples: &[Sample], passes: usize) -> Planner {
+    let device = Device::flex().autodiff();
+    let model = model.clone().fork(&device).train();
+    let refs: Vec<&Sample> = samples.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    for _ in 0..passes {
+        let _ = host(model.forward(&batch).values);
+    }
+    model
+}
+
 /// Checks `model` (built from `config`) on `samples` under every element of `group`.
 ///
 /// # Errors
@@ -264,14 +295,23 @@ pub fn check_equivariance(
         .flat_map(|s| s.graph().positions().iter())
         .map(|p| [f64::from(p[0]), f64::from(p[1])])
         .collect();
-    let run = |motion: Option<Motion>| -> Outputs {
+    let run_moved = |motion: Option<Motion>, jitter: &[f64]| -> Outputs {
         let mut batch = GraphBatch::new(&refs, &device);
         if let Some(m) = motion {
             let moved: Vec<f32> = positions
                 .iter()
-                .flat_map(|&p| {
+                .enumerate()
+                .flat_map(|(i, &p)| {
                     let q = m.apply(p);
-                    [q[0] as f32, q[1] as f32]
+                    let nudge = |x: f64, k: usize| {
+                        let x = x as f32;
+                        match jitter.get(2 * i + k) {
+                            Some(&s) if s > 0.0 => f32::from_bits(x.to_bits() + 1),
+                            Some(_) if x.to_bits() > 0 => f32::from_bits(x.to_bits() - 1),
+                            _ => x,
+                        }
+                    };
+                    [nudge(q[0], 0), nudge(q[1], 1)]
                 })
                 .collect();
             batch.positions =
@@ -289,8 +329,24 @@ pub fn check_equivariance(
             actions: host(out.actions),
         }
     };
+    let run = |motion: Option<Motion>| run_moved(motion, &[]);
     let base = run(None);
     let mut rng = stream(options.seed, Purpose::EquivarianceCheck, 0, 0);
+    let jitter: Vec<f64> = (0..2 * positions.len())
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let identity = Motion {
+        matrix: [[1.0, 0.0], [0.0, 1.0]],
+        centre: [0.0, 0.0],
+        shift: [0.0, 0.0],
+    };
+    let mut probe = compare_element(
+        &types,
+        group.identity(),
+        &base,
+        &run_moved(Some(identity), &jitter),
+    );
+    probe.transform = Transform::RoundOff;
     let mut point = |scale: f64| {
         [
             rng.random_range(-scale..scale),
@@ -333,6 +389,7 @@ pub fn check_equivariance(
             checks.push(compare_angle(&types, degrees, matrix, &base, &moved));
         }
     }
+    checks.push(probe);
     Ok(EquivarianceReport {
         model: config.name().into(),
         group,

@@ -10,6 +10,7 @@
 //!   the field's channels, one scale and one shift per field), for permutation fields.
 //! * [`max_over_copies`]: group pooling over field copies, keeping the group channels.
 //! * `export`: the same layers as plain burn [`Linear`] / [`BatchNorm`] for inference.
+//! * [`Lift`]: camera-array features to regular fields, equivariant under `C_K ≤ G` only.
 //!
 //! Pointwise nonlinearities (ELU, ReLU) commute with permutation representations only, so
 //! [`FieldBatchNorm`] — which every hidden layer goes through before its nonlinearity —
@@ -20,7 +21,7 @@ use std::sync::Arc;
 use burn::module::{Flag, Module, Param, RunningState};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear};
 use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
-use e2plan_symmetry::{FieldType, Representation, SymmetryError, hom_basis};
+use e2plan_symmetry::{Embedding, FieldType, Group, Representation, SymmetryError, hom_basis};
 
 use crate::message_passing::BIAS_INIT;
 
@@ -75,8 +76,6 @@ pub struct LinearLayout {
     in_runs: Vec<Run>,
     out_runs: Vec<Run>,
     blocks: Vec<Block>,
-    /// Per output run: its invariant vectors `[t, d]` (row-major) when `t > 0`.
-    bias: Vec<Option<(Vec<f32>, usize)>>,
 }
 
 /// A `G`-equivariant linear layer between two field types.
@@ -85,8 +84,8 @@ pub struct EquivariantLinear {
     /// One coefficient tensor `[n_out, n_in, basis]` per non-empty block (for a group
     /// convolution, `basis = |G|` raw kernel entries).
     pub weights: Vec<Param<Tensor<3>>>,
-    /// One tensor `[n_out, t]` per output run with `t > 0` invariant directions.
-    pub biases: Vec<Param<Tensor<2>>>,
+    /// One scalar per invariant direction of each output field.
+    pub bias: Option<EquivariantBias>,
     #[module(skip)]
     layout: Arc<LinearLayout>,
 }
@@ -136,8 +135,6 @@ impl EquivariantLinear {
         let (in_runs, out_runs) = (runs(in_type), runs(out_type));
         let mut blocks = Vec::new();
         let mut weights = Vec::new();
-        let mut biases = Vec::new();
-        let mut bias_layout = Vec::new();
         for (o, out) in out_runs.iter().enumerate() {
             let d_out = out.rep.dim();
             let mut fan_in = 0.0;
@@ -194,41 +191,19 @@ impl EquivariantLinear {
                     kind,
                 });
             }
-            let invariant = hom_basis(&Representation::trivial(group), &out.rep)?;
-            if invariant.is_empty() {
-                bias_layout.push(None);
-            } else {
-                let vectors: Vec<f32> = invariant
-                    .iter()
-                    .flat_map(|v| v.iter().map(|&x| x as f32).collect::<Vec<_>>())
-                    .collect();
-                // Projection of 0.01·1 onto each orthonormal invariant vector.
-                let init: Vec<f32> = invariant
-                    .iter()
-                    .map(|v| BIAS_INIT * v.iter().sum::<f64>() as f32)
-                    .collect();
-                let t = invariant.len();
-                let data: Vec<f32> = (0..out.count).flat_map(|_| init.clone()).collect();
-                biases.push(Param::from_tensor(Tensor::from_data(
-                    TensorData::new(data, [out.count, t]),
-                    device,
-                )));
-                bias_layout.push(Some((vectors, t)));
-            }
         }
         if weights.is_empty() {
             return Err(no_map(in_type, out_type));
         }
         Ok(Self {
             weights,
-            biases,
+            bias: EquivariantBias::new(&out_runs, device)?,
             layout: Arc::new(LinearLayout {
                 in_type: in_type.clone(),
                 out_type: out_type.clone(),
                 in_runs,
                 out_runs,
                 blocks,
-                bias: bias_layout,
             }),
         })
     }
@@ -295,27 +270,7 @@ impl EquivariantLinear {
 
     /// The bias `[d_out]`: one learned scalar per invariant direction of each output field.
     pub fn bias(&self) -> Option<Tensor<1>> {
-        let layout = &self.layout;
-        if self.biases.is_empty() {
-            return None;
-        }
-        let device = self.device();
-        let mut parts = Vec::with_capacity(layout.out_runs.len());
-        let mut next = self.biases.iter();
-        for (out, b) in layout.out_runs.iter().zip(&layout.bias) {
-            parts.push(match b {
-                Some((vectors, t)) => {
-                    let coef = next.next().expect("one parameter per biased run").val();
-                    let v: Tensor<2> = Tensor::from_data(
-                        TensorData::new(vectors.clone(), [*t, out.rep.dim()]),
-                        &device,
-                    );
-                    coef.matmul(v).reshape([out.channels()])
-                }
-                None => Tensor::zeros([out.channels()], &device),
-            });
-        }
-        Some(cat_or_single(parts, 0))
+        self.bias.as_ref().map(|b| b.value(&self.device()))
     }
 
     /// `[rows, d_in] → [rows, d_out]`.
@@ -468,4 +423,253 @@ pub fn max_over_copies(x: Tensor<2>, field_dim: usize) -> Tensor<2> {
     x.reshape([rows, c / field_dim, field_dim])
         .max_dim(1)
         .reshape([rows, field_dim])
+}
+
+/// The lifting layer of SPEC §5.6: per-view camera features of a `K`-camera robot to
+/// `n × regular(G)` fields, equivariant under the subgroup `C_K ≤ G` only.
+///
+/// The `K` cameras sit at `360°/K` steps, in counter-clockwise order; turning the robot by one
+/// step shifts view `v` to `v + 1`, so each feature channel across the views is a regular field
+/// of `C_K`. The lift is an [`EquivariantLinear`] over `C_K` from those fields to the
+/// restriction `Res^G_{C_K}` of `n` regular fields of `G` — the constraint holds for `h ∈ C_K`
+/// and nothing is asked of the other elements of `G`.
+#[derive(Module, Debug)]
+pub struct Lift {
+    /// The `C_K`-equivariant map.
+    pub linear: EquivariantLinear,
+    /// Cameras `K`.
+    pub views: usize,
+    /// Features per view.
+    pub features: usize,
+}
+
+impl Lift {
+    /// A lift of `features` per view of `views` cameras to `fields` regular fields of `group`.
+    ///
+    /// # Errors
+    /// [`SymmetryError::NotASubgroup`] unless `C_K ≤ G` (`K` divides `G`'s rotation order).
+    pub fn new(
+        views: usize,
+        features: usize,
+        group: Group,
+        fields: usize,
+        device: &Device,
+    ) -> Result<Self, SymmetryError> {
+        let cameras = Group::cyclic(views)?;
+        let embedding = Embedding::new(cameras, group)?;
+        let in_type = FieldType::repeated(&Representation::regular(cameras), features);
+        let out_rep = Representation::regular(group).restrict(&embedding)?;
+        let out_type = FieldType::repeated(&out_rep, fields);
+        Ok(Self {
+            linear: EquivariantLinear::new(&in_type, &out_type, device)?,
+            views,
+            features,
+        })
+    }
+
+    /// `[nodes, views, features] → [nodes, fields · |G|]`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
+        let [n, k, c] = x.dims();
+        // [views, features] → field-major [features, views]: one C_K-regular field per feature.
+        self.linear.forward(x.swap_dims(1, 2).reshape([n, c * k]))
+    }
+}
+
+/// A `size × size` steerable convolution on the pixel grid between two field types (SPEC
+/// §5.5), exact for the 90° groups: every (output run, input run) block is a learned
+/// combination of the [`e2plan_symmetry::conv_basis`] kernels, assembled into one dense kernel
+/// per forward call; zero padding (equivariant for rotations of a square map about its
+/// centre). Fan-in normalised initialisation as [`EquivariantLinear`]; a bias on the invariant
+/// directions when asked for.
+#[derive(Module, Debug)]
+pub struct EquivariantConv2d {
+    /// One coefficient tensor `[n_out, n_in, basis]` per non-empty block.
+    pub weights: Vec<Param<Tensor<3>>>,
+    /// One scalar per invariant direction of each output field, if asked for.
+    pub bias: Option<EquivariantBias>,
+    #[module(skip)]
+    layout: Arc<ConvLayout>,
+}
+
+/// The bias of an equivariant layer: one scalar per invariant direction of each output field.
+#[derive(Module, Debug)]
+pub struct EquivariantBias {
+    /// One tensor `[n_out, t]` per output run with `t > 0` invariant directions.
+    pub coefficients: Vec<Param<Tensor<2>>>,
+    #[module(skip)]
+    layout: Arc<Vec<(Run, InvariantDirections)>>,
+}
+
+/// A field run's invariant vectors `[t, d]` (row-major) and `t`, when `t > 0`.
+type InvariantDirections = Option<(Vec<f32>, usize)>;
+
+impl EquivariantBias {
+    /// Starts at the projection of `0.01 · 1` onto the invariant directions (0.01 on every
+    /// channel of a trivial or regular field). `None` when no output field has one.
+    fn new(out_runs: &[Run], device: &Device) -> Result<Option<Self>, SymmetryError> {
+        let mut coefficients = Vec::new();
+        let mut layout = Vec::new();
+        for out in out_runs {
+            let group = out.rep.group();
+            let invariant = hom_basis(&Representation::trivial(group), &out.rep)?;
+            if invariant.is_empty() {
+                layout.push((out.clone(), None));
+                continue;
+            }
+            let vectors: Vec<f32> = invariant
+                .iter()
+                .flat_map(|v| v.iter().map(|&x| x as f32).collect::<Vec<_>>())
+                .collect();
+            let init: Vec<f32> = invariant
+                .iter()
+                .map(|v| BIAS_INIT * v.iter().sum::<f64>() as f32)
+                .collect();
+            let t = invariant.len();
+            let data: Vec<f32> = (0..out.count).flat_map(|_| init.clone()).collect();
+            coefficients.push(Param::from_tensor(Tensor::from_data(
+                TensorData::new(data, [out.count, t]),
+                device,
+            )));
+            layout.push((out.clone(), Some((vectors, t))));
+        }
+        Ok((!coefficients.is_empty()).then(|| Self {
+            coefficients,
+            layout: Arc::new(layout),
+        }))
+    }
+
+    /// The bias `[d_out]`.
+    pub fn value(&self, device: &Device) -> Tensor<1> {
+        let mut next = self.coefficients.iter();
+        let parts = self
+            .layout
+            .iter()
+            .map(|(out, b)| match b {
+                Some((vectors, t)) => {
+                    let coef = next.next().expect("one parameter per biased run").val();
+                    let v: Tensor<2> = Tensor::from_data(
+                        TensorData::new(vectors.clone(), [*t, out.rep.dim()]),
+                        device,
+                    );
+                    coef.matmul(v).reshape([out.channels()])
+                }
+                None => Tensor::zeros([out.channels()], device),
+            })
+            .collect();
+        cat_or_single(parts, 0)
+    }
+}
+
+#[derive(Clone, Debug)]
+struct ConvLayout {
+    in_runs: Vec<Run>,
+    out_runs: Vec<Run>,
+    /// `(out_run, in_run, basis [b, d_out·d_in·size²], b)` per parameter tensor.
+    blocks: Vec<(usize, usize, Vec<f32>, usize)>,
+    size: usize,
+}
+
+impl EquivariantConv2d {
+    /// A convolution from `in_type` to `out_type` with a `size × size` kernel.
+    ///
+    /// # Errors
+    /// As [`e2plan_symmetry::conv_basis`]; [`SymmetryError::InvalidRepresentation`] when no
+    /// non-zero equivariant kernel exists.
+    pub fn new(
+        in_type: &FieldType,
+        out_type: &FieldType,
+        size: usize,
+        bias: bool,
+        device: &Device,
+    ) -> Result<Self, SymmetryError> {
+        let (in_runs, out_runs) = (runs(in_type), runs(out_type));
+        let mut weights = Vec::new();
+        let mut blocks = Vec::new();
+        for (o, out) in out_runs.iter().enumerate() {
+            let mut pending = Vec::new();
+            let mut fan_in = 0.0;
+            for (i, inp) in in_runs.iter().enumerate() {
+                let basis = e2plan_symmetry::conv_basis(&inp.rep, &out.rep, size)?;
+                if basis.is_empty() {
+                    continue;
+                }
+                fan_in += (inp.count * basis.len()) as f64 / out.rep.dim() as f64;
+                let len = basis.len();
+                let flat: Vec<f32> = basis.iter().flatten().map(|&x| x as f32).collect();
+                pending.push((i, flat, len, inp.count));
+            }
+            let a = (3.0 / fan_in.max(f64::MIN_POSITIVE)).sqrt();
+            for (i, flat, len, n_in) in pending {
+                weights.push(Param::from_tensor(Tensor::random(
+                    [out.count, n_in, len],
+                    Distribution::Uniform(-a, a),
+                    device,
+                )));
+                blocks.push((o, i, flat, len));
+            }
+        }
+        if weights.is_empty() {
+            return Err(no_map(in_type, out_type));
+        }
+        Ok(Self {
+            weights,
+            bias: if bias {
+                EquivariantBias::new(&out_runs, device)?
+            } else {
+                None
+            },
+            layout: Arc::new(ConvLayout {
+                in_runs,
+                out_runs,
+                blocks,
+                size,
+            }),
+        })
+    }
+
+    /// The dense kernel `[c_out, c_in, size, size]`.
+    pub fn kernel(&self) -> Tensor<4> {
+        let l = &self.layout;
+        let device = self.weights[0].val().device();
+        let k = l.size;
+        let mut rows = Vec::with_capacity(l.out_runs.len());
+        for (o, out) in l.out_runs.iter().enumerate() {
+            let mut cols = Vec::with_capacity(l.in_runs.len());
+            for (i, inp) in l.in_runs.iter().enumerate() {
+                let (n_o, n_i, d_o, d_i) = (out.count, inp.count, out.rep.dim(), inp.rep.dim());
+                let found = l.blocks.iter().position(|b| b.0 == o && b.1 == i);
+                cols.push(match found {
+                    Some(b) => {
+                        let (_, _, basis, len) = &l.blocks[b];
+                        let basis: Tensor<2> = Tensor::from_data(
+                            TensorData::new(basis.clone(), [*len, d_o * d_i * k * k]),
+                            &device,
+                        );
+                        self.weights[b]
+                            .val()
+                            .reshape([n_o * n_i, *len])
+                            .matmul(basis)
+                            .reshape([n_o, n_i, d_o, d_i * k * k])
+                            .swap_dims(1, 2)
+                            .reshape([n_o * d_o, n_i * d_i, k, k])
+                    }
+                    None => Tensor::zeros([n_o * d_o, n_i * d_i, k, k], &device),
+                });
+            }
+            rows.push(cat_or_single(cols, 1));
+        }
+        cat_or_single(rows, 0)
+    }
+
+    /// `[batch, c_in, m, m] → [batch, c_out, m, m]` (zero padding, stride 1).
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let device = x.device();
+        let pad = self.layout.size / 2;
+        burn::tensor::module::conv2d(
+            x,
+            self.kernel(),
+            self.bias.as_ref().map(|b| b.value(&device)),
+            burn::tensor::ops::ConvOptions::new([1, 1], [pad, pad], [1, 1], 1),
+        )
+    }
 }

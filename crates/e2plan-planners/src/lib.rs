@@ -16,6 +16,7 @@ pub mod planner;
 pub mod preset;
 pub mod run;
 pub mod sym_mp_vin;
+pub mod sym_vin;
 pub mod train;
 pub mod value_iteration;
 pub mod vin;
@@ -26,6 +27,7 @@ pub use message_passing::{EdgeMlp, MessagePassing, MessagePassingConfig, Positio
 pub use mp_vin::{MpVin, MpVinConfig, PolicyHead};
 pub use planner::{Planner, PlannerConfig};
 pub use sym_mp_vin::{SymMpVin, SymMpVinConfig};
+pub use sym_vin::{SymVin, SymVinConfig};
 pub use value_iteration::{PlannerOutput, Stage, value_iteration, value_iteration_pooled};
 pub use vin::{Vin, VinConfig};
 

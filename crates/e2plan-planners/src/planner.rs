@@ -14,6 +14,7 @@ use crate::batch::GraphBatch;
 use crate::gnn::{GnnKind, GnnVin, GnnVinConfig};
 use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
 use crate::sym_mp_vin::{SymMpVin, SymMpVinConfig};
+use crate::sym_vin::{SymVin, SymVinConfig};
 use crate::train::action_fields;
 use crate::value_iteration::PlannerOutput;
 use crate::vin::{Vin, VinConfig};
@@ -31,6 +32,8 @@ pub enum PlannerConfig {
     Vin(VinConfig),
     /// Sym-MP-VIN (R²⋊G or G).
     SymMpVin(SymMpVinConfig),
+    /// SymVIN on grids.
+    SymVin(SymVinConfig),
 }
 
 /// A planner.
@@ -46,6 +49,8 @@ pub enum Planner {
     Vin(Vin),
     /// Sym-MP-VIN.
     SymMpVin(SymMpVin),
+    /// SymVIN.
+    SymVin(SymVin),
 }
 
 impl PlannerConfig {
@@ -63,6 +68,10 @@ impl PlannerConfig {
                 c.init(device)
                     .map_err(|e| Error::Input(format!("sym-mp-vin {}: {e}", c.group)))?,
             ),
+            Self::SymVin(c) => Planner::SymVin(
+                c.init(device)
+                    .map_err(|e| Error::Input(format!("sym-vin {}: {e}", c.group)))?,
+            ),
         })
     }
 
@@ -74,6 +83,7 @@ impl PlannerConfig {
             Self::GnnVin(_) => "gat-vin",
             Self::Vin(_) => "vin",
             Self::SymMpVin(_) => "sym-mp-vin",
+            Self::SymVin(_) => "sym-vin",
         }
     }
 
@@ -82,7 +92,7 @@ impl PlannerConfig {
         match self {
             Self::MpVin(c) => c.head,
             Self::GnnVin(c) => c.head,
-            Self::Vin(_) => PolicyHead::Discrete,
+            Self::Vin(_) | Self::SymVin(_) => PolicyHead::Discrete,
             Self::SymMpVin(c) => c.head,
         }
     }
@@ -94,6 +104,7 @@ impl PlannerConfig {
             Self::GnnVin(c) => c.k,
             Self::Vin(c) => c.k,
             Self::SymMpVin(c) => c.k,
+            Self::SymVin(c) => c.k,
         }
     }
 
@@ -104,6 +115,7 @@ impl PlannerConfig {
             Self::GnnVin(c) => c.k = k,
             Self::Vin(c) => c.k = k,
             Self::SymMpVin(c) => c.k = k,
+            Self::SymVin(c) => c.k = k,
         }
     }
 
@@ -114,11 +126,10 @@ impl PlannerConfig {
     /// # Errors
     /// [`Error::Input`] when VIN is given something other than its `m×m` grids.
     pub fn prepare<'a>(&self, samples: &'a [Sample], seed: u64) -> Result<Cow<'a, [Sample]>> {
-        let Self::Vin(c) = self else {
+        let Some((m, onto_grid)) = self.grid() else {
             return Ok(Cow::Borrowed(samples));
         };
-        let m = c.grid_size;
-        if c.discretise {
+        if onto_grid {
             return Ok(Cow::Owned(
                 samples
                     .iter()
@@ -149,13 +160,23 @@ impl PlannerConfig {
     /// Turns the planner's action fields on the prepared samples back into fields on the
     /// original samples (for VIN on graphs: each node takes its cell's action).
     pub fn fields_on(&self, samples: &[Sample], fields: Vec<ActionField>) -> Vec<ActionField> {
-        match self {
-            Self::Vin(c) if c.discretise => samples
+        match self.grid() {
+            Some((m, true)) => samples
                 .iter()
                 .zip(&fields)
-                .map(|(s, f)| grid_policy_on_graph(s, c.grid_size, f))
+                .map(|(s, f)| grid_policy_on_graph(s, m, f))
                 .collect(),
             _ => fields,
+        }
+    }
+
+    /// For the grid planners (VIN, SymVIN): the grid side and whether the data are graphs
+    /// to discretise.
+    pub fn grid(&self) -> Option<(usize, bool)> {
+        match self {
+            Self::Vin(c) => Some((c.grid_size, c.discretise)),
+            Self::SymVin(c) => Some((c.grid_size, c.discretise)),
+            _ => None,
         }
     }
 }
@@ -189,14 +210,14 @@ impl PlannerConfig {
             .expect("f32 output");
         let fields = action_fields(&out, self.head(), &batch.node_offsets);
         let field = self.fields_on(samples, fields).remove(0);
-        let values = match self {
-            Self::Vin(c) if c.discretise => sample
+        let values = match self.grid() {
+            Some((m, true)) => sample
                 .graph()
                 .positions()
                 .iter()
                 .map(|&p| {
-                    let (r, col) = cell_of(p, c.grid_size);
-                    cell_values[r * c.grid_size + col]
+                    let (r, col) = cell_of(p, m);
+                    cell_values[r * m + col]
                 })
                 .collect(),
             _ => cell_values,
@@ -213,6 +234,7 @@ impl Planner {
             Self::GnnVin(m) => m.forward(batch),
             Self::Vin(m) => m.forward(batch),
             Self::SymMpVin(m) => m.forward(batch),
+            Self::SymVin(m) => m.forward(batch),
         }
     }
 

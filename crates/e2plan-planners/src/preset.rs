@@ -12,6 +12,7 @@ use crate::message_passing::PositionMode;
 use crate::mp_vin::{MpVinConfig, PolicyHead};
 use crate::planner::PlannerConfig;
 use crate::sym_mp_vin::SymMpVinConfig;
+use crate::sym_vin::SymVinConfig;
 use crate::train::OptimizerSettings;
 use crate::vin::VinConfig;
 use crate::{Error, Result};
@@ -35,7 +36,14 @@ pub struct ModelChoice {
 }
 
 /// The models `e2plan train --model` accepts.
-pub const MODELS: [&str; 5] = ["mp-vin", "gcn-vin", "gat-vin", "vin", "sym-mp-vin"];
+pub const MODELS: [&str; 6] = [
+    "mp-vin",
+    "gcn-vin",
+    "gat-vin",
+    "vin",
+    "sym-mp-vin",
+    "sym-vin",
+];
 
 /// A preset's planner, optimizer settings and epoch count.
 ///
@@ -114,6 +122,23 @@ pub fn preset(
                     .with_l_q(40)
                     .with_k(20),
             )
+        }
+        "sym-vin" => {
+            let (m, discretise) = choice.grid.ok_or_else(|| {
+                Error::Input("SymVIN expected a grid size, found none".to_string())
+            })?;
+            let group = choice.group.ok_or_else(|| {
+                Error::Input("sym-vin expected a group (c4 or d4), found none".into())
+            })?;
+            let c = SymVinConfig::new(group, m)
+                .with_discretise(discretise)
+                .with_l_h(150)
+                .with_l_q(40)
+                .with_k(20);
+            // Checked here so that a bad group is one line before any data is read.
+            c.init(&burn::tensor::Device::flex())
+                .map_err(|e| Error::Input(format!("sym-vin {group}: {e}")))?;
+            PlannerConfig::SymVin(c)
         }
         "vin" => {
             let (m, discretise) = choice

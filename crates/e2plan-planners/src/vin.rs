@@ -90,31 +90,46 @@ impl Vin {
     /// If a graph of the batch does not have `m²` nodes (the planner's callers check that
     /// with [`crate::planner::PlannerConfig::prepare`]).
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
-        let m = self.grid_size;
-        let graphs = batch.node_offsets.len() - 1;
-        assert_eq!(batch.num_nodes(), graphs * m * m, "VIN needs {m}×{m} grids");
-        // [N, (goal, obstacle)] → [B, (free, goal), m, m]
-        let f = batch.features.clone();
-        let goal = f.clone().slice([0..batch.num_nodes(), 0..1]);
-        let free = f.slice([0..batch.num_nodes(), 1..2]).neg().add_scalar(1.0);
-        let maps = Tensor::cat(vec![free, goal], 1)
-            .reshape([graphs, m, m, 2])
-            .permute([0, 3, 1, 2]);
+        let maps = grid_maps(batch, self.grid_size);
         let out = value_iteration(self.k, maps, |stage, x| match stage {
             Stage::Embed => self.h.forward(x),
             Stage::Reward => self.r.forward(x),
             Stage::Q => self.q.forward(x),
             Stage::Policy => self.policy.forward(x),
         });
-        let per_node = |t: Tensor<4>| {
-            let c = t.dims()[1];
-            t.permute([0, 2, 3, 1]).reshape([graphs * m * m, c])
-        };
-        PlannerOutput {
-            reward: per_node(out.reward),
-            values: per_node(out.values),
-            q: per_node(out.q),
-            actions: per_node(out.actions),
-        }
+        per_node(out)
+    }
+}
+
+/// `[N, (goal, obstacle)]` of a batch of `m×m` grid graphs → maps `[B, (free, goal), m, m]`.
+///
+/// # Panics
+/// If a graph of the batch does not have `m²` nodes.
+pub(crate) fn grid_maps(batch: &GraphBatch, m: usize) -> Tensor<4> {
+    let graphs = batch.node_offsets.len() - 1;
+    assert_eq!(
+        batch.num_nodes(),
+        graphs * m * m,
+        "a grid planner needs {m}×{m} grids"
+    );
+    let f = batch.features.clone();
+    let goal = f.clone().slice([0..batch.num_nodes(), 0..1]);
+    let free = f.slice([0..batch.num_nodes(), 1..2]).neg().add_scalar(1.0);
+    Tensor::cat(vec![free, goal], 1)
+        .reshape([graphs, m, m, 2])
+        .permute([0, 3, 1, 2])
+}
+
+/// Grid outputs `[B, C, m, m]` → per-node outputs `[B·m·m, C]` (node `r·m + c`).
+pub(crate) fn per_node(out: PlannerOutput<4>) -> PlannerOutput {
+    let node = |t: Tensor<4>| {
+        let [b, c, m, n] = t.dims();
+        t.permute([0, 2, 3, 1]).reshape([b * m * n, c])
+    };
+    PlannerOutput {
+        reward: node(out.reward),
+        values: node(out.values),
+        q: node(out.q),
+        actions: node(out.actions),
     }
 }

@@ -488,3 +488,177 @@ fn paper_widths_follow_the_square_root_rule() {
         .unwrap_err();
     assert!(err.to_string().contains("multiple of 4"), "{err}");
 }
+
+#[test]
+fn the_lift_is_exact_for_the_camera_rotations_only_and_needs_a_subgroup() {
+    use e2plan_planners::equivariant::Lift;
+    use e2plan_symmetry::Embedding;
+    let device = Device::flex();
+    device.seed(9);
+    let (views, features, fields) = (4, 3, 2);
+    for name in ["c4", "d4", "c8", "d8"] {
+        let grp = group(name);
+        let lift = Lift::new(views, features, grp, fields, &device).unwrap();
+        let cameras = Group::cyclic(views).unwrap();
+        let embedding = Embedding::new(cameras, grp).unwrap();
+        let out = FieldType::repeated(&Representation::regular(grp), fields);
+        let nodes = 5;
+        // Per-view features [nodes, views, features].
+        let x = host(
+            Tensor::<2>::random(
+                [nodes, views * features],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )
+            .clone(),
+        );
+        let run = |x: &[f32]| {
+            let t: Tensor<3> = Tensor::from_data(
+                TensorData::new(x.to_vec(), [nodes, views, features]),
+                &device,
+            );
+            host(lift.forward(t))
+        };
+        let base = run(&x);
+        // Turning the robot by one camera step moves view v to v + 1.
+        for k in 0..views {
+            let mut turned = vec![0.0; x.len()];
+            for n in 0..nodes {
+                for v in 0..views {
+                    for c in 0..features {
+                        turned[(n * views + (v + k) % views) * features + c] =
+                            x[(n * views + v) * features + c];
+                    }
+                }
+            }
+            let g = embedding.map(cameras.rotation(k));
+            let e = rel(&run(&turned), &act(&out, g, &base));
+            assert!(e < 1e-5, "{name}: camera step {k} ({g}): {e:e}");
+        }
+        // Nothing ties the lift to the rest of G: the output of a robot that sees the same in
+        // every direction is invariant under the camera rotations, and measurably not under
+        // the elements of G outside C_4.
+        let same: Vec<f32> = (0..nodes * views * features)
+            .map(|i| x[(i / (views * features)) * views * features + i % features])
+            .collect();
+        let still = run(&same);
+        for g in grp.elements() {
+            let e = rel(&act(&out, g, &still), &still);
+            if embedding.subgroup().contains(g) {
+                assert!(e < 1e-5, "{name}: {g} ∈ C4 moved the output by {e:e}");
+            } else {
+                assert!(
+                    e > 1e-2,
+                    "{name}: {g} ∉ C4 left the output unchanged ({e:e})"
+                );
+            }
+        }
+    }
+    let err = Lift::new(4, 3, group("c6"), 2, &device).unwrap_err();
+    assert!(err.to_string().contains("not a subgroup"), "{err}");
+}
+
+/// The worst relative error over the group of `forward` on rotated/reflected mazes against
+/// its outputs `[R, V, Q, actions]` transformed by `types` and moved to the turned cells.
+fn grid_equivariance_error(
+    mazes: &[Sample],
+    m: usize,
+    grp: Group,
+    types: &[FieldType; 4],
+    forward: impl Fn(&GraphBatch) -> e2plan_planners::PlannerOutput,
+    device: &Device,
+) -> f32 {
+    use burn::tensor::Int;
+    let refs: Vec<&Sample> = mazes.iter().collect();
+    let outputs = |batch: &GraphBatch| {
+        let out = forward(batch);
+        [out.reward, out.values, out.q, out.actions].map(host)
+    };
+    let base = outputs(&GraphBatch::new(&refs, device));
+    let h = (m as f64 - 1.0) / 2.0;
+    let mut worst = 0f32;
+    for g in grp.elements() {
+        // Node (r, c) moves to the cell g·(r − h, c − h) + h, in every maze of the batch.
+        let mut target = vec![0usize; mazes.len() * m * m];
+        for b in 0..mazes.len() {
+            for r in 0..m {
+                for c in 0..m {
+                    let q = grp.act(g, [r as f64 - h, c as f64 - h]);
+                    let (r2, c2) = ((q[0] + h).round() as usize, (q[1] + h).round() as usize);
+                    target[b * m * m + r * m + c] = b * m * m + r2 * m + c2;
+                }
+            }
+        }
+        let mut source = vec![0i64; target.len()];
+        for (from, &to) in target.iter().enumerate() {
+            source[to] = from as i64;
+        }
+        let idx: Tensor<1, Int> =
+            Tensor::from_data(TensorData::new(source, [target.len()]), device);
+        let mut batch = GraphBatch::new(&refs, device);
+        batch.features = batch.features.select(0, idx);
+        let moved = outputs(&batch);
+        for (k, t) in types.iter().enumerate() {
+            let d = t.dim();
+            let turned = act(t, g, &base[k]);
+            let mut want = vec![0.0; turned.len()];
+            for (from, &to) in target.iter().enumerate() {
+                want[to * d..(to + 1) * d].copy_from_slice(&turned[from * d..(from + 1) * d]);
+            }
+            worst = worst.max(rel(&moved[k], &want));
+        }
+    }
+    worst
+}
+
+#[test]
+fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
+    use e2plan_planners::{SymVinConfig, VinConfig};
+    use e2plan_worlds::GridWorldConfig;
+    let device = Device::flex().autodiff();
+    device.seed(10);
+    let m = 9;
+    let sizes = SplitSizes {
+        train: 3,
+        val: 0,
+        test: 0,
+    };
+    let mazes = generate::grid_world(&GridWorldConfig { size: m }, sizes, 6, &|_| {})
+        .unwrap()
+        .train;
+    for name in ["c4", "d4"] {
+        let grp = group(name);
+        let planner = SymVinConfig::new(grp, m)
+            .with_l_h(6)
+            .with_l_q(10)
+            .with_k(6)
+            .init(&device)
+            .unwrap();
+        let reg = Representation::regular(grp);
+        let types = [
+            FieldType::repeated(&reg, 1),
+            FieldType::repeated(&reg, 1),
+            FieldType::repeated(&reg, regular_fields(10, grp)),
+            FieldType::repeated(&Representation::grid_actions(grp).unwrap(), 1),
+        ];
+        let e = grid_equivariance_error(&mazes, m, grp, &types, |b| planner.forward(b), &device);
+        assert!(e < 1e-5, "SymVIN {name}: relative error {e:e}");
+        // The same check on plain VIN (R, V, Q claimed invariant) fails.
+        let vin = VinConfig::new(m)
+            .with_l_h(6)
+            .with_l_q(6)
+            .with_k(6)
+            .init(&device);
+        let tri = Representation::trivial(grp);
+        let types = [
+            FieldType::repeated(&tri, 1),
+            FieldType::repeated(&tri, 1),
+            FieldType::repeated(&tri, 6),
+            FieldType::repeated(&Representation::grid_actions(grp).unwrap(), 1),
+        ];
+        let e = grid_equivariance_error(&mazes, m, grp, &types, |b| vin.forward(b), &device);
+        assert!(e > 1e-2, "plain VIN looks {name}-equivariant: {e:e}");
+    }
+    let err = SymVinConfig::new(group("d8"), m).init(&device).unwrap_err();
+    assert!(err.to_string().contains("D8"), "{err}");
+}

@@ -321,6 +321,81 @@ pub fn regular_convolution_indices(group: Group) -> Vec<usize> {
     idx
 }
 
+/// The basis of `size × size` steerable convolution kernels from `ρ_in` to `ρ_out` on the
+/// pixel grid: `K(g·x) = ρ_out(g) K(x) ρ_in(g)⁻¹` for every offset `x = (Δrow, Δcol)` and every
+/// `g`, with `g` acting on offsets as on positions (SPEC §2.1). Only groups whose rotations map
+/// the grid onto itself (rotation order 1, 2 or 4) are exact here; 45° groups would need
+/// interpolated kernels and are refused.
+///
+/// Each basis kernel is row-major `[d_out, d_in, size, size]`, orthonormal (Frobenius).
+///
+/// # Errors
+/// [`SymmetryError::GroupMismatch`] for representations of different groups;
+/// [`SymmetryError::InvalidRepresentation`] for an even size or a group with 45° rotations.
+pub fn conv_basis(
+    rep_in: &Representation,
+    rep_out: &Representation,
+    size: usize,
+) -> Result<Vec<Vec<f64>>, SymmetryError> {
+    let group = rep_in.group();
+    if rep_out.group() != group {
+        return Err(SymmetryError::GroupMismatch {
+            expected: group,
+            found: rep_out.group(),
+        });
+    }
+    if size.is_multiple_of(2) || !4usize.is_multiple_of(group.rotation_order()) {
+        return Err(SymmetryError::InvalidRepresentation(format!(
+            "exact grid convolutions need an odd kernel and a group whose rotations map the grid onto itself (C1, C2, C4, D1, D2, D4), found a {size}×{size} kernel and {group}"
+        )));
+    }
+    let (di, d_o) = (rep_in.dim(), rep_out.dim());
+    let cells = size * size;
+    let half = (size / 2) as i64;
+    let index = |r: i64, c: i64| ((r + half) as usize) * size + (c + half) as usize;
+    let unknown = |a: usize, b: usize, x: usize| (a * di + b) * cells + x;
+    let unknowns = d_o * di * cells;
+    let gens = group.generators();
+    let mut m = DMatrix::<f64>::zeros(unknowns * gens.len().max(1), unknowns);
+    for (gi, &g) in gens.iter().enumerate() {
+        let (ri, ro) = (rep_in.matrix(g), rep_out.matrix(g));
+        for r in -half..=half {
+            for c in -half..=half {
+                let x = index(r, c);
+                let moved = group.act(g, [r as f64, c as f64]);
+                let gx = index(moved[0].round() as i64, moved[1].round() as i64);
+                for a in 0..d_o {
+                    for b in 0..di {
+                        let row = gi * unknowns + unknown(a, b, x);
+                        m[(row, unknown(a, b, gx))] += 1.0;
+                        // − Σ_{c,d} ρ_out[a,c] K[c,d](x) ρ_in[b,d]
+                        for cc in 0..d_o {
+                            for dd in 0..di {
+                                m[(row, unknown(cc, dd, x))] -= ro[(a, cc)] * ri[(b, dd)];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let svd = m.svd(false, true);
+    let v_t = svd.v_t.expect("requested V^T");
+    let sigma_max = svd.singular_values.max().max(1.0);
+    Ok(svd
+        .singular_values
+        .iter()
+        .enumerate()
+        .filter(|&(_, &s)| s < 1e-9 * sigma_max)
+        .map(|(i, _)| {
+            v_t.row(i)
+                .iter()
+                .map(|&x| if x.abs() < 1e-12 { 0.0 } else { x })
+                .collect()
+        })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -510,5 +585,57 @@ mod tests {
         let b = Representation::trivial(g("d4"));
         assert!(hom_basis(&a, &b).is_err());
         assert!(FieldType::new(g("c4"), vec![b]).is_err());
+    }
+
+    #[test]
+    fn conv_bases_satisfy_the_kernel_constraint_and_have_the_expected_size() {
+        for name in ["c4", "d4", "c2", "d1"] {
+            let grp = g(name);
+            let reps = [Representation::trivial(grp), Representation::regular(grp)];
+            for a in &reps {
+                for b in &reps {
+                    let basis = conv_basis(a, b, 3).unwrap();
+                    let (di, d_o) = (a.dim(), b.dim());
+                    for k in &basis {
+                        for e in grp.elements() {
+                            let (ri, ro) = (a.matrix(e), b.matrix(e));
+                            for r in -1i64..=1 {
+                                for c in -1i64..=1 {
+                                    let at = |r: i64, c: i64| {
+                                        let x = ((r + 1) * 3 + c + 1) as usize;
+                                        DMatrix::from_fn(d_o, di, |p, q| k[(p * di + q) * 9 + x])
+                                    };
+                                    let m = grp.act(e, [r as f64, c as f64]);
+                                    let lhs = at(m[0].round() as i64, m[1].round() as i64);
+                                    let rhs = ro * at(r, c) * ri.transpose();
+                                    assert!((lhs - rhs).abs().max() < 1e-9, "{name} {a}→{b} {e}");
+                                }
+                            }
+                        }
+                    }
+                    // Regular → regular: a group convolution, |G| free values per offset orbit
+                    // point… i.e. |G| · 9 in all (the group acts freely on the kernels).
+                    if a.name() == "regular" && b.name() == "regular" {
+                        assert_eq!(basis.len(), grp.order() * 9, "{name}");
+                    }
+                }
+            }
+            // Trivial → trivial: one value per orbit of the 3×3 offsets.
+            let t = Representation::trivial(grp);
+            let orbits = match name {
+                "c4" | "d4" => 3,
+                "c2" => 5,
+                _ => 6, // d1: the flip of the column pairs 3 columns… (r, c) ~ (r, −c)
+            };
+            assert_eq!(conv_basis(&t, &t, 3).unwrap().len(), orbits, "{name}");
+        }
+        assert!(
+            conv_basis(
+                &Representation::trivial(g("c8")),
+                &Representation::trivial(g("c8")),
+                3
+            )
+            .is_err()
+        );
     }
 }

@@ -1,0 +1,114 @@
+//! SymVIN (SPEC §5.5): VIN with steerable convolutions, exactly equivariant on the pixel grid
+//! for the 90° groups C4 and D4 (D4 by default, as the paper's baseline).
+//!
+//! ```text
+//! h = conv3×3([free, goal]) (2 trivial → l_h trivial, bias)   R = conv1×1(h) (→ 1 regular)
+//! Q = conv3×3([R, V]) (2 regular → n_q regular)               V = max over Q's copies
+//! logits = conv1×1(Q) (→ the 4 grid actions)
+//! ```
+//!
+//! Every kernel is a combination of [`e2plan_symmetry::conv_basis`] kernels, which satisfy
+//! `K(g·x) = ρ_out(g) K(x) ρ_in(g)⁻¹` on the 3×3 offsets exactly when `g` maps the grid onto
+//! itself. 45° groups (C8, D8) would need interpolated kernels, equivariant only
+//! approximately; they are refused with one line rather than run inexactly. `n_q` is
+//! `int(l_q / √|G|) + 1` regular fields (D4: 40 → 15).
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
+
+use crate::batch::GraphBatch;
+use crate::equivariant::EquivariantConv2d;
+use crate::sym_mp_vin::regular_fields;
+use crate::value_iteration::{PlannerOutput, value_iteration_pooled};
+use crate::vin::{grid_maps, per_node};
+
+/// SymVIN hyperparameters; the defaults are the paper's.
+#[derive(Config, Debug)]
+pub struct SymVinConfig {
+    /// The group (C4 or D4, or a subgroup of D4).
+    pub group: Group,
+    /// The grid side `m`.
+    pub grid_size: usize,
+    /// Whether the data are graphs discretised onto the grid (SPEC §4.2) rather than grids.
+    #[config(default = false)]
+    pub discretise: bool,
+    /// Trivial fields of `h`.
+    #[config(default = 150)]
+    pub l_h: usize,
+    /// Plain Q width `l_q`.
+    #[config(default = 40)]
+    pub l_q: usize,
+    /// Value-iteration steps K.
+    #[config(default = 20)]
+    pub k: usize,
+}
+
+/// The SymVIN planner.
+#[derive(Module, Debug)]
+pub struct SymVin {
+    h: EquivariantConv2d,
+    r: EquivariantConv2d,
+    q: EquivariantConv2d,
+    policy: EquivariantConv2d,
+    k: usize,
+    grid_size: usize,
+    group_order: usize,
+}
+
+impl SymVinConfig {
+    /// Builds the planner (fan-in normalised kernels, a bias on `h` only, as VIN).
+    ///
+    /// # Errors
+    /// [`SymmetryError::InvalidRepresentation`] for a group with 45° rotations or one whose
+    /// rotation order is not a multiple of 4 (the grid actions).
+    pub fn init(&self, device: &Device) -> Result<SymVin, SymmetryError> {
+        let g = self.group;
+        let trivial = Representation::trivial(g);
+        let regular = Representation::regular(g);
+        let input = FieldType::repeated(&trivial, 2);
+        let h = FieldType::repeated(&trivial, self.l_h);
+        let value = FieldType::repeated(&regular, 1);
+        let q = FieldType::repeated(&regular, regular_fields(self.l_q, g));
+        let actions = FieldType::repeated(&Representation::grid_actions(g)?, 1);
+        Ok(SymVin {
+            h: EquivariantConv2d::new(&input, &h, 3, true, device)?,
+            r: EquivariantConv2d::new(&h, &value, 1, false, device)?,
+            q: EquivariantConv2d::new(&value.concat(&value)?, &q, 3, false, device)?,
+            policy: EquivariantConv2d::new(&q, &actions, 1, false, device)?,
+            k: self.k,
+            grid_size: self.grid_size,
+            group_order: g.order(),
+        })
+    }
+}
+
+impl SymVin {
+    /// Plans on a batch of `m×m` grid graphs; per-node outputs (`values` is the regular field
+    /// `V`, `[N, |G|]`).
+    ///
+    /// # Panics
+    /// If a graph of the batch does not have `m²` nodes (checked beforehand by
+    /// [`crate::planner::PlannerConfig::prepare`]).
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        let maps = grid_maps(batch, self.grid_size);
+        let order = self.group_order;
+        let out = value_iteration_pooled(
+            self.k,
+            maps,
+            |stage, x| {
+                stage
+                    .pick(&self.h, &self.r, &self.q, &self.policy)
+                    .forward(x)
+            },
+            |q: Tensor<4>| {
+                let [b, c, m, n] = q.dims();
+                q.reshape([b, c / order, order, m, n])
+                    .max_dim(1)
+                    .reshape([b, order, m, n])
+            },
+        );
+        per_node(out)
+    }
+}
