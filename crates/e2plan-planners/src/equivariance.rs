@@ -154,14 +154,20 @@ struct OutputTypes {
 }
 
 fn output_types(config: &PlannerConfig, group: Group) -> Result<(OutputTypes, bool)> {
-    let trivial = |n| FieldType::repeated(&Representation::trivial(group), n);
-    let action = |head: PolicyHead| -> Result<FieldType> {
-        let rep = match head {
+    // A plain planner's channels are claimed invariant; its actions rotate.
+    let plain = |l_q: usize, head: PolicyHead| -> Result<OutputTypes> {
+        let trivial = |n| FieldType::repeated(&Representation::trivial(group), n);
+        let action = match head {
             PolicyHead::Continuous => Representation::standard(group),
             PolicyHead::Discrete => Representation::grid_actions(group)
                 .map_err(|e| Error::Input(format!("check-equivariance: {e}")))?,
         };
-        Ok(FieldType::repeated(&rep, 1))
+        Ok(OutputTypes {
+            reward: trivial(1),
+            values: trivial(1),
+            q: trivial(l_q),
+            actions: FieldType::repeated(&action, 1),
+        })
     };
     Ok(match config {
         PlannerConfig::SymMpVin(c) => {
@@ -184,24 +190,8 @@ fn output_types(config: &PlannerConfig, group: Group) -> Result<(OutputTypes, bo
                 c.positions == PositionMode::Relative,
             )
         }
-        PlannerConfig::MpVin(c) => (
-            OutputTypes {
-                reward: trivial(1),
-                values: trivial(1),
-                q: trivial(c.l_q),
-                actions: action(c.head)?,
-            },
-            c.positions == PositionMode::Relative,
-        ),
-        PlannerConfig::GnnVin(c) => (
-            OutputTypes {
-                reward: trivial(1),
-                values: trivial(1),
-                q: trivial(c.l_q),
-                actions: action(c.head)?,
-            },
-            false,
-        ),
+        PlannerConfig::MpVin(c) => (plain(c.l_q, c.head)?, c.positions == PositionMode::Relative),
+        PlannerConfig::GnnVin(c) => (plain(c.l_q, c.head)?, false),
         PlannerConfig::Vin(_) | PlannerConfig::SymVin(_) => {
             return Err(Error::Input(format!(
                 "check-equivariance expected a graph planner (mp-vin, sym-mp-vin, gcn-vin, gat-vin), found {} (a grid planner: its inputs cannot be rotated off the grid; its tests rotate the mazes)",
