@@ -66,16 +66,16 @@ impl TrainArgs {
     }
 }
 
-/// The VIN grid for a dataset: Grid World's own mazes, or Graph World discretised onto
-/// `⌈S⌉ × ⌈S⌉` cells (SPEC §4.2).
-fn vin_grid(data: &Dataset, path: &Path) -> CliResult<(usize, bool)> {
+/// The grid of VIN and SymVIN for a dataset: Grid World's own mazes, or Graph World
+/// discretised onto `⌈S⌉ × ⌈S⌉` cells (SPEC §4.2).
+fn vin_grid(model: &str, data: &Dataset, path: &Path) -> CliResult<(usize, bool)> {
     match (&data.meta.world, &data.meta.generator, data.meta.grid_size) {
         (WorldKind::GridWorld, _, Some(m)) => Ok((m, false)),
         (WorldKind::GraphWorld, Generator::GraphWorld(c), _) => {
             Ok((c.extent.ceil() as usize, true))
         }
         _ => Err(CliError(format!(
-            "{}: --model vin expected a grid-world dataset or a generated graph-world dataset, found {} without a grid size or extent",
+            "{}: --model {model} expected a grid-world dataset or a generated graph-world dataset, found {} without a grid size or extent",
             path.display(),
             data.meta.world.name()
         ))),
@@ -125,7 +125,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
                 _ => Aggregation::Sum,
             },
             grid: if args.model == "vin" || args.model == "sym-vin" {
-                Some(vin_grid(&data, &data_path)?)
+                Some(vin_grid(&args.model, &data, &data_path)?)
             } else {
                 None
             },
