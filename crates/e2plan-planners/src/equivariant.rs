@@ -132,6 +132,10 @@ impl EquivariantLinear {
         }
         let group = in_type.group();
         let regular = Representation::regular(group);
+        let convolution_indices: Vec<i64> = e2plan_symmetry::regular_convolution_indices(group)
+            .into_iter()
+            .map(|k| k as i64)
+            .collect();
         let (in_runs, out_runs) = (runs(in_type), runs(out_type));
         let mut blocks = Vec::new();
         let mut weights = Vec::new();
@@ -146,11 +150,9 @@ impl EquivariantLinear {
                 }
                 fan_in += (inp.count * basis.len()) as f64 / d_out as f64;
                 let kind = if inp.rep == regular && out.rep == regular {
-                    let indices = e2plan_symmetry::regular_convolution_indices(group)
-                        .into_iter()
-                        .map(|k| k as i64)
-                        .collect();
-                    BlockKind::Convolution { indices }
+                    BlockKind::Convolution {
+                        indices: convolution_indices.clone(),
+                    }
                 } else {
                     let basis_flat = basis
                         .iter()

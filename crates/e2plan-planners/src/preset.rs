@@ -136,7 +136,7 @@ pub fn preset(
                 .with_l_q(40)
                 .with_k(20);
             // Checked here so that a bad group is one line before any data is read.
-            c.init(&burn::tensor::Device::flex())
+            c.validate()
                 .map_err(|e| Error::Input(format!("sym-vin {group}: {e}")))?;
             PlannerConfig::SymVin(c)
         }

@@ -58,6 +58,17 @@ pub struct SymVin {
 }
 
 impl SymVinConfig {
+    /// Whether the group can be built into a SymVIN, without building one.
+    ///
+    /// # Errors
+    /// As [`SymVinConfig::init`].
+    pub fn validate(&self) -> Result<(), SymmetryError> {
+        let trivial = Representation::trivial(self.group);
+        Representation::grid_actions(self.group)?;
+        e2plan_symmetry::conv_basis(&trivial, &trivial, 3)?;
+        Ok(())
+    }
+
     /// Builds the planner (fan-in normalised kernels, a bias on `h` only, as VIN).
     ///
     /// # Errors
