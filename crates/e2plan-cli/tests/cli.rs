@@ -637,6 +637,23 @@ fn every_baseline_trains_evaluates_and_plans() {
             .unwrap();
     assert_eq!(config["planner"]["model"], "sym-mp-vin");
     assert_eq!(config["planner"]["group"], "C4");
+    // 45° groups have no exact grid convolution: one line, nothing written.
+    fails(
+        &[
+            "train",
+            "--model",
+            "sym-vin",
+            "--group",
+            "d8",
+            "--data",
+            "tiny.npz",
+            "--out",
+            "bad-symvin",
+        ],
+        f.path(),
+        &["sym-vin D8", "exact grid convolutions"],
+    );
+    assert!(!f.file("bad-symvin").exists());
 
     // VIN on its own grids: Grid World mazes, rolled out on the maze.
     ok(
