@@ -1,8 +1,12 @@
 //! A batch of graphs as tensors: nodes of all graphs concatenated, edges re-indexed.
 
+use std::sync::Arc;
+
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
 use e2plan_worlds::Sample;
 use serde::{Deserialize, Serialize};
+
+use crate::fused::EdgeIndex;
 
 /// Graphs stacked into one disconnected graph.
 ///
@@ -46,6 +50,8 @@ pub struct GraphBatch {
     pub max_degree: usize,
     /// GCN edge weights.
     pub gcn_norm: Tensor<2>,
+    /// The edges as host arrays (for the fused kernels of [`crate::fused`]).
+    pub edges: Arc<EdgeIndex>,
 }
 
 /// How messages arriving at a node are combined (SPEC §5.2).
@@ -119,7 +125,9 @@ impl GraphBatch {
             .map(|(&j, &i)| 1.0 / (degree[i as usize] * degree[j as usize]).sqrt())
             .collect();
         let num_labelled = mask.iter().filter(|&&m| m > 0.0).count();
+        let edges = Arc::new(EdgeIndex::new(n, &src, &dst));
         Self {
+            edges,
             targets: Tensor::from_data(TensorData::new(targets, [n, 2]), device),
             actions: Tensor::from_data(TensorData::new(actions, [n]), device),
             mask: Tensor::from_data(TensorData::new(mask, [n, 1]), device),

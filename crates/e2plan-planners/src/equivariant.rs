@@ -23,6 +23,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, Linear};
 use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
 use e2plan_symmetry::{Embedding, FieldType, Group, Representation, SymmetryError, hom_basis};
 
+use crate::fused::{Normalisation, update_running};
 use crate::message_passing::BIAS_INIT;
 
 /// Consecutive fields of one representation.
@@ -370,16 +371,24 @@ impl FieldBatchNorm {
         let scale =
             (var.clone() + self.epsilon).sqrt().recip() * self.gamma.val().reshape([1, n, 1]);
         let out = centred * scale + self.beta.val().reshape([1, n, 1]);
-        let device = out.device();
-        let momentum = self.momentum;
-        let update = |state: &RunningState<Tensor<1>>, batch: Tensor<3>| {
-            let old = state.value_sync().to_device(&device);
-            let batch: Tensor<1> = batch.detach().reshape([n]);
-            state.update((old * (1.0 - momentum) + batch * momentum).detach());
-        };
-        update(&self.running_mean, mean);
-        update(&self.running_var, var);
+        update_running(&self.running_mean, mean.reshape([n]), self.momentum);
+        update_running(&self.running_var, var.reshape([n]), self.momentum);
         out.reshape([rows, c])
+    }
+
+    /// This normalisation for the fused kernels of [`crate::fused`] (the same function and
+    /// running-statistics update as [`FieldBatchNorm::forward`]).
+    pub fn normalisation(&self) -> Normalisation<'_> {
+        Normalisation {
+            gamma: self.gamma.val(),
+            beta: self.beta.val(),
+            field_dim: self.field_dim,
+            epsilon: self.epsilon,
+            momentum: self.momentum,
+            training: self.training.is_enabled(),
+            running_mean: &self.running_mean,
+            running_var: &self.running_var,
+        }
     }
 
     /// Per-channel `x · s + t` of evaluation mode.

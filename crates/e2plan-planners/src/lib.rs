@@ -9,6 +9,7 @@ pub use burn;
 pub mod batch;
 pub mod equivariance;
 pub mod equivariant;
+pub mod fused;
 pub mod gnn;
 pub mod message_passing;
 pub mod mp_vin;

@@ -23,6 +23,7 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
+use crate::fused::{Activation, NormInput, Normalisation, update_running};
 
 /// Which positions the messages see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -98,16 +99,24 @@ pub(crate) fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
     let var = centered.clone().square().mean_dim(0);
     let scale = (var.clone() + bn.epsilon).sqrt().recip() * bn.gamma.val().unsqueeze_dim(0);
     let out = centered * scale + bn.beta.val().unsqueeze_dim(0);
-    let device = out.device();
-    let momentum = bn.momentum;
-    let update = |state: &burn::module::RunningState<Tensor<1>>, batch: Tensor<2>| {
-        let old = state.value_sync().to_device(&device);
-        let batch: Tensor<1> = batch.detach().squeeze_dim(0);
-        state.update((old * (1.0 - momentum) + batch * momentum).detach());
-    };
-    update(&bn.running_mean, mean);
-    update(&bn.running_var, var);
+    update_running(&bn.running_mean, mean.squeeze_dim(0), bn.momentum);
+    update_running(&bn.running_var, var.squeeze_dim(0), bn.momentum);
     out
+}
+
+/// A plain batch norm for the fused kernels of [`crate::fused`]: the same function and the
+/// same running-statistics update as [`batch_norm_rows`].
+fn normalisation(bn: &BatchNorm) -> Normalisation<'_> {
+    Normalisation {
+        gamma: bn.gamma.val(),
+        beta: bn.beta.val(),
+        field_dim: 1,
+        epsilon: bn.epsilon,
+        momentum: bn.momentum,
+        training: bn.training.is_enabled(),
+        running_mean: &bn.running_mean,
+        running_var: &bn.running_var,
+    }
 }
 
 /// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]`.
@@ -156,6 +165,17 @@ pub trait EdgeMlp: Module + core::fmt::Debug {
     fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         apply_affine(self.middle(apply_affine(x, &self.first())), &self.last())
     }
+
+    /// `middle(u_i + v_j)` for every edge `j → i` of the batch: `[num_edges, hidden]`.
+    /// The planners' MLPs override this with the fused kernels of [`crate::fused`].
+    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        self.middle(u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone()))
+    }
+
+    /// `Σ_{j → i} middle(u_i + v_j)` per node: `[num_nodes, hidden]`.
+    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        batch.scatter_sum(self.middle_edges(batch, u, v))
+    }
 }
 
 impl EdgeMlp for Mlp {
@@ -170,6 +190,34 @@ impl EdgeMlp for Mlp {
 
     fn last(&self) -> Affine {
         (self.l3.weight.val(), self.l3.bias.as_ref().map(|b| b.val()))
+    }
+
+    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        self.fused_middle(batch, u, v, false)
+    }
+
+    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        self.fused_middle(batch, u, v, true)
+    }
+}
+
+impl Mlp {
+    /// [`EdgeMlp::middle`] on `u_i + v_j` per edge, optionally summed per node: two fused
+    /// normalise-and-ReLU kernels around the hidden layer's product (its bias goes into the
+    /// second kernel's input).
+    fn fused_middle(
+        &self,
+        batch: &GraphBatch,
+        u: Tensor<2>,
+        v: Tensor<2>,
+        summed: bool,
+    ) -> Tensor<2> {
+        let relu = Activation::Relu;
+        let h = normalisation(&self.n1).apply(NormInput::Edges { u, v, batch }, relu, None);
+        let x = h.matmul(self.l2.weight.val());
+        let bias = self.l2.bias.as_ref().map(|b| b.val());
+        let sum_into = summed.then_some(batch);
+        normalisation(&self.n2).apply(NormInput::Dense { x, bias }, relu, sum_into)
     }
 }
 
@@ -251,13 +299,14 @@ impl<M: EdgeMlp> MessagePassing<M> {
             u = u + b.unsqueeze_dim(0);
         }
         let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
-        let pre = u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone());
-        let h = self.psi.middle(pre); // [E, hidden]
         let (w_last, b_last) = self.psi.last();
         let messages = match self.aggregation {
-            Aggregation::Max => batch.segment_max(apply_affine(h, &(w_last, b_last))),
+            Aggregation::Max => {
+                let h = self.psi.middle_edges(batch, u, v); // [E, hidden]
+                batch.segment_max(apply_affine(h, &(w_last, b_last)))
+            }
             Aggregation::Sum | Aggregation::Mean => {
-                let mut m = batch.scatter_sum(h).matmul(w_last);
+                let mut m = self.psi.middle_summed(batch, u, v).matmul(w_last);
                 if let Some(bias) = b_last {
                     m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
                 }

@@ -27,6 +27,7 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use crate::batch::{Aggregation, GraphBatch};
 use crate::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_copies};
+use crate::fused::{Activation, NormInput};
 use crate::message_passing::{Affine, EdgeMlp, MessagePassing, PositionMode};
 use crate::mp_vin::PolicyHead;
 use crate::value_iteration::{PlannerOutput, value_iteration_pooled};
@@ -72,6 +73,20 @@ impl EdgeMlp for SymMlp {
 
     fn last(&self) -> Affine {
         (self.l2.weight(), self.l2.bias())
+    }
+
+    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        let input = NormInput::Edges { u, v, batch };
+        self.norm
+            .normalisation()
+            .apply(input, Activation::Elu, None)
+    }
+
+    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        let input = NormInput::Edges { u, v, batch };
+        self.norm
+            .normalisation()
+            .apply(input, Activation::Elu, Some(batch))
     }
 }
 

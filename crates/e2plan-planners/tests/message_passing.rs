@@ -113,6 +113,42 @@ fn collect_grads(m: &MessagePassing, grads: &burn::tensor::Gradients) -> Vec<Vec
 }
 
 #[test]
+fn fast_and_reference_training_steps_update_the_running_statistics_alike() {
+    let device = Device::flex().autodiff();
+    device.seed(13);
+    let data = samples(2, 40);
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    for aggregation in AGGREGATIONS {
+        let fast = MessagePassingConfig::new(2, 2, 32, PositionMode::Relative)
+            .with_aggregation(aggregation)
+            .init(&device);
+        let slow = fast.clone();
+        for step in 0..3 {
+            let x: Tensor<2> = Tensor::random(
+                [batch.num_nodes(), 2],
+                Distribution::Normal(step as f64, 1.0),
+                &device,
+            );
+            fast.forward(&batch, x.clone());
+            slow.forward_reference(&batch, x);
+        }
+        // Evaluation mode normalises with the running statistics only, so equal outputs
+        // there mean every batch norm's running mean and variance agree.
+        let (fast, slow) = (fast.valid(), slow.valid());
+        let inference = GraphBatch::new(&refs, &Device::flex());
+        let x = inference.features.clone();
+        let a = to_vec(fast.forward_reference(&inference, x.clone()));
+        let b = to_vec(slow.forward_reference(&inference, x));
+        let err = max_rel_diff(&a, &b);
+        assert!(
+            err < 1e-5,
+            "{aggregation:?}: running statistics differ ({err})"
+        );
+    }
+}
+
+#[test]
 fn batched_equals_unbatched_in_inference_mode() {
     let device = Device::flex();
     device.seed(11);
