@@ -6,7 +6,6 @@ use std::time::Instant;
 
 use clap::Args;
 use e2plan_planners::burn::module::Module;
-use e2plan_planners::burn::tensor::Device;
 use e2plan_planners::preset::{ModelChoice, preset};
 use e2plan_planners::train::{Trainer, imitation_loss};
 use e2plan_planners::{Aggregation, GraphBatch, Planner, PlannerConfig, PolicyHead};
@@ -47,6 +46,9 @@ pub struct BenchArgs {
     /// The group of sym-mp-vin (c4, d4, c8, d8, …).
     #[arg(long, default_value = "d8")]
     pub group: Group,
+    /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    pub device: e2plan_planners::Backend,
 }
 
 /// Median seconds of `reps` runs of `f` after one warm-up run.
@@ -99,14 +101,15 @@ fn sync(t: e2plan_planners::burn::tensor::Tensor<2>) {
 
 /// `e2plan bench`.
 pub fn run(args: &BenchArgs) -> CliResult {
-    let train_device = Device::flex().autodiff();
+    let train_device = args.device.training_device()?;
     train_device.seed(0);
-    let device = Device::flex();
+    let device = args.device.device()?;
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     if !args.json {
         say!(
-            "e2plan bench: preset {}, Graph World batches of 32 graphs, median of {} runs, {} threads",
+            "e2plan bench: preset {}, device {}, Graph World batches of 32 graphs, median of {} runs, {} threads",
             args.preset,
+            args.device,
             args.reps,
             threads
         );

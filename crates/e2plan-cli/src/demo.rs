@@ -161,6 +161,7 @@ pub fn run(args: &DemoArgs) -> CliResult {
                 preset: "cpu".into(),
                 head: None,
                 seed: args.seed,
+                device: e2plan_planners::Backend::Cpu,
             })?;
             trained.push((label, report, run_dir));
         }

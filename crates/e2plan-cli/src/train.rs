@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use e2plan_planners::preset::{MODELS, ModelChoice, preset};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
-use e2plan_planners::{Aggregation, PolicyHead};
+use e2plan_planners::{Aggregation, Backend, PolicyHead};
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
@@ -52,6 +52,10 @@ pub struct TrainArgs {
     /// Seed of initialisation, batching and rollout starts.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`). A resumed run
+    /// keeps the device it was started on.
+    #[arg(long, default_value = "cpu", conflicts_with = "resume")]
+    pub device: Backend,
 }
 
 impl TrainArgs {
@@ -89,6 +93,8 @@ pub fn run(args: &TrainArgs) -> CliResult {
 
 /// Trains as `e2plan train` does and returns the best checkpoint's test metrics.
 pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)> {
+    // Refuse a device this build lacks before anything is written.
+    args.device.device()?;
     let (run, data) = if let Some(dir) = &args.resume {
         let mut run = Run::open(dir)?;
         if let Some(e) = args.epochs {
@@ -154,6 +160,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
             epochs: args.epochs.unwrap_or(epochs),
             seed: args.seed,
             data: std::path::absolute(&data_path).unwrap_or(data_path),
+            backend: args.device,
         };
         let out = args
             .out
@@ -305,6 +312,9 @@ pub struct EvalArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
+    /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    pub device: Backend,
 }
 
 fn mean_std(xs: &[f64]) -> (f64, f64) {
@@ -322,7 +332,7 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
 pub fn eval(args: &EvalArgs) -> CliResult {
     let split: SplitName = args.split.parse()?;
     let data = Dataset::read(&args.data)?;
-    let device = e2plan_planners::burn::tensor::Device::flex();
+    let device = args.device.device()?;
     let mut reports = Vec::new();
     for dir in &args.run {
         let run = Run::open(dir)?;
@@ -396,6 +406,9 @@ pub struct PlanArgs {
     /// Also draw the value field and action arrows to this PNG.
     #[arg(long)]
     pub png: Option<PathBuf>,
+    /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`).
+    #[arg(long, default_value = "cpu")]
+    pub device: Backend,
 }
 
 /// `e2plan plan`.
@@ -405,7 +418,7 @@ pub fn plan(args: &PlanArgs) -> CliResult {
     let sample = json
         .to_sample()
         .map_err(|e| CliError(format!("{}: {e}", args.graph.display())))?;
-    let device = e2plan_planners::burn::tensor::Device::flex();
+    let device = args.device.device()?;
     let model = run.best_model(&device)?;
     let (field, values) = run
         .config

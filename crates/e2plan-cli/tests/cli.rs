@@ -654,6 +654,25 @@ fn every_baseline_trains_evaluates_and_plans() {
         &["sym-vin D8", "exact grid convolutions"],
     );
     assert!(!f.file("bad-symvin").exists());
+    // A GPU run in a build without the wgpu feature: one line naming the feature, no run.
+    if !cfg!(feature = "wgpu") {
+        fails(
+            &[
+                "train", "--model", "gcn-vin", "--data", "tiny.npz", "--out", "gpu-run",
+                "--device", "wgpu",
+            ],
+            f.path(),
+            &["--device wgpu", "--features wgpu"],
+        );
+        assert!(!f.file("gpu-run").exists());
+        fails(
+            &[
+                "eval", "--run", "run2", "--data", "tiny.npz", "--device", "wgpu",
+            ],
+            f.path(),
+            &["--features wgpu"],
+        );
+    }
 
     // VIN on its own grids: Grid World mazes, rolled out on the maze.
     ok(

@@ -6,6 +6,7 @@
 /// The pinned deep-learning framework (burn 0.22.1), re-exported for the CLI.
 pub use burn;
 
+pub mod backend;
 pub mod batch;
 pub mod equivariance;
 pub mod equivariant;
@@ -22,6 +23,7 @@ pub mod train;
 pub mod value_iteration;
 pub mod vin;
 
+pub use backend::Backend;
 pub use batch::{Aggregation, GraphBatch};
 pub use gnn::{GnnKind, GnnVin, GnnVinConfig};
 pub use message_passing::{EdgeMlp, MessagePassing, MessagePassingConfig, PositionMode};

@@ -106,7 +106,7 @@ pub(crate) fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
 
 /// A plain batch norm for the fused kernels of [`crate::fused`]: the same function and the
 /// same running-statistics update as [`batch_norm_rows`].
-fn normalisation(bn: &BatchNorm) -> Normalisation<'_> {
+pub(crate) fn normalisation(bn: &BatchNorm) -> Normalisation<'_> {
     Normalisation {
         gamma: bn.gamma.val(),
         beta: bn.beta.val(),
@@ -272,6 +272,18 @@ impl<M: EdgeMlp> MessagePassing<M> {
             d_input,
             absolute: positions == PositionMode::Absolute,
             aggregation,
+        }
+    }
+
+    /// The same layer with ψ and φ replaced by `f(ψ)` and `f(φ)` (e.g. exported to dense
+    /// weights).
+    pub fn map_mlps<N: EdgeMlp>(&self, f: impl Fn(&M) -> N) -> MessagePassing<N> {
+        MessagePassing {
+            psi: f(&self.psi),
+            phi: f(&self.phi),
+            d_input: self.d_input,
+            absolute: self.absolute,
+            aggregation: self.aggregation,
         }
     }
 

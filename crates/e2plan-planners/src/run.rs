@@ -23,6 +23,7 @@ use e2plan_worlds::npz::write_atomically;
 use e2plan_worlds::{Dataset, Sample};
 use serde::{Deserialize, Serialize};
 
+use crate::backend::Backend;
 use crate::planner::{Planner, PlannerConfig};
 use crate::train::{OptimizerSettings, Trainer, predict};
 use crate::{Error, Result};
@@ -46,6 +47,9 @@ pub struct RunConfig {
     pub seed: u64,
     /// The dataset trained on.
     pub data: PathBuf,
+    /// The device trained on (runs written before this field train on the CPU).
+    #[serde(default)]
+    pub backend: Backend,
 }
 
 /// Progress of a run, saved after every epoch.
@@ -149,7 +153,7 @@ impl Run {
             "config": config,
             "e2plan_version": env!("CARGO_PKG_VERSION"),
             "burn_version": "0.22.1",
-            "backend": "burn-flex (CPU), autodiff for training",
+            "backend": config.backend.describe(),
             "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         });
         write_json(&dir.join("run.json"), &run_json)?;
@@ -205,7 +209,7 @@ impl Run {
         on_epoch: &mut dyn FnMut(&EpochMetrics),
         on_step: &dyn Fn(usize, usize, f32),
     ) -> Result<EvalReport> {
-        let device = Device::flex().autodiff();
+        let device = self.config.backend.training_device()?;
         device.seed(self.config.seed);
         let cfg = &self.config;
         let head = cfg.planner.head();
@@ -231,7 +235,7 @@ impl Run {
         if state.epochs_done > 0 && optim_path.exists() {
             trainer.load_optimizer(&optim_path)?;
         }
-        let eval_device = Device::flex();
+        let eval_device = self.config.backend.device()?;
         for epoch in state.epochs_done + 1..=cfg.epochs {
             let started = Instant::now();
             let loss =

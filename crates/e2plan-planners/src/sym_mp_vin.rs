@@ -21,6 +21,7 @@
 
 use burn::config::Config;
 use burn::module::Module;
+use burn::nn::{BatchNorm, Linear};
 use burn::tensor::activation::elu;
 use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
@@ -28,7 +29,9 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 use crate::batch::{Aggregation, GraphBatch};
 use crate::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_copies};
 use crate::fused::{Activation, NormInput};
-use crate::message_passing::{Affine, EdgeMlp, MessagePassing, PositionMode};
+use crate::message_passing::{
+    Affine, EdgeMlp, MessagePassing, PositionMode, batch_norm_rows, normalisation,
+};
 use crate::mp_vin::PolicyHead;
 use crate::value_iteration::{PlannerOutput, value_iteration_pooled};
 
@@ -87,6 +90,54 @@ impl EdgeMlp for SymMlp {
         self.norm
             .normalisation()
             .apply(input, Activation::Elu, Some(batch))
+    }
+}
+
+/// A [`SymMlp`] exported to plain dense weights: `Linear → BatchNorm → ELU → Linear` in
+/// evaluation mode (running statistics), the same function as the equivariant MLP there.
+#[derive(Module, Debug)]
+pub struct DenseMlp {
+    /// First layer.
+    pub l1: Linear,
+    /// Per-channel normalisation (γ, β and the running statistics repeated over each
+    /// field's channels).
+    pub norm: BatchNorm,
+    /// Last layer.
+    pub l2: Linear,
+}
+
+impl SymMlp {
+    /// The same MLP with plain dense weights, for inference.
+    pub fn export(&self) -> DenseMlp {
+        DenseMlp {
+            l1: self.l1.export(),
+            norm: self.norm.export(),
+            l2: self.l2.export(),
+        }
+    }
+}
+
+impl EdgeMlp for DenseMlp {
+    fn first(&self) -> Affine {
+        (self.l1.weight.val(), self.l1.bias.as_ref().map(|b| b.val()))
+    }
+
+    fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
+        elu(batch_norm_rows(&self.norm, pre), 1.0)
+    }
+
+    fn last(&self) -> Affine {
+        (self.l2.weight.val(), self.l2.bias.as_ref().map(|b| b.val()))
+    }
+
+    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        let input = NormInput::Edges { u, v, batch };
+        normalisation(&self.norm).apply(input, Activation::Elu, None)
+    }
+
+    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
+        let input = NormInput::Edges { u, v, batch };
+        normalisation(&self.norm).apply(input, Activation::Elu, Some(batch))
     }
 }
 
@@ -235,6 +286,22 @@ impl SymMpVin {
         self.run(batch, MessagePassing::forward_reference)
     }
 
+    /// The whole planner with plain dense weights for inference: every equivariant linear
+    /// layer assembled once into a [`Linear`], every field batch norm into a per-channel
+    /// [`BatchNorm`] in evaluation mode. The same outputs as this planner in evaluation
+    /// mode, without the per-call weight assembly; no symmetry library needed to run it.
+    pub fn export(&self) -> DenseSymMpVin {
+        let dense = |mp: &MessagePassing<SymMlp>| mp.map_mlps(SymMlp::export);
+        DenseSymMpVin {
+            embed: dense(&self.embed),
+            reward: dense(&self.reward),
+            q: dense(&self.q),
+            policy: dense(&self.policy),
+            k: self.k,
+            group_order: self.group_order,
+        }
+    }
+
     fn run(
         &self,
         batch: &GraphBatch,
@@ -247,6 +314,33 @@ impl SymMpVin {
             |stage, x| {
                 let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
                 mp(layer, batch, x)
+            },
+            |q| max_over_copies(q, order),
+        )
+    }
+}
+
+/// A Sym-MP-VIN exported to plain dense weights by [`SymMpVin::export`].
+#[derive(Module, Debug)]
+pub struct DenseSymMpVin {
+    embed: MessagePassing<DenseMlp>,
+    reward: MessagePassing<DenseMlp>,
+    q: MessagePassing<DenseMlp>,
+    policy: MessagePassing<DenseMlp>,
+    k: usize,
+    group_order: usize,
+}
+
+impl DenseSymMpVin {
+    /// Plans on a batch (the fast message passing), as [`SymMpVin::forward`].
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        let order = self.group_order;
+        value_iteration_pooled(
+            self.k,
+            batch.features.clone(),
+            |stage, x| {
+                let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
+                layer.forward(batch, x)
             },
             |q| max_over_copies(q, order),
         )

@@ -3,6 +3,7 @@
 //! mode, with random and trained weights; plain MP-VIN R² translation invariant and not
 //! rotation equivariant (so the checker can fail).
 
+use burn::module::Module;
 use burn::tensor::activation::elu;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use e2plan_planners::equivariance::{CheckOptions, Mode, Transform, check_equivariance};
@@ -661,4 +662,49 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
     }
     let err = SymVinConfig::new(group("d8"), m).init(&device).unwrap_err();
     assert!(err.to_string().contains("D8"), "{err}");
+}
+
+#[test]
+fn an_exported_sym_mp_vin_plans_exactly_like_the_equivariant_one() {
+    let device = Device::flex().autodiff();
+    device.seed(9);
+    let train = graphs(24, 4, 6);
+    let check = graphs(24, 3, 7);
+    let refs: Vec<&Sample> = check.iter().collect();
+    for (name, head) in [("d8", PolicyHead::Continuous), ("d4", PolicyHead::Discrete)] {
+        let PlannerConfig::SymMpVin(config) = small_sym(group(name), PositionMode::Relative, head)
+        else {
+            unreachable!("a Sym-MP-VIN config")
+        };
+        let model = config.init(&device).unwrap();
+        // Training-mode passes move the running statistics away from their initial values.
+        let train_batch = GraphBatch::new(&train.iter().collect::<Vec<_>>(), &device);
+        for _ in 0..5 {
+            let _ = model.forward(&train_batch).values.into_data();
+        }
+        let model = model.valid();
+        let dense = model.export();
+        let batch = GraphBatch::new(&refs, &Device::flex());
+        let (a, b) = (model.forward(&batch), dense.forward(&batch));
+        for (what, x, y) in [
+            ("R", a.reward, b.reward),
+            ("V", a.values, b.values),
+            ("Q", a.q, b.q),
+            ("actions", a.actions, b.actions),
+        ] {
+            let (x, y) = (
+                x.into_data().try_to_vec::<f32>().unwrap(),
+                y.into_data().try_to_vec::<f32>().unwrap(),
+            );
+            let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let diff = x
+                .iter()
+                .zip(&y)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(
+                diff <= 1e-5 * scale,
+                "{name} {head:?} {what}: {diff} (scale {scale})"
+            );
+        }
+    }
 }
