@@ -307,17 +307,26 @@ impl SymMpVin {
         batch: &GraphBatch,
         mp: fn(&MessagePassing<SymMlp>, &GraphBatch, Tensor<2>) -> Tensor<2>,
     ) -> PlannerOutput {
-        let order = self.group_order;
-        value_iteration_pooled(
-            self.k,
-            batch.features.clone(),
-            |stage, x| {
-                let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
-                mp(layer, batch, x)
-            },
-            |q| max_over_copies(q, order),
-        )
+        let layers = [&self.embed, &self.reward, &self.q, &self.policy];
+        plan_pooled(layers, self.k, self.group_order, batch, mp)
     }
+}
+
+/// The Sym-MP-VIN skeleton on its four layers (H, Rw, Qw, Π): value iteration with `V` the
+/// max over `Q`'s copies, keeping the `order` group channels.
+fn plan_pooled<M: EdgeMlp>(
+    [embed, reward, q, policy]: [&MessagePassing<M>; 4],
+    k: usize,
+    order: usize,
+    batch: &GraphBatch,
+    mp: fn(&MessagePassing<M>, &GraphBatch, Tensor<2>) -> Tensor<2>,
+) -> PlannerOutput {
+    value_iteration_pooled(
+        k,
+        batch.features.clone(),
+        |stage, x| mp(stage.pick(embed, reward, q, policy), batch, x),
+        |values| max_over_copies(values, order),
+    )
 }
 
 /// A Sym-MP-VIN exported to plain dense weights by [`SymMpVin::export`].
@@ -334,15 +343,13 @@ pub struct DenseSymMpVin {
 impl DenseSymMpVin {
     /// Plans on a batch (the fast message passing), as [`SymMpVin::forward`].
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
-        let order = self.group_order;
-        value_iteration_pooled(
+        let layers = [&self.embed, &self.reward, &self.q, &self.policy];
+        plan_pooled(
+            layers,
             self.k,
-            batch.features.clone(),
-            |stage, x| {
-                let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
-                layer.forward(batch, x)
-            },
-            |q| max_over_copies(q, order),
+            self.group_order,
+            batch,
+            MessagePassing::forward,
         )
     }
 }
