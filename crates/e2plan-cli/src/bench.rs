@@ -8,7 +8,7 @@ use clap::Args;
 use e2plan_planners::burn::module::Module;
 use e2plan_planners::preset::{ModelChoice, preset};
 use e2plan_planners::train::{Trainer, imitation_loss};
-use e2plan_planners::{Aggregation, GraphBatch, Planner, PlannerConfig, PolicyHead};
+use e2plan_planners::{GraphBatch, Planner, PlannerConfig, PolicyHead};
 use e2plan_symmetry::Group;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
 
@@ -87,7 +87,7 @@ fn config(args: &BenchArgs, model: &str, extent: f32) -> CliResult<PlannerConfig
         model: model.into(),
         variant: "r2".into(),
         head: PolicyHead::Continuous,
-        aggregation: Aggregation::Sum,
+        aggregation: None,
         grid: (model == "vin").then_some((extent.ceil() as usize, true)),
         group: (model == "sym-mp-vin").then_some(args.group),
     };

@@ -4,13 +4,13 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use e2plan_planners::PolicyHead;
 use e2plan_planners::burn::tensor::Device;
 use e2plan_planners::equivariance::{
     CheckOptions, EquivarianceReport, Mode, Transform, calibrate_batch_norm, check_equivariance,
 };
 use e2plan_planners::preset::{ModelChoice, preset};
 use e2plan_planners::run::Run;
-use e2plan_planners::{Aggregation, PolicyHead};
 use e2plan_symmetry::Group;
 use e2plan_worlds::{
     Dataset, GraphWorldConfig, GridWorldConfig, Sample, SplitName, SplitSizes, WorldKind, generate,
@@ -133,7 +133,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
                 model: args.model.clone(),
                 variant: args.variant.clone(),
                 head,
-                aggregation: Aggregation::Sum,
+                aggregation: None,
                 grid: None,
                 group: Some(args.group),
             };

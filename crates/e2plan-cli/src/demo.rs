@@ -153,7 +153,7 @@ pub fn run(args: &DemoArgs) -> CliResult {
                 model: model.into(),
                 variant: "r2".into(),
                 group: None,
-                aggregation: "sum".into(),
+                aggregation: None,
                 data: Some(dir.join("graph-world-128.npz")),
                 out: Some(out),
                 resume: None,

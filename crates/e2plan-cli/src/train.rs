@@ -28,9 +28,10 @@ pub struct TrainArgs {
     /// (default d4).
     #[arg(long)]
     pub group: Option<Group>,
-    /// MP-VIN and Sym-MP-VIN: how messages are combined at a node.
-    #[arg(long, default_value = "sum", value_parser = ["sum", "mean", "max"])]
-    pub aggregation: String,
+    /// MP-VIN and Sym-MP-VIN: how messages are combined at a node (default: the preset's —
+    /// sum at paper, mean at cpu).
+    #[arg(long, value_parser = ["sum", "mean", "max"])]
+    pub aggregation: Option<String>,
     /// The dataset file (default with --resume: the run's own).
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -125,11 +126,11 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
             model: args.model.clone(),
             variant: args.variant.clone(),
             head,
-            aggregation: match args.aggregation.as_str() {
+            aggregation: args.aggregation.as_deref().map(|a| match a {
                 "mean" => Aggregation::Mean,
                 "max" => Aggregation::Max,
                 _ => Aggregation::Sum,
-            },
+            }),
             grid: if args.model == "vin" || args.model == "sym-vin" {
                 Some(vin_grid(&args.model, &data, &data_path)?)
             } else {

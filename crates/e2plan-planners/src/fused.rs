@@ -519,9 +519,15 @@ struct Chunk {
     nodes: Range<usize>,
 }
 
+/// At most this many chunks, of at least [`MIN_CHUNK_ROWS`] rows: a function of the sizes
+/// only (not of the thread count), so that every sum is taken in the same order on every
+/// machine and run — training is bit-for-bit reproducible.
+const MAX_CHUNKS: usize = 8;
+const MIN_CHUNK_ROWS: usize = 1024;
+
 fn chunks(spec: &Spec) -> Vec<Chunk> {
-    let pieces = (rayon::current_num_threads() * 4).max(1);
     let rows = spec.rows;
+    let pieces = (rows / MIN_CHUNK_ROWS).clamp(1, MAX_CHUNKS);
     match spec.edges() {
         None => (0..pieces)
             .map(|p| Chunk {
@@ -573,13 +579,17 @@ fn channel_sums<S>(
             }
             total
         })
-        .reduce(
-            || vec![0f64; width],
-            |mut a, b| {
-                a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-                a
-            },
-        )
+        .collect::<Vec<_>>()
+        .into_iter()
+        .reduce(add_into)
+        .unwrap_or_else(|| vec![0f64; width])
+}
+
+/// `a += b`, element-wise (partial results are combined in chunk order, never in the order
+/// rayon's threads finish).
+fn add_into<T: Copy + std::ops::AddAssign>(mut a: Vec<T>, b: Vec<T>) -> Vec<T> {
+    a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+    a
 }
 
 /// Per-channel sums → per-field means over `count` values each.
@@ -795,13 +805,10 @@ fn backward_with<A: Pointwise>(
                     }
                     acc
                 })
-                .reduce(
-                    || vec![0f64; c],
-                    |mut a, b| {
-                        a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-                        a
-                    },
-                );
+                .collect::<Vec<_>>()
+                .into_iter()
+                .reduce(add_into)
+                .unwrap_or_else(|| vec![0f64; c]);
             (gx, spec.bias.then(|| to_f32(bias_sums)))
         }
         Some(edges) => {
@@ -811,31 +818,27 @@ fn backward_with<A: Pointwise>(
             let gv = chunks
                 .par_iter()
                 .zip(pieces)
-                .fold(
-                    || vec![0f32; n * c],
-                    |mut gv, (ch, piece)| {
-                        let (mut buf, mut xhat) = (vec![0f32; c], vec![0f32; c]);
-                        for (i, o) in ch.nodes.clone().zip(piece.chunks_mut(c)) {
-                            for r in edges.offsets[i]..edges.offsets[i + 1] {
-                                dx(r, &mut buf, &mut xhat);
-                                let j = edges.src[r] as usize;
-                                o.iter_mut().zip(&buf).for_each(|(o, g)| *o += g);
-                                gv[j * c..(j + 1) * c]
-                                    .iter_mut()
-                                    .zip(&buf)
-                                    .for_each(|(o, g)| *o += g);
-                            }
+                .map(|(ch, piece)| {
+                    // One buffer per chunk, summed in chunk order below.
+                    let mut gv = vec![0f32; n * c];
+                    let (mut buf, mut xhat) = (vec![0f32; c], vec![0f32; c]);
+                    for (i, o) in ch.nodes.clone().zip(piece.chunks_mut(c)) {
+                        for r in edges.offsets[i]..edges.offsets[i + 1] {
+                            dx(r, &mut buf, &mut xhat);
+                            let j = edges.src[r] as usize;
+                            o.iter_mut().zip(&buf).for_each(|(o, g)| *o += g);
+                            gv[j * c..(j + 1) * c]
+                                .iter_mut()
+                                .zip(&buf)
+                                .for_each(|(o, g)| *o += g);
                         }
-                        gv
-                    },
-                )
-                .reduce(
-                    || vec![0f32; n * c],
-                    |mut a, b| {
-                        a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-                        a
-                    },
-                );
+                    }
+                    gv
+                })
+                .collect::<Vec<_>>()
+                .into_iter()
+                .reduce(add_into)
+                .unwrap_or_else(|| vec![0f32; n * c]);
             (gu, Some(gv))
         }
     };

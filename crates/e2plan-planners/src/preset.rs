@@ -4,7 +4,11 @@
 //! - `cpu`: for a 2-core CPU. MP-VIN gets narrower latents and MLPs (l_h 32, l_q 16,
 //!   mp_h = mp_q 64; same K 20 and recipe), 10 epochs. GCN-VIN, GAT-VIN and VIN are already
 //!   small and keep the paper's widths; only the epochs drop to 10. Sym-MP-VIN takes
-//!   MP-VIN's plain widths and turns each into `int(w / √|G|) + 1` regular fields.
+//!   MP-VIN's plain widths and turns each into `int(w / √|G|) + 1` regular fields. MP-VIN
+//!   and Sym-MP-VIN aggregate messages by their **mean** at the cpu preset (the paper sums):
+//!   with sum aggregation MP-VIN R² did not learn Graph World 128 (10 nearest neighbours,
+//!   ≈ 13 messages per node) in 320 steps — 2.00 % test success — and with the mean it reached
+//!   80.00 % in the same steps (README, *Measured success*).
 
 use crate::batch::Aggregation;
 use crate::gnn::{GnnKind, GnnVinConfig};
@@ -27,8 +31,9 @@ pub struct ModelChoice {
     pub variant: String,
     /// The action head (VIN is always discrete).
     pub head: PolicyHead,
-    /// Message aggregation (MP-VIN only).
-    pub aggregation: Aggregation,
+    /// Message aggregation of MP-VIN and Sym-MP-VIN; `None` for the preset's: sum at the
+    /// paper preset (the paper's), mean at the cpu preset.
+    pub aggregation: Option<Aggregation>,
     /// For VIN: the grid side, and whether the data are graphs to discretise.
     pub grid: Option<(usize, bool)>,
     /// For the equivariant models: the group.
@@ -63,6 +68,11 @@ pub fn preset(
         }
     };
     let epochs = if paper { 30 } else { 10 };
+    let aggregation = choice.aggregation.unwrap_or(if paper {
+        Aggregation::Sum
+    } else {
+        Aggregation::Mean
+    });
     let planner = match choice.model.as_str() {
         "mp-vin" => {
             let positions = match choice.variant.as_str() {
@@ -77,7 +87,7 @@ pub fn preset(
             let [l_h, l_q, mp_h, mp_q, k] = mp_widths(paper);
             PlannerConfig::MpVin(
                 MpVinConfig::new(positions, choice.head)
-                    .with_aggregation(choice.aggregation)
+                    .with_aggregation(aggregation)
                     .with_l_h(l_h)
                     .with_l_q(l_q)
                     .with_mp_h(mp_h)
@@ -100,7 +110,7 @@ pub fn preset(
             })?;
             let [l_h, l_q, mp_h, mp_q, k] = mp_widths(paper);
             let c = SymMpVinConfig::new(group, positions, choice.head)
-                .with_aggregation(choice.aggregation)
+                .with_aggregation(aggregation)
                 .with_l_h(l_h)
                 .with_l_q(l_q)
                 .with_mp_h(mp_h)

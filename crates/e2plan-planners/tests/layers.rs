@@ -187,11 +187,44 @@ fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
             model: model.into(),
             variant: "r2".into(),
             head: PolicyHead::Continuous,
-            aggregation: Aggregation::Sum,
+            aggregation: None,
             grid: None,
             group: None,
         };
         let (cfg, _, _) = preset("paper", &choice).unwrap();
         assert_eq!(cfg.init(&device).unwrap().num_parameters(), want, "{model}");
+    }
+}
+
+#[test]
+fn the_cpu_preset_averages_messages_the_paper_preset_sums_and_a_choice_wins() {
+    use e2plan_planners::preset::{ModelChoice, preset};
+    use e2plan_planners::{PlannerConfig, PolicyHead};
+    for model in ["mp-vin", "sym-mp-vin"] {
+        let choice = |aggregation| ModelChoice {
+            model: model.into(),
+            variant: "r2".into(),
+            head: PolicyHead::Continuous,
+            aggregation,
+            grid: None,
+            group: (model == "sym-mp-vin").then(|| "d4".parse().unwrap()),
+        };
+        let aggregation = |name: &str, a| match preset(name, &choice(a)).unwrap().0 {
+            PlannerConfig::MpVin(c) => c.aggregation,
+            PlannerConfig::SymMpVin(c) => c.aggregation,
+            other => panic!("{model}: unexpected {other:?}"),
+        };
+        assert_eq!(aggregation("paper", None), Aggregation::Sum, "{model}");
+        assert_eq!(aggregation("cpu", None), Aggregation::Mean, "{model}");
+        assert_eq!(
+            aggregation("cpu", Some(Aggregation::Sum)),
+            Aggregation::Sum,
+            "{model}"
+        );
+        assert_eq!(
+            aggregation("paper", Some(Aggregation::Max)),
+            Aggregation::Max,
+            "{model}"
+        );
     }
 }

@@ -8,6 +8,14 @@ use e2plan_planners::{
 };
 use e2plan_worlds::{GraphWorldConfig, ObstacleRule, Sample, SplitName, generate};
 
+/// burn's random numbers come from one generator per device, shared by the tests of this
+/// binary, which run in parallel: each test holds this lock from seeding to its end, so its
+/// random draws do not depend on how the others interleave.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn samples(n: usize, nodes: usize) -> Vec<Sample> {
     let cfg = GraphWorldConfig {
         nodes,
@@ -38,6 +46,7 @@ const AGGREGATIONS: [Aggregation; 3] = [Aggregation::Sum, Aggregation::Mean, Agg
 #[test]
 fn fast_equals_reference_outputs_and_gradients() {
     let device = Device::flex().autodiff();
+    let _serial = serial();
     device.seed(7);
     let data = samples(3, 40);
     let refs: Vec<&Sample> = data.iter().collect();
@@ -115,6 +124,7 @@ fn collect_grads(m: &MessagePassing, grads: &burn::tensor::Gradients) -> Vec<Vec
 #[test]
 fn fast_and_reference_training_steps_update_the_running_statistics_alike() {
     let device = Device::flex().autodiff();
+    let _serial = serial();
     device.seed(13);
     let data = samples(2, 40);
     let refs: Vec<&Sample> = data.iter().collect();
@@ -151,6 +161,7 @@ fn fast_and_reference_training_steps_update_the_running_statistics_alike() {
 #[test]
 fn batched_equals_unbatched_in_inference_mode() {
     let device = Device::flex();
+    let _serial = serial();
     device.seed(11);
     let data = samples(3, 30);
     let refs: Vec<&Sample> = data.iter().collect();
@@ -168,6 +179,7 @@ fn batched_equals_unbatched_in_inference_mode() {
 #[test]
 fn relative_layer_is_translation_invariant_and_absolute_is_not() {
     let device = Device::flex();
+    let _serial = serial();
     device.seed(5);
     let data = samples(1, 50);
     let batch = GraphBatch::new(&[&data[0]], &device);
