@@ -560,9 +560,10 @@ fn chunks(spec: &Spec) -> Vec<Chunk> {
 }
 
 /// Per-channel sums over all rows, in f64: `add(row, scratch, acc)` adds one row's terms.
-/// (Partial sums in f32 over blocks of rows were no faster and measurably less accurate: a
-/// channel with nearly constant input has `1/σ` near `1/√ε`, which magnifies any error of
-/// the mean.)
+/// (Partial sums in f32 over blocks of rows were no faster; with them a fast-against-reference
+/// gradient test failed once, possibly from its random draws rather than the precision. A
+/// channel with nearly constant input has `1/σ` near `1/√ε`, which magnifies any error of the
+/// mean, so f64 it is.)
 fn channel_sums<S>(
     chunks: &[Chunk],
     width: usize,
