@@ -177,6 +177,16 @@ pub enum NormInput<'a> {
     },
 }
 
+impl NormInput<'_> {
+    /// The device of the rows.
+    fn device(&self) -> burn::tensor::Device {
+        match self {
+            NormInput::Dense { x, .. } => x.device(),
+            NormInput::Edges { u, .. } => u.device(),
+        }
+    }
+}
+
 /// The parameters of the normalisation: one scale and shift per field.
 pub struct NormParams {
     /// `[fields]`.
@@ -212,7 +222,7 @@ pub fn norm_act(
     };
     tensors.push(params.gamma.clone().unsqueeze_dim(0));
     tensors.push(params.beta.clone().unsqueeze_dim(0));
-    let device = tensors[0].device();
+    let device = input.device();
     // The kernel needs every tensor on one backend: all autodiff (training) or all plain
     // flex. Anything else (another backend, or a model in evaluation mode fed tracked
     // inputs) takes the composed operations.
@@ -263,10 +273,7 @@ impl Normalisation<'_> {
         act: Activation,
         sum_into: Option<&GraphBatch>,
     ) -> Tensor<2> {
-        let device = match &input {
-            NormInput::Dense { x, .. } => x.device(),
-            NormInput::Edges { u, .. } => u.device(),
-        };
+        let device = input.device();
         let training = device.is_autodiff() && self.training;
         let params = NormParams {
             gamma: self.gamma.clone(),
@@ -374,8 +381,10 @@ fn flex_inputs<T>(
     sum_into: Option<&GraphBatch>,
     primitive: impl Fn(Tensor<2>) -> T,
 ) -> (T, Option<T>, Spec) {
-    let vec1 = |t: &Tensor<1>| t.clone().into_data().convert::<f32>().try_to_vec::<f32>();
-    let host_vec = |t: &Tensor<1>| vec1(t).expect("f32 parameters");
+    let host_vec = |t: &Tensor<1>| {
+        let data = t.clone().into_data().convert::<f32>();
+        data.try_to_vec::<f32>().expect("f32 parameters")
+    };
     let (a, b, rows, channels, gather, bias) = match input {
         NormInput::Dense { x, bias } => {
             let [rows, channels] = x.dims();
