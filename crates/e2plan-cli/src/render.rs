@@ -178,6 +178,7 @@ pub fn draw_graph_to(
 /// Draws a picture into a temporary file beside `out` and renames it over `out`; on failure
 /// the temporary file is removed and an existing `out` is left as it was.
 pub fn write_picture(out: &Path, draw: impl FnOnce(&Path) -> Result<(), String>) -> CliResult {
+    register_font();
     let tmp = temporary_path(out);
     if let Err(e) = draw(&tmp).and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string())) {
         let _ = std::fs::remove_file(&tmp);
@@ -187,6 +188,20 @@ pub fn write_picture(out: &Path, draw: impl FnOnce(&Path) -> Result<(), String>)
         )));
     }
     Ok(())
+}
+
+/// The font of every picture's text, registered as "sans-serif": DejaVu Sans (Bitstream Vera
+/// licence, `assets/DejaVuSans-LICENSE.txt`), compiled into the program so that drawing needs
+/// no system font.
+pub fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let ttf: &'static [u8] = include_bytes!("../assets/DejaVuSans.ttf");
+        // Compiled in, so it parsing is an invariant (the unit test below), not input.
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, ttf).is_err() {
+            panic!("the embedded DejaVu Sans is not a TrueType font");
+        }
+    });
 }
 
 fn value_color(values: &[f32], i: usize) -> RGBColor {

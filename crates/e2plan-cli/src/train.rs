@@ -188,6 +188,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
     );
     let epochs = run.config.epochs;
     let mut history: Vec<(f32, f64)> = read_history(&run.dir().join("metrics.csv"));
+    let title = curves_title(&run);
     let mut on_epoch = |m: &EpochMetrics| {
         bar.suspend(|| {
             say!(
@@ -204,7 +205,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
         history.push((m.train_loss, m.val.success_rate));
         if !history.is_empty() {
             let _ = crate::render::write_picture(&run.dir().join("curves.png"), |tmp| {
-                draw_curves(&history, tmp)
+                draw_curves(&history, &title, tmp)
             });
         }
         bar.set_prefix(format!("{}/{}", m.epoch + 1, epochs));
@@ -233,6 +234,25 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
     Ok((test, run.dir().to_owned()))
 }
 
+/// "sym-mp-vin r2-D8, cpu preset, seed 0: g128-r2d8-s0" (the variant left out where it is "-").
+fn curves_title(run: &Run) -> String {
+    let c = &run.config;
+    let variant = if c.variant == "-" {
+        String::new()
+    } else {
+        format!(" {}", c.variant)
+    };
+    let name = run
+        .dir()
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!(
+        "{}{variant}, {} preset, seed {}: {name}",
+        c.model, c.preset, c.seed
+    )
+}
+
 fn read_history(path: &Path) -> Vec<(f32, f64)> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
@@ -245,54 +265,86 @@ fn read_history(path: &Path) -> Vec<(f32, f64)> {
         .collect()
 }
 
-/// Learning curves without text (no font is needed): top panel the training loss (scaled
-/// to its maximum), bottom panel the validation success from 0 to 100 %, one point per epoch.
-fn draw_curves(history: &[(f32, f64)], path: &Path) -> Result<(), String> {
-    let (w, h) = (640i32, 480i32);
-    {
-        let area = BitMapBackend::new(path, (w as u32, h as u32)).into_drawing_area();
-        let e = |e: DrawingAreaErrorKind<_>| e.to_string();
-        area.fill(&WHITE).map_err(e)?;
-        let n = history.len().max(2) - 1;
-        let x = |i: usize| 40 + (i as i32 * (w - 60)) / n as i32;
-        let max_loss = history
-            .iter()
-            .map(|p| p.0)
-            .fold(f32::MIN_POSITIVE, f32::max);
-        for (top, bottom) in [(20, h / 2 - 20), (h / 2 + 20, h - 20)] {
-            area.draw(&PathElement::new(
-                vec![(40, top), (40, bottom), (w - 20, bottom)],
-                BLACK.stroke_width(1),
-            ))
+/// Learning curves, one point per epoch: the training loss (top) and the validation success
+/// from a random start, in % (bottom), with the best epoch — the kept checkpoint: the first
+/// epoch of highest validation success, as `Run::train` chooses it — marked.
+pub(crate) fn draw_curves(history: &[(f32, f64)], title: &str, path: &Path) -> Result<(), String> {
+    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+    let area = BitMapBackend::new(path, (720, 600)).into_drawing_area();
+    area.fill(&WHITE).map_err(e)?;
+    let area = area.titled(title, ("sans-serif", 18)).map_err(e)?;
+    let (top, bottom) = area.split_vertically(275);
+    let epoch = |i: usize| (i + 1) as f64;
+    let x_end = (history.len() as f64).max(2.0);
+    let max_loss = history
+        .iter()
+        .map(|p| f64::from(p.0))
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max)
+        .max(1e-6);
+    let best = history
+        .iter()
+        .enumerate()
+        .fold(None::<(usize, f64)>, |b, (i, p)| match b {
+            Some((_, s)) if s >= p.1 => b,
+            _ => Some((i, p.1)),
+        });
+    let panels = [
+        (
+            &top,
+            "training loss",
+            max_loss * 1.05,
+            RGBColor(200, 60, 40),
+        ),
+        (
+            &bottom,
+            "validation success, random start (%)",
+            100.0,
+            RGBColor(40, 110, 200),
+        ),
+    ];
+    for (panel, (on, y_desc, y_end, colour)) in panels.into_iter().enumerate() {
+        let mut chart = ChartBuilder::on(on)
+            .margin(12)
+            .x_label_area_size(38)
+            .y_label_area_size(60)
+            .build_cartesian_2d(1.0..x_end, 0.0..y_end)
             .map_err(e)?;
+        chart
+            .configure_mesh()
+            .x_desc("epoch")
+            .y_desc(y_desc)
+            .x_labels(history.len().clamp(2, 12))
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .label_style(("sans-serif", 13))
+            .axis_desc_style(("sans-serif", 14))
+            .light_line_style(WHITE)
+            .draw()
+            .map_err(e)?;
+        let y = |p: &(f32, f64)| {
+            if panel == 0 {
+                f64::from(p.0)
+            } else {
+                100.0 * p.1
+            }
+        };
+        let points = history.iter().enumerate().map(|(i, p)| (epoch(i), y(p)));
+        chart
+            .draw_series(LineSeries::new(points, colour.stroke_width(2)).point_size(3))
+            .map_err(e)?;
+        if let (1, Some((i, s))) = (panel, best) {
+            let at = (epoch(i), 100.0 * s);
+            chart
+                .draw_series([Circle::new(at, 7, BLACK.stroke_width(2))])
+                .map_err(e)?;
+            let label = format!("best: epoch {}, {:.2} %", i + 1, 100.0 * s);
+            let anchor = (1.0 + 0.02 * (x_end - 1.0), 92.0);
+            chart
+                .draw_series([Text::new(label, anchor, ("sans-serif", 14))])
+                .map_err(e)?;
         }
-        let loss: Vec<(i32, i32)> = history
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                (
-                    x(i),
-                    h / 2 - 20 - ((p.0 / max_loss) * (h / 2 - 40) as f32) as i32,
-                )
-            })
-            .collect();
-        let succ: Vec<(i32, i32)> = history
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (x(i), h - 20 - (p.1 * (h / 2 - 40) as f64) as i32))
-            .collect();
-        area.draw(&PathElement::new(
-            loss,
-            RGBColor(200, 60, 40).stroke_width(2),
-        ))
-        .map_err(e)?;
-        area.draw(&PathElement::new(
-            succ,
-            RGBColor(40, 110, 200).stroke_width(2),
-        ))
-        .map_err(e)?;
-        area.present().map_err(e)
     }
+    area.present().map_err(e)
 }
 
 /// `e2plan eval`.
@@ -462,4 +514,26 @@ pub fn plan(args: &PlanArgs) -> CliResult {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The curves carry text (title, axis labels, the best-epoch note), so drawing them fails
+    /// with FontUnavailable unless the embedded font registers; one epoch and several draw.
+    #[test]
+    fn learning_curves_draw_with_the_embedded_font() {
+        let dir = tempfile::tempdir().unwrap();
+        let history = [(2.1f32, 0.05f64), (1.4, 0.30), (0.9, 0.30), (f32::NAN, 0.2)];
+        for n in [1, history.len()] {
+            let path = dir.path().join(format!("curves-{n}.png"));
+            crate::render::write_picture(&path, |tmp| {
+                draw_curves(&history[..n], "mp-vin r2, cpu preset, seed 0: test", tmp)
+            })
+            .unwrap_or_else(|e| panic!("{}", e.0));
+            let png = std::fs::read(&path).unwrap();
+            assert_eq!(&png[1..4], b"PNG");
+        }
+    }
 }

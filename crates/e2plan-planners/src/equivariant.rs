@@ -9,7 +9,7 @@
 //! * [`FieldBatchNorm`]: batch normalisation per field (mean and variance over the batch and
 //!   the field's channels, one scale and one shift per field), for permutation fields.
 //! * [`max_over_copies`]: group pooling over field copies, keeping the group channels.
-//! * `export`: the same layers as plain burn [`Linear`] / [`BatchNorm`] for inference.
+//! * `export`: the same layers as plain burn [`Linear`]s and per-channel batch norms for inference.
 //! * [`Lift`]: camera-array features to regular fields, equivariant under `C_K ≤ G` only.
 //!
 //! Pointwise nonlinearities (ELU, ReLU) commute with permutation representations only, so
@@ -19,7 +19,7 @@
 use std::sync::Arc;
 
 use burn::module::{Flag, Module, Param, RunningState};
-use burn::nn::{BatchNorm, BatchNormConfig, Linear};
+use burn::nn::Linear;
 use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
 use e2plan_symmetry::{Embedding, FieldType, Group, Representation, SymmetryError, hom_basis};
 
@@ -305,7 +305,17 @@ fn cat_or_single<const D: usize>(mut parts: Vec<Tensor<D>>, dim: usize) -> Tenso
 /// Batch normalisation per field of `n` copies of one permutation representation (SPEC §5.3):
 /// the mean and the (biased) variance are taken over the batch and the field's channels —
 /// both invariant, since the group only permutes those channels — with one scale and one
-/// shift per field. Running statistics as burn's [`BatchNorm`] (momentum 0.1, ε 1e-5).
+/// shift per field. With one channel per field ([`FieldBatchNorm::channels`]) it is a plain
+/// batch norm over rows, the plain MP-VIN's.
+///
+/// **Running statistics per step.** A layer applied `steps` times in one forward pass (the
+/// value-iteration layer, `K` times) keeps one set of running statistics per application, as
+/// recurrent batch normalisation does (Cooijmans et al., 2017): training normalises each
+/// application by its own batch statistics, whose distribution changes with the iteration
+/// (`V` starts at zero and grows), so one shared running average — dominated by the last
+/// iterations — would normalise the early ones wrongly in evaluation mode. (Measured: a
+/// planner scoring 50 % with batch statistics scored 7 % with one shared average.) The
+/// training-mode function is unchanged; momentum 0.1, ε 1e-5 as burn's [`BatchNorm`].
 #[derive(Module, Debug)]
 pub struct FieldBatchNorm {
     /// Scale per field `[n]`.
@@ -314,10 +324,10 @@ pub struct FieldBatchNorm {
     pub beta: Param<Tensor<1>>,
     /// Training (batch statistics) or evaluation (running statistics).
     pub training: Param<Flag>,
-    /// Running mean per field.
-    pub running_mean: RunningState<Tensor<1>>,
-    /// Running variance per field.
-    pub running_var: RunningState<Tensor<1>>,
+    /// Running mean per application and field `[steps, n]`.
+    pub running_mean: RunningState<Tensor<2>>,
+    /// Running variance per application and field `[steps, n]`.
+    pub running_var: RunningState<Tensor<2>>,
     /// Channels per field.
     pub field_dim: usize,
     /// Weight of the newest batch in the running statistics.
@@ -327,13 +337,17 @@ pub struct FieldBatchNorm {
 }
 
 impl FieldBatchNorm {
-    /// Normalisation for `field_type`.
+    /// Normalisation for `field_type`, applied `steps` times per forward pass.
     ///
     /// # Errors
     /// [`SymmetryError::InvalidRepresentation`] unless the type is `n` copies of one
     /// permutation representation (trivial, regular, quotient), the only fields a pointwise
     /// nonlinearity may follow.
-    pub fn new(field_type: &FieldType, device: &Device) -> Result<Self, SymmetryError> {
+    pub fn new(
+        field_type: &FieldType,
+        steps: usize,
+        device: &Device,
+    ) -> Result<Self, SymmetryError> {
         let r = runs(field_type);
         if r.len() != 1 || !r[0].rep.is_permutation() {
             return Err(SymmetryError::InvalidRepresentation(format!(
@@ -342,43 +356,67 @@ impl FieldBatchNorm {
                 describe(field_type)
             )));
         }
-        let n = r[0].count;
-        Ok(Self {
+        Ok(Self::with_fields(r[0].count, r[0].rep.dim(), steps, device))
+    }
+
+    /// A plain batch norm of `n` channels (one channel per field), applied `steps` times per
+    /// forward pass.
+    pub fn channels(n: usize, steps: usize, device: &Device) -> Self {
+        Self::with_fields(n, 1, steps, device)
+    }
+
+    fn with_fields(n: usize, field_dim: usize, steps: usize, device: &Device) -> Self {
+        let steps = steps.max(1);
+        Self {
             gamma: Param::from_tensor(Tensor::ones([n], device)),
             beta: Param::from_tensor(Tensor::zeros([n], device)),
             training: Param::from_bool(true),
-            running_mean: RunningState::new(Tensor::zeros([n], device)),
-            running_var: RunningState::new(Tensor::ones([n], device)),
-            field_dim: r[0].rep.dim(),
+            running_mean: RunningState::new(Tensor::zeros([steps, n], device)),
+            running_var: RunningState::new(Tensor::ones([steps, n], device)),
+            field_dim,
             momentum: 0.1,
             epsilon: 1e-5,
-        })
+        }
     }
 
-    /// `[rows, n·d] → [rows, n·d]`.
-    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+    /// How many applications have their own running statistics.
+    pub fn steps(&self) -> usize {
+        self.running_mean.value().dims()[0]
+    }
+
+    /// The statistics row of application `step` (the last one for any later step).
+    fn row(&self, step: usize) -> usize {
+        step.min(self.steps() - 1)
+    }
+
+    /// `[rows, n·d] → [rows, n·d]`, as the `step`-th application in a forward pass.
+    pub fn forward(&self, x: Tensor<2>, step: usize) -> Tensor<2> {
         let [rows, c] = x.dims();
         let d = self.field_dim;
         let n = c / d;
         if !(x.device().is_autodiff() && self.training.is_enabled()) {
-            let (scale, shift) = self.inference_affine(&x.device());
+            let (scale, shift) = self.inference_affine(step, &x.device());
             return x * scale.unsqueeze_dim(0) + shift.unsqueeze_dim(0);
         }
         let x = x.reshape([rows, n, d]);
         let mean = x.clone().mean_dim(2).mean_dim(0); // [1, n, 1]
+        // Centred first: E[x²] − E[x]² saves a pass but cancels catastrophically when a
+        // channel's mean dwarfs its spread (absolute positions up to S = 15 do that).
         let centred = x - mean.clone();
         let var = centred.clone().square().mean_dim(2).mean_dim(0);
         let scale =
             (var.clone() + self.epsilon).sqrt().recip() * self.gamma.val().reshape([1, n, 1]);
         let out = centred * scale + self.beta.val().reshape([1, n, 1]);
-        update_running(&self.running_mean, mean.reshape([n]), self.momentum);
-        update_running(&self.running_var, var.reshape([n]), self.momentum);
+        let row = self.row(step);
+        update_running(&self.running_mean, row, mean.reshape([n]), self.momentum);
+        update_running(&self.running_var, row, var.reshape([n]), self.momentum);
         out.reshape([rows, c])
     }
 
-    /// This normalisation for the fused kernels of [`crate::fused`] (the same function and
-    /// running-statistics update as [`FieldBatchNorm::forward`]).
-    pub fn normalisation(&self) -> Normalisation<'_> {
+    /// This normalisation as the `step`-th application, for the fused kernels of
+    /// [`crate::fused`] (the same function and running-statistics update as
+    /// [`FieldBatchNorm::forward`]).
+    pub fn normalisation(&self, step: usize) -> Normalisation<'_> {
         Normalisation {
             gamma: self.gamma.val(),
             beta: self.beta.val(),
@@ -388,16 +426,28 @@ impl FieldBatchNorm {
             training: self.training.is_enabled(),
             running_mean: &self.running_mean,
             running_var: &self.running_var,
+            row: self.row(step),
         }
     }
 
-    /// Per-channel `x · s + t` of evaluation mode.
-    fn inference_affine(&self, device: &Device) -> (Tensor<1>, Tensor<1>) {
-        let mean = self.running_mean.value().to_device(device);
-        let var = self.running_var.value().to_device(device);
+    /// Per-channel `x · s + t` of evaluation mode for application `step`.
+    fn inference_affine(&self, step: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
+        let (mean, var) = self.running(step, device);
         let scale = (var + self.epsilon).sqrt().recip() * self.gamma.val();
         let shift = self.beta.val() - mean * scale.clone();
         (self.per_channel(scale), self.per_channel(shift))
+    }
+
+    /// The running mean and variance `[n]` of application `step` (with every pending update
+    /// applied).
+    pub fn running(&self, step: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
+        let row = |t: &RunningState<Tensor<2>>| {
+            let t = t.value_sync().to_device(device);
+            let n = t.dims()[1];
+            let r = self.row(step);
+            t.slice([r..r + 1, 0..n]).reshape([n])
+        };
+        (row(&self.running_mean), row(&self.running_var))
     }
 
     /// `[n] → [n·d]`, each field's value on all its channels.
@@ -408,20 +458,26 @@ impl FieldBatchNorm {
             .reshape([n * self.field_dim])
     }
 
-    /// The same normalisation as a plain per-channel [`BatchNorm`] in evaluation mode
-    /// (running statistics, γ and β repeated over each field's channels).
-    pub fn export(&self) -> BatchNorm {
+    /// The same normalisation with one channel per field (γ, β and the running statistics
+    /// repeated over each field's channels), in evaluation mode.
+    pub fn export(&self) -> FieldBatchNorm {
         let device = self.gamma.val().device();
         let n = self.gamma.val().dims()[0];
-        let mut bn = BatchNormConfig::new(n * self.field_dim)
-            .with_epsilon(self.epsilon)
-            .with_momentum(self.momentum)
-            .init(&device);
+        let steps = self.steps();
         let detached = |t: Tensor<1>| self.per_channel(t).detach();
+        let repeat = |t: Tensor<2>| {
+            t.reshape([steps, n, 1])
+                .repeat_dim(2, self.field_dim)
+                .reshape([steps, n * self.field_dim])
+                .detach()
+        };
+        let mut bn = FieldBatchNorm::channels(n * self.field_dim, steps, &device);
         bn.gamma = Param::from_tensor(detached(self.gamma.val()));
         bn.beta = Param::from_tensor(detached(self.beta.val()));
-        bn.running_mean = RunningState::new(detached(self.running_mean.value()));
-        bn.running_var = RunningState::new(detached(self.running_var.value()));
+        bn.running_mean = RunningState::new(repeat(self.running_mean.value()));
+        bn.running_var = RunningState::new(repeat(self.running_var.value()));
+        bn.momentum = self.momentum;
+        bn.epsilon = self.epsilon;
         bn.valid()
     }
 }

@@ -241,8 +241,9 @@ pub fn norm_act(
     composed(input, params, act, sum_into)
 }
 
-/// A batch-normalisation module as the fused kernel sees it: parameters, mode and running
-/// statistics (a plain [`burn::nn::BatchNorm`] has fields of one channel).
+/// A batch-normalisation module as the fused kernel sees it: parameters, mode and the running
+/// statistics of one application (a [`crate::equivariant::FieldBatchNorm`]; a plain batch
+/// norm has fields of one channel).
 pub struct Normalisation<'a> {
     /// Scale per field.
     pub gamma: Tensor<1>,
@@ -256,17 +257,18 @@ pub struct Normalisation<'a> {
     pub momentum: f64,
     /// The module's training flag.
     pub training: bool,
-    /// Running mean per field.
-    pub running_mean: &'a RunningState<Tensor<1>>,
-    /// Running variance per field.
-    pub running_var: &'a RunningState<Tensor<1>>,
+    /// Running mean per application and field `[steps, n]`.
+    pub running_mean: &'a RunningState<Tensor<2>>,
+    /// Running variance per application and field `[steps, n]`.
+    pub running_var: &'a RunningState<Tensor<2>>,
+    /// The row of this application's running statistics.
+    pub row: usize,
 }
 
 impl Normalisation<'_> {
     /// `act(norm(input))`, optionally summed per node. Batch statistics (and an update of
     /// the running ones) when training on an autodiff device, else the running statistics —
-    /// the modes of [`crate::message_passing::batch_norm_rows`] and
-    /// [`crate::equivariant::FieldBatchNorm`].
+    /// the modes of [`crate::equivariant::FieldBatchNorm::forward`].
     pub fn apply(
         &self,
         input: NormInput<'_>,
@@ -281,25 +283,37 @@ impl Normalisation<'_> {
             field_dim: self.field_dim,
             epsilon: self.epsilon,
             running: (!training).then(|| {
-                (
-                    self.running_mean.value().to_device(&device),
-                    self.running_var.value().to_device(&device),
-                )
+                let row = |t: &RunningState<Tensor<2>>| {
+                    let t = t.value().to_device(&device);
+                    let n = t.dims()[1];
+                    t.slice([self.row..self.row + 1, 0..n]).reshape([n])
+                };
+                (row(self.running_mean), row(self.running_var))
             }),
         };
         let (y, stats) = norm_act(input, &params, act, sum_into);
         if let Some((mean, var)) = stats {
-            update_running(self.running_mean, mean, self.momentum);
-            update_running(self.running_var, var, self.momentum);
+            update_running(self.running_mean, self.row, mean, self.momentum);
+            update_running(self.running_var, self.row, var, self.momentum);
         }
         y
     }
 }
 
-/// Replaces running statistics by `(1 − momentum) · old + momentum · batch`.
-pub fn update_running(state: &RunningState<Tensor<1>>, batch: Tensor<1>, momentum: f64) {
-    let old = state.value_sync().to_device(&batch.device());
-    state.update((old * (1.0 - momentum) + batch.detach() * momentum).detach());
+/// Replaces row `row` of running statistics `[steps, n]` by
+/// `(1 − momentum) · old + momentum · batch`.
+pub fn update_running(
+    state: &RunningState<Tensor<2>>,
+    row: usize,
+    batch: Tensor<1>,
+    momentum: f64,
+) {
+    let all = state.value_sync().to_device(&batch.device());
+    let n = all.dims()[1];
+    let rows = row..row + 1;
+    let old = all.clone().slice([rows.clone(), 0..n]);
+    let new = old * (1.0 - momentum) + batch.detach().reshape([1, n]) * momentum;
+    state.update(all.slice_assign([rows, 0..n], new.detach()).detach());
 }
 
 /// [`norm_act`] composed from burn operations: what runs on backends other than burn-flex,

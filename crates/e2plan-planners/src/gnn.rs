@@ -193,7 +193,7 @@ impl GnnVinConfig {
 impl GnnVin {
     /// Plans on a batch.
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
-        value_iteration(self.k, batch.features.clone(), |stage, x| {
+        value_iteration(self.k, batch.features.clone(), |stage, _, x| {
             let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
             layer.forward(batch, Tensor::cat(vec![batch.positions.clone(), x], 1))
         })

@@ -17,13 +17,14 @@
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{BatchNorm, BatchNormConfig, Initializer, Linear, LinearConfig};
+use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
-use crate::fused::{Activation, NormInput, Normalisation, update_running};
+use crate::equivariant::FieldBatchNorm;
+use crate::fused::{Activation, NormInput};
 
 /// Which positions the messages see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -49,15 +50,19 @@ pub struct MessagePassingConfig {
     /// How messages are combined at a node.
     #[config(default = "Aggregation::Sum")]
     pub aggregation: Aggregation,
+    /// How many times the layer is applied in one forward pass (the value-iteration layer:
+    /// `K`); each application keeps its own batch-norm running statistics.
+    #[config(default = 1)]
+    pub steps: usize,
 }
 
 /// Linear → BatchNorm → ReLU → Linear → BatchNorm → ReLU → Linear.
 #[derive(Module, Debug)]
 pub struct Mlp {
     l1: Linear,
-    n1: BatchNorm,
+    n1: FieldBatchNorm,
     l2: Linear,
-    n2: BatchNorm,
+    n2: FieldBatchNorm,
     l3: Linear,
 }
 
@@ -75,50 +80,6 @@ pub(crate) fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
 /// The initial value of every bias (SPEC §6).
 pub(crate) const BIAS_INIT: f32 = 0.01;
 
-/// [`BatchNorm`] on `[rows, channels]`, with the batch statistics reduced along the rows.
-///
-/// The same function as `bn.forward(x)` (biased batch variance, also for the running
-/// statistics, as burn does), but burn's generic training path transposes its input to `[channels, rows]` twice forward and
-/// twice backward; on the per-edge activations (≈ 50 k × 256 per batch) those copies cost
-/// more than the layer's matrix product.
-pub(crate) fn batch_norm_rows(bn: &BatchNorm, x: Tensor<2>) -> Tensor<2> {
-    if !(x.device().is_autodiff() && bn.training.is_enabled()) {
-        // Inference: `x · s + t` with `s = γ / sqrt(σ² + ε)`, `t = β − μ s` per channel — two
-        // passes over the rows instead of burn's four (subtract, divide, multiply, add).
-        let device = x.device();
-        let mean = bn.running_mean.value().to_device(&device);
-        let var = bn.running_var.value().to_device(&device);
-        let scale = (var + bn.epsilon).sqrt().recip() * bn.gamma.val();
-        let shift = bn.beta.val() - mean * scale.clone();
-        return x * scale.unsqueeze_dim(0) + shift.unsqueeze_dim(0);
-    }
-    let mean = x.clone().mean_dim(0); // [1, C]
-    // Centred first: E[x²] − E[x]² saves a pass but cancels catastrophically when a channel's
-    // mean dwarfs its spread (absolute positions up to S = 15 do that).
-    let centered = x - mean.clone();
-    let var = centered.clone().square().mean_dim(0);
-    let scale = (var.clone() + bn.epsilon).sqrt().recip() * bn.gamma.val().unsqueeze_dim(0);
-    let out = centered * scale + bn.beta.val().unsqueeze_dim(0);
-    update_running(&bn.running_mean, mean.squeeze_dim(0), bn.momentum);
-    update_running(&bn.running_var, var.squeeze_dim(0), bn.momentum);
-    out
-}
-
-/// A plain batch norm for the fused kernels of [`crate::fused`]: the same function and the
-/// same running-statistics update as [`batch_norm_rows`].
-pub(crate) fn normalisation(bn: &BatchNorm) -> Normalisation<'_> {
-    Normalisation {
-        gamma: bn.gamma.val(),
-        beta: bn.beta.val(),
-        field_dim: 1,
-        epsilon: bn.epsilon,
-        momentum: bn.momentum,
-        training: bn.training.is_enabled(),
-        running_mean: &bn.running_mean,
-        running_var: &bn.running_var,
-    }
-}
-
 /// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]`.
 fn rows_matmul(x: Tensor<2>, w: &Tensor<2>, rows: std::ops::Range<usize>) -> Tensor<2> {
     let d_out = w.dims()[1];
@@ -126,12 +87,12 @@ fn rows_matmul(x: Tensor<2>, w: &Tensor<2>, rows: std::ops::Range<usize>) -> Ten
 }
 
 impl Mlp {
-    fn new(d_in: usize, hidden: usize, d_out: usize, device: &Device) -> Self {
+    fn new(d_in: usize, hidden: usize, d_out: usize, steps: usize, device: &Device) -> Self {
         Self {
             l1: linear(d_in, hidden, device),
-            n1: BatchNormConfig::new(hidden).init(device),
+            n1: FieldBatchNorm::channels(hidden, steps, device),
             l2: linear(hidden, hidden, device),
-            n2: BatchNormConfig::new(hidden).init(device),
+            n2: FieldBatchNorm::channels(hidden, steps, device),
             l3: linear(hidden, d_out, device),
         }
     }
@@ -156,25 +117,43 @@ pub fn apply_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
 pub trait EdgeMlp: Module + core::fmt::Debug {
     /// The first layer's weight `[d_in, hidden]` and bias.
     fn first(&self) -> Affine;
-    /// From the first layer's output to the input of the last layer.
-    fn middle(&self, pre: Tensor<2>) -> Tensor<2>;
+    /// From the first layer's output to the input of the last layer, in the `step`-th
+    /// application of the layer in a forward pass (batch norms keep running statistics per
+    /// application).
+    fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2>;
     /// The last layer's weight `[hidden, d_out]` and bias.
     fn last(&self) -> Affine;
 
     /// `[rows, d_in] → [rows, d_out]`.
-    fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        apply_affine(self.middle(apply_affine(x, &self.first())), &self.last())
+    fn forward(&self, x: Tensor<2>, step: usize) -> Tensor<2> {
+        apply_affine(
+            self.middle(apply_affine(x, &self.first()), step),
+            &self.last(),
+        )
     }
 
     /// `middle(u_i + v_j)` for every edge `j → i` of the batch: `[num_edges, hidden]`.
     /// The planners' MLPs override this with the fused kernels of [`crate::fused`].
-    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        self.middle(u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone()))
+    fn middle_edges(
+        &self,
+        batch: &GraphBatch,
+        u: Tensor<2>,
+        v: Tensor<2>,
+        step: usize,
+    ) -> Tensor<2> {
+        let pre = u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone());
+        self.middle(pre, step)
     }
 
     /// `Σ_{j → i} middle(u_i + v_j)` per node: `[num_nodes, hidden]`.
-    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        batch.scatter_sum(self.middle_edges(batch, u, v))
+    fn middle_summed(
+        &self,
+        batch: &GraphBatch,
+        u: Tensor<2>,
+        v: Tensor<2>,
+        step: usize,
+    ) -> Tensor<2> {
+        batch.scatter_sum(self.middle_edges(batch, u, v, step))
     }
 }
 
@@ -183,21 +162,21 @@ impl EdgeMlp for Mlp {
         (self.l1.weight.val(), self.l1.bias.as_ref().map(|b| b.val()))
     }
 
-    fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
-        let h = relu(batch_norm_rows(&self.n1, pre));
-        relu(batch_norm_rows(&self.n2, self.l2.forward(h)))
+    fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2> {
+        let h = relu(self.n1.forward(pre, step));
+        relu(self.n2.forward(self.l2.forward(h), step))
     }
 
     fn last(&self) -> Affine {
         (self.l3.weight.val(), self.l3.bias.as_ref().map(|b| b.val()))
     }
 
-    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        self.fused_middle(batch, u, v, false)
+    fn middle_edges(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        self.fused_middle(b, u, v, step, false)
     }
 
-    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        self.fused_middle(batch, u, v, true)
+    fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        self.fused_middle(b, u, v, step, true)
     }
 }
 
@@ -210,14 +189,17 @@ impl Mlp {
         batch: &GraphBatch,
         u: Tensor<2>,
         v: Tensor<2>,
+        step: usize,
         summed: bool,
     ) -> Tensor<2> {
         let relu = Activation::Relu;
-        let h = normalisation(&self.n1).apply(NormInput::Edges { u, v, batch }, relu, None);
+        let n1 = self.n1.normalisation(step);
+        let h = n1.apply(NormInput::Edges { u, v, batch }, relu, None);
         let x = h.matmul(self.l2.weight.val());
         let bias = self.l2.bias.as_ref().map(|b| b.val());
         let sum_into = summed.then_some(batch);
-        normalisation(&self.n2).apply(NormInput::Dense { x, bias }, relu, sum_into)
+        let n2 = self.n2.normalisation(step);
+        n2.apply(NormInput::Dense { x, bias }, relu, sum_into)
     }
 }
 
@@ -236,9 +218,16 @@ impl MessagePassingConfig {
     /// Builds the layer (Xavier-uniform weights, as SPEC §6).
     pub fn init(&self, device: &Device) -> MessagePassing {
         let pos = 2 * self.positions.fields();
+        let steps = self.steps;
         MessagePassing::from_mlps(
-            Mlp::new(pos + 2 * self.d_input, self.hidden, self.d_input, device),
-            Mlp::new(2 * self.d_input, self.hidden, self.d_output, device),
+            Mlp::new(
+                pos + 2 * self.d_input,
+                self.hidden,
+                self.d_input,
+                steps,
+                device,
+            ),
+            Mlp::new(2 * self.d_input, self.hidden, self.d_output, steps, device),
             self.d_input,
             self.positions,
             self.aggregation,
@@ -287,12 +276,13 @@ impl<M: EdgeMlp> MessagePassing<M> {
         }
     }
 
-    /// The fast exact form.
+    /// The fast exact form, as the layer's `step`-th application in a forward pass (which
+    /// running statistics its batch norms use and update; 0 for a layer applied once).
     ///
     /// # Shapes
     /// - features: `[num_nodes, d_input]`
     /// - returns: `[num_nodes, d_output]`
-    pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>) -> Tensor<2> {
+    pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>, step: usize) -> Tensor<2> {
         let (w, b1) = self.psi.first(); // rows: positions, f_i, f_j
         let d = self.d_input;
         let pos = w.dims()[0] - 2 * d;
@@ -314,11 +304,11 @@ impl<M: EdgeMlp> MessagePassing<M> {
         let (w_last, b_last) = self.psi.last();
         let messages = match self.aggregation {
             Aggregation::Max => {
-                let h = self.psi.middle_edges(batch, u, v); // [E, hidden]
+                let h = self.psi.middle_edges(batch, u, v, step); // [E, hidden]
                 batch.segment_max(apply_affine(h, &(w_last, b_last)))
             }
             Aggregation::Sum | Aggregation::Mean => {
-                let mut m = self.psi.middle_summed(batch, u, v).matmul(w_last);
+                let mut m = self.psi.middle_summed(batch, u, v, step).matmul(w_last);
                 if let Some(bias) = b_last {
                     m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
                 }
@@ -336,17 +326,23 @@ impl<M: EdgeMlp> MessagePassing<M> {
             Some(b) => pre + b.unsqueeze_dim(0),
             None => pre,
         };
-        apply_affine(self.phi.middle(pre), &self.phi.last())
+        apply_affine(self.phi.middle(pre, step), &self.phi.last())
     }
 
     /// The plain per-edge form: the oracle for [`MessagePassing::forward`].
-    pub fn forward_reference(&self, batch: &GraphBatch, features: Tensor<2>) -> Tensor<2> {
+    pub fn forward_reference(
+        &self,
+        batch: &GraphBatch,
+        features: Tensor<2>,
+        step: usize,
+    ) -> Tensor<2> {
         let f_i = features.clone().select(0, batch.dst.clone());
         let f_j = features.clone().select(0, batch.src.clone());
         let input = Tensor::cat(vec![self.edge_positions(batch), f_i, f_j], 1);
-        let m = self.psi.forward(input); // [E, d_input]
+        let m = self.psi.forward(input, step); // [E, d_input]
         let aggregated = batch.aggregate(m, self.aggregation);
-        self.phi.forward(Tensor::cat(vec![features, aggregated], 1))
+        self.phi
+            .forward(Tensor::cat(vec![features, aggregated], 1), step)
     }
 
     /// `[p_j − p_i]` or `[p_i, p_j]` per edge (`i` = destination, `j` = source).
@@ -364,6 +360,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::nn::{BatchNorm, BatchNormConfig};
     use burn::tensor::Distribution;
 
     fn vec(t: Tensor<2>) -> Vec<f32> {
@@ -374,43 +371,58 @@ mod tests {
         a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
     }
 
+    /// With one application per pass, the plain batch norm of the MLPs is burn's
+    /// [`BatchNorm`] (biased variance for the running statistics too, as burn has it); with
+    /// several, each application's statistics are burn's on that application's batches.
     #[test]
-    fn row_batch_norm_is_burns_batch_norm_in_both_modes() {
+    fn row_batch_norm_is_burns_batch_norm_per_application_in_both_modes() {
         let device = Device::flex().autodiff();
         device.seed(1);
-        let mine = BatchNormConfig::new(5).init(&device);
-        let burns = mine.clone();
-        // Shifted, scaled data, as absolute positions give.
-        for step in 0..3 {
-            let x: Tensor<2> = Tensor::random(
-                [40, 5],
-                Distribution::Normal(7.0, 0.5 + step as f64),
-                &device,
-            );
-            let a = vec(batch_norm_rows(&mine, x.clone()));
-            let b = vec(burns.forward(x));
-            assert!(max_diff(&a, &b) < 1e-4, "training output, step {step}");
+        let mine = FieldBatchNorm::channels(5, 2, &device);
+        let burns: [BatchNorm; 2] = [
+            BatchNormConfig::new(5).init(&device),
+            BatchNormConfig::new(5).init(&device),
+        ];
+        // Shifted, scaled data, as absolute positions give; application 1 sees another scale.
+        for round in 0..3 {
+            for (step, bn) in burns.iter().enumerate() {
+                let x: Tensor<2> = Tensor::random(
+                    [40, 5],
+                    Distribution::Normal(7.0 - 5.0 * step as f64, 0.5 + round as f64),
+                    &device,
+                );
+                let a = vec(mine.forward(x.clone(), step));
+                let b = vec(bn.forward(x));
+                assert!(
+                    max_diff(&a, &b) < 1e-4,
+                    "training output, round {round} step {step}"
+                );
+            }
         }
-        let rm = |bn: &BatchNorm| {
-            bn.running_mean
-                .value()
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap()
-        };
-        let rv = |bn: &BatchNorm| {
-            bn.running_var
-                .value()
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap()
-        };
-        assert!(max_diff(&rm(&mine), &rm(&burns)) < 1e-5);
-        assert!(max_diff(&rv(&mine), &rv(&burns)) < 1e-5);
-        let (mine, burns) = (mine.valid(), burns.valid());
-        let x: Tensor<2> = Tensor::random([30, 5], Distribution::Normal(3.0, 2.0), &Device::flex());
-        let a = vec(batch_norm_rows(&mine, x.clone()));
-        let b = vec(burns.forward(x));
-        assert!(max_diff(&a, &b) < 1e-4, "inference output");
+        let to_vec = |t: Tensor<1>| t.into_data().try_to_vec::<f32>().unwrap();
+        for (step, bn) in burns.iter().enumerate() {
+            let (mean, var) = mine.running(step, &device);
+            let (m, v) = (bn.running_mean.value_sync(), bn.running_var.value_sync());
+            assert!(
+                max_diff(&to_vec(mean), &to_vec(m)) < 1e-5,
+                "running mean, step {step}"
+            );
+            assert!(
+                max_diff(&to_vec(var), &to_vec(v)) < 1e-5,
+                "running variance, step {step}"
+            );
+        }
+        let mine = mine.valid();
+        for (step, bn) in burns.iter().enumerate() {
+            let x: Tensor<2> =
+                Tensor::random([30, 5], Distribution::Normal(3.0, 2.0), &Device::flex());
+            let a = vec(mine.forward(x.clone(), step));
+            let b = vec(bn.valid().forward(x.clone()));
+            assert!(max_diff(&a, &b) < 1e-4, "inference output, step {step}");
+            // A later application than the layer has statistics for uses the last one's.
+            if step == 1 {
+                assert_eq!(vec(mine.forward(x.clone(), 7)), a);
+            }
+        }
     }
 }

@@ -73,16 +73,17 @@ pub struct MpVin {
 impl MpVinConfig {
     /// Builds the planner.
     pub fn init(&self, device: &Device) -> MpVin {
-        let mp = |d_in, d_out, hidden| {
+        let mp = |d_in, d_out, hidden, steps| {
             MessagePassingConfig::new(d_in, d_out, hidden, self.positions)
                 .with_aggregation(self.aggregation)
+                .with_steps(steps)
                 .init(device)
         };
         MpVin {
-            embed: mp(2, self.l_h, self.mp_h),
-            reward: mp(self.l_h, 1, self.mp_h),
-            q: mp(2, self.l_q, self.mp_q),
-            policy: mp(self.l_q, self.head.width(), self.mp_h),
+            embed: mp(2, self.l_h, self.mp_h, 1),
+            reward: mp(self.l_h, 1, self.mp_h, 1),
+            q: mp(2, self.l_q, self.mp_q, self.k),
+            policy: mp(self.l_q, self.head.width(), self.mp_h, 1),
             k: self.k,
         }
     }
@@ -102,11 +103,11 @@ impl MpVin {
     fn run(
         &self,
         batch: &GraphBatch,
-        mp: fn(&MessagePassing, &GraphBatch, Tensor<2>) -> Tensor<2>,
+        mp: fn(&MessagePassing, &GraphBatch, Tensor<2>, usize) -> Tensor<2>,
     ) -> PlannerOutput {
-        value_iteration(self.k, batch.features.clone(), |stage, x| {
+        value_iteration(self.k, batch.features.clone(), |stage, step, x| {
             let layer = stage.pick(&self.embed, &self.reward, &self.q, &self.policy);
-            mp(layer, batch, x)
+            mp(layer, batch, x, step)
         })
     }
 }

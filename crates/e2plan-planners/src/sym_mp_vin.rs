@@ -21,7 +21,7 @@
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{BatchNorm, Linear};
+use burn::nn::Linear;
 use burn::tensor::activation::elu;
 use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
@@ -29,9 +29,7 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 use crate::batch::{Aggregation, GraphBatch};
 use crate::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_copies};
 use crate::fused::{Activation, NormInput};
-use crate::message_passing::{
-    Affine, EdgeMlp, MessagePassing, PositionMode, batch_norm_rows, normalisation,
-};
+use crate::message_passing::{Affine, EdgeMlp, MessagePassing, PositionMode};
 use crate::mp_vin::PolicyHead;
 use crate::value_iteration::{PlannerOutput, value_iteration_pooled};
 
@@ -47,7 +45,8 @@ pub struct SymMlp {
 }
 
 impl SymMlp {
-    /// An MLP `input → hidden → output`; `hidden` must be copies of a permutation field.
+    /// An MLP `input → hidden → output`, applied `steps` times per forward pass; `hidden`
+    /// must be copies of a permutation field.
     ///
     /// # Errors
     /// As [`EquivariantLinear::new`] and [`FieldBatchNorm::new`].
@@ -55,11 +54,12 @@ impl SymMlp {
         input: &FieldType,
         hidden: &FieldType,
         output: &FieldType,
+        steps: usize,
         device: &Device,
     ) -> Result<Self, SymmetryError> {
         Ok(Self {
             l1: EquivariantLinear::new(input, hidden, device)?,
-            norm: FieldBatchNorm::new(hidden, device)?,
+            norm: FieldBatchNorm::new(hidden, steps, device)?,
             l2: EquivariantLinear::new(hidden, output, device)?,
         })
     }
@@ -70,30 +70,24 @@ impl EdgeMlp for SymMlp {
         (self.l1.weight(), self.l1.bias())
     }
 
-    fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
-        elu(self.norm.forward(pre), 1.0)
+    fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2> {
+        elu(self.norm.forward(pre, step), 1.0)
     }
 
     fn last(&self) -> Affine {
         (self.l2.weight(), self.l2.bias())
     }
 
-    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        let input = NormInput::Edges { u, v, batch };
-        self.norm
-            .normalisation()
-            .apply(input, Activation::Elu, None)
+    fn middle_edges(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        elu_edges(&self.norm, b, u, v, step, false)
     }
 
-    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        let input = NormInput::Edges { u, v, batch };
-        self.norm
-            .normalisation()
-            .apply(input, Activation::Elu, Some(batch))
+    fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        elu_edges(&self.norm, b, u, v, step, true)
     }
 }
 
-/// A [`SymMlp`] exported to plain dense weights: `Linear → BatchNorm → ELU → Linear` in
+/// A [`SymMlp`] exported to plain dense weights: `Linear → batch norm → ELU → Linear` in
 /// evaluation mode (running statistics), the same function as the equivariant MLP there.
 #[derive(Module, Debug)]
 pub struct DenseMlp {
@@ -101,7 +95,7 @@ pub struct DenseMlp {
     pub l1: Linear,
     /// Per-channel normalisation (γ, β and the running statistics repeated over each
     /// field's channels).
-    pub norm: BatchNorm,
+    pub norm: FieldBatchNorm,
     /// Last layer.
     pub l2: Linear,
 }
@@ -122,23 +116,37 @@ impl EdgeMlp for DenseMlp {
         (self.l1.weight.val(), self.l1.bias.as_ref().map(|b| b.val()))
     }
 
-    fn middle(&self, pre: Tensor<2>) -> Tensor<2> {
-        elu(batch_norm_rows(&self.norm, pre), 1.0)
+    fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2> {
+        elu(self.norm.forward(pre, step), 1.0)
     }
 
     fn last(&self) -> Affine {
         (self.l2.weight.val(), self.l2.bias.as_ref().map(|b| b.val()))
     }
 
-    fn middle_edges(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        let input = NormInput::Edges { u, v, batch };
-        normalisation(&self.norm).apply(input, Activation::Elu, None)
+    fn middle_edges(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        elu_edges(&self.norm, b, u, v, step, false)
     }
 
-    fn middle_summed(&self, batch: &GraphBatch, u: Tensor<2>, v: Tensor<2>) -> Tensor<2> {
-        let input = NormInput::Edges { u, v, batch };
-        normalisation(&self.norm).apply(input, Activation::Elu, Some(batch))
+    fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        elu_edges(&self.norm, b, u, v, step, true)
     }
+}
+
+/// `ELU(norm(u_i + v_j))` per edge of the batch, or summed per node: the fused kernel of
+/// both MLPs' middle.
+fn elu_edges(
+    norm: &FieldBatchNorm,
+    batch: &GraphBatch,
+    u: Tensor<2>,
+    v: Tensor<2>,
+    step: usize,
+    summed: bool,
+) -> Tensor<2> {
+    let input = NormInput::Edges { u, v, batch };
+    let sum_into = summed.then_some(batch);
+    norm.normalisation(step)
+        .apply(input, Activation::Elu, sum_into)
 }
 
 /// The number of regular fields replacing a plain width: `int(width / √|G|) + 1`.
@@ -157,14 +165,15 @@ pub fn sym_message_passing(
     hidden: usize,
     positions: PositionMode,
     aggregation: Aggregation,
+    steps: usize,
     device: &Device,
 ) -> Result<MessagePassing<SymMlp>, SymmetryError> {
     let group = in_type.group();
     let pos = FieldType::repeated(&Representation::standard(group), positions.fields());
     let hidden = FieldType::repeated(&Representation::regular(group), hidden);
     let psi_in = pos.concat(in_type)?.concat(in_type)?;
-    let psi = SymMlp::new(&psi_in, &hidden, &hidden, device)?;
-    let phi = SymMlp::new(&in_type.concat(&hidden)?, &hidden, out_type, device)?;
+    let psi = SymMlp::new(&psi_in, &hidden, &hidden, steps, device)?;
+    let phi = SymMlp::new(&in_type.concat(&hidden)?, &hidden, out_type, steps, device)?;
     Ok(MessagePassing::from_mlps(
         psi,
         phi,
@@ -249,14 +258,15 @@ impl SymMpVinConfig {
         let t = self.types()?;
         let g = self.group;
         let (h, hq) = (regular_fields(self.mp_h, g), regular_fields(self.mp_q, g));
-        let mp = |i: &FieldType, o: &FieldType, hidden| {
-            sym_message_passing(i, o, hidden, self.positions, self.aggregation, device)
+        let mp = |i: &FieldType, o: &FieldType, hidden, steps| {
+            let (p, a) = (self.positions, self.aggregation);
+            sym_message_passing(i, o, hidden, p, a, steps, device)
         };
         Ok(SymMpVin {
-            embed: mp(&t.input, &t.latent, h)?,
-            reward: mp(&t.latent, &t.value, h)?,
-            q: mp(&t.value.concat(&t.value)?, &t.q, hq)?,
-            policy: mp(&t.q, &t.action, h)?,
+            embed: mp(&t.input, &t.latent, h, 1)?,
+            reward: mp(&t.latent, &t.value, h, 1)?,
+            q: mp(&t.value.concat(&t.value)?, &t.q, hq, self.k)?,
+            policy: mp(&t.q, &t.action, h, 1)?,
             k: self.k,
             group_order: g.order(),
         })
@@ -305,7 +315,7 @@ impl SymMpVin {
     fn run(
         &self,
         batch: &GraphBatch,
-        mp: fn(&MessagePassing<SymMlp>, &GraphBatch, Tensor<2>) -> Tensor<2>,
+        mp: fn(&MessagePassing<SymMlp>, &GraphBatch, Tensor<2>, usize) -> Tensor<2>,
     ) -> PlannerOutput {
         let layers = [&self.embed, &self.reward, &self.q, &self.policy];
         plan_pooled(layers, self.k, self.group_order, batch, mp)
@@ -319,12 +329,12 @@ fn plan_pooled<M: EdgeMlp>(
     k: usize,
     order: usize,
     batch: &GraphBatch,
-    mp: fn(&MessagePassing<M>, &GraphBatch, Tensor<2>) -> Tensor<2>,
+    mp: fn(&MessagePassing<M>, &GraphBatch, Tensor<2>, usize) -> Tensor<2>,
 ) -> PlannerOutput {
     value_iteration_pooled(
         k,
         batch.features.clone(),
-        |stage, x| mp(stage.pick(embed, reward, q, policy), batch, x),
+        |stage, step, x| mp(stage.pick(embed, reward, q, policy), batch, x, step),
         |values| max_over_copies(values, order),
     )
 }

@@ -108,7 +108,7 @@ impl SymVin {
         let out = value_iteration_pooled(
             self.k,
             maps,
-            |stage, x| {
+            |stage, _, x| {
                 stage
                     .pick(&self.h, &self.r, &self.q, &self.policy)
                     .forward(x)

@@ -13,7 +13,9 @@
 //!
 //! The loop is written once, generic over the tensor layout: channels are dimension 1 both
 //! for graph features `[nodes, C]` and for grid maps `[batch, C, rows, cols]`. Each planner
-//! supplies its four layers as one function of the [`Stage`].
+//! supplies its four layers as one function of the [`Stage`] and the application's index
+//! within the pass (`0..K` for `Qw`, 0 for the others), by which layers with batch
+//! normalisation pick their running statistics.
 
 use burn::tensor::Tensor;
 
@@ -58,7 +60,7 @@ pub struct PlannerOutput<const D: usize = 2> {
 pub fn value_iteration<const D: usize>(
     k: usize,
     input: Tensor<D>,
-    layer: impl FnMut(Stage, Tensor<D>) -> Tensor<D>,
+    layer: impl FnMut(Stage, usize, Tensor<D>) -> Tensor<D>,
 ) -> PlannerOutput<D> {
     value_iteration_pooled(k, input, layer, |q| q.max_dim(1))
 }
@@ -69,19 +71,23 @@ pub fn value_iteration<const D: usize>(
 pub fn value_iteration_pooled<const D: usize>(
     k: usize,
     input: Tensor<D>,
-    mut layer: impl FnMut(Stage, Tensor<D>) -> Tensor<D>,
+    mut layer: impl FnMut(Stage, usize, Tensor<D>) -> Tensor<D>,
     pool: impl Fn(Tensor<D>) -> Tensor<D>,
 ) -> PlannerOutput<D> {
-    let h = layer(Stage::Embed, input);
-    let r = layer(Stage::Reward, h);
+    let h = layer(Stage::Embed, 0, input);
+    let r = layer(Stage::Reward, 0, h);
     let mut v = r.zeros_like();
-    for _ in 1..k {
-        let q = layer(Stage::Q, Tensor::cat(vec![r.clone(), v], 1));
+    for step in 0..k.saturating_sub(1) {
+        let q = layer(Stage::Q, step, Tensor::cat(vec![r.clone(), v], 1));
         v = pool(q);
     }
-    let q = layer(Stage::Q, Tensor::cat(vec![r.clone(), v], 1));
+    let q = layer(
+        Stage::Q,
+        k.saturating_sub(1),
+        Tensor::cat(vec![r.clone(), v], 1),
+    );
     let values = pool(q.clone());
-    let actions = layer(Stage::Policy, q.clone());
+    let actions = layer(Stage::Policy, 0, q.clone());
     PlannerOutput {
         reward: r,
         values,

@@ -91,7 +91,7 @@ impl Vin {
     /// with [`crate::planner::PlannerConfig::prepare`]).
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
         let maps = grid_maps(batch, self.grid_size);
-        let out = value_iteration(self.k, maps, |stage, x| match stage {
+        let out = value_iteration(self.k, maps, |stage, _, x| match stage {
             Stage::Embed => self.h.forward(x),
             Stage::Reward => self.r.forward(x),
             Stage::Q => self.q.forward(x),

@@ -3,6 +3,8 @@
 //! mode, with random and trained weights; plain MP-VIN R² translation invariant and not
 //! rotation equivariant (so the checker can fail).
 
+mod common;
+
 use burn::module::Module;
 use burn::tensor::activation::elu;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
@@ -108,6 +110,7 @@ fn mixed_types(grp: Group) -> (FieldType, FieldType) {
 #[test]
 fn equivariant_linear_commutes_with_every_element_and_exports_to_a_dense_layer() {
     let device = Device::flex();
+    let _serial = common::serial();
     device.seed(1);
     for name in GROUPS {
         let grp = group(name);
@@ -147,13 +150,14 @@ fn a_map_between_types_without_equivariant_maps_is_refused() {
     let std = FieldType::repeated(&Representation::standard(grp), 1);
     let err = EquivariantLinear::new(&tri, &std, &Device::flex()).unwrap_err();
     assert!(err.to_string().contains("no non-zero equivariant"), "{err}");
-    let err = FieldBatchNorm::new(&std, &Device::flex()).unwrap_err();
+    let err = FieldBatchNorm::new(&std, 1, &Device::flex()).unwrap_err();
     assert!(err.to_string().contains("permutation"), "{err}");
 }
 
 #[test]
 fn fan_in_initialisation_keeps_unit_scale_through_depth() {
     let device = Device::flex();
+    let _serial = common::serial();
     device.seed(3);
     let grp = group("d8");
     let reg = Representation::regular(grp);
@@ -202,25 +206,30 @@ fn fan_in_initialisation_keeps_unit_scale_through_depth() {
 #[test]
 fn field_batch_norm_elu_and_pooling_commute_in_both_modes_and_export() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(4);
     for name in GROUPS {
         let grp = group(name);
         let reg = Representation::regular(grp);
         let t = FieldType::repeated(&reg, 5);
-        let bn = FieldBatchNorm::new(&t, &device).unwrap();
+        // Two applications per pass: the second one's running statistics are tested.
+        let bn = FieldBatchNorm::new(&t, 2, &device).unwrap();
         let x = random(64, t.dim(), &device);
         // Training mode: batch statistics.
         assert_commutes("FieldBatchNorm+ELU (train)", grp, &t, &t, &x, 1e-5, |x| {
-            host(elu(bn.forward(tensor(x, t.dim(), &device)), 1.0))
+            host(elu(bn.forward(tensor(x, t.dim(), &device), 1), 1.0))
         });
         let eval = burn::module::Module::valid(&bn);
         let plain = Device::flex();
         assert_commutes("FieldBatchNorm (eval)", grp, &t, &t, &x, 1e-5, |x| {
-            host(eval.forward(tensor(x, t.dim(), &plain)))
+            host(eval.forward(tensor(x, t.dim(), &plain), 1))
         });
         let dense = eval.export();
         let xt = tensor(x.clone(), t.dim(), &plain);
-        let e = rel(&host(dense.forward(xt.clone())), &host(eval.forward(xt)));
+        let e = rel(
+            &host(dense.forward(xt.clone(), 1)),
+            &host(eval.forward(xt, 1)),
+        );
         assert!(e < 1e-6, "{name}: exported batch norm differs by {e:e}");
         let one = FieldType::repeated(&reg, 1);
         assert_commutes("max over copies", grp, &t, &one, &x, 0.0, |x| {
@@ -266,6 +275,7 @@ fn moved_batch(samples: &[Sample], grp: Group, g: Element, device: &Device) -> G
 #[test]
 fn message_passing_layer_is_equivariant_and_fast_equals_reference() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(5);
     let samples = graphs(20, 2, 1);
     for name in GROUPS {
@@ -280,7 +290,7 @@ fn message_passing_layer_is_equivariant_and_fast_equals_reference() {
             (PositionMode::Absolute, Aggregation::Mean),
         ] {
             let layer =
-                sym_message_passing(&t_in, &t_out, 3, positions, aggregation, &device).unwrap();
+                sym_message_passing(&t_in, &t_out, 3, positions, aggregation, 1, &device).unwrap();
             let n: usize = samples.iter().map(|s| s.graph().num_nodes()).sum();
             let x = random(n, t_in.dim(), &device);
             let run = |g: Element, x: Vec<f32>, reference: bool| {
@@ -303,9 +313,9 @@ fn message_passing_layer_is_equivariant_and_fast_equals_reference() {
                 };
                 let f = tensor(x, t_in.dim(), &device);
                 host(if reference {
-                    layer.forward_reference(&batch, f)
+                    layer.forward_reference(&batch, f, 0)
                 } else {
-                    layer.forward(&batch, f)
+                    layer.forward(&batch, f, 0)
                 })
             };
             let base = run(grp.identity(), x.clone(), false);
@@ -326,22 +336,31 @@ fn message_passing_layer_is_equivariant_and_fast_equals_reference() {
 #[test]
 fn fast_sym_message_passing_has_the_reference_gradients() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(6);
     let samples = graphs(20, 2, 2);
     let refs: Vec<&Sample> = samples.iter().collect();
     let batch = GraphBatch::new(&refs, &device);
     let grp = group("d4");
     let t = FieldType::repeated(&Representation::regular(grp), 2);
-    let layer =
-        sym_message_passing(&t, &t, 3, PositionMode::Relative, Aggregation::Sum, &device).unwrap();
+    let layer = sym_message_passing(
+        &t,
+        &t,
+        3,
+        PositionMode::Relative,
+        Aggregation::Sum,
+        1,
+        &device,
+    )
+    .unwrap();
     let n = batch.num_nodes();
     let x = random(n, t.dim(), &device);
     let grads = |reference: bool| {
         let f = tensor(x.clone(), t.dim(), &device).require_grad();
         let out = if reference {
-            layer.forward_reference(&batch, f.clone())
+            layer.forward_reference(&batch, f.clone(), 0)
         } else {
-            layer.forward(&batch, f.clone())
+            layer.forward(&batch, f.clone(), 0)
         };
         let g = out.square().sum().backward();
         host(f.grad(&g).unwrap())
@@ -394,6 +413,7 @@ fn assert_exact(
 #[test]
 fn whole_sym_mp_vin_is_equivariant_with_random_and_trained_weights() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(7);
     let train = graphs(24, 8, 3);
     let check = graphs(24, 2, 4);
@@ -430,6 +450,7 @@ fn whole_sym_mp_vin_is_equivariant_with_random_and_trained_weights() {
 #[test]
 fn plain_mp_vin_r2_is_translation_invariant_but_not_rotation_equivariant() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(8);
     let check = graphs(24, 2, 5);
     let config = PlannerConfig::MpVin(
@@ -495,6 +516,7 @@ fn the_lift_is_exact_for_the_camera_rotations_only_and_needs_a_subgroup() {
     use e2plan_planners::equivariant::Lift;
     use e2plan_symmetry::Embedding;
     let device = Device::flex();
+    let _serial = common::serial();
     device.seed(9);
     let (views, features, fields) = (4, 3, 2);
     for name in ["c4", "d4", "c8", "d8"] {
@@ -617,6 +639,7 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
     use e2plan_planners::{SymVinConfig, VinConfig};
     use e2plan_worlds::GridWorldConfig;
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(10);
     let m = 9;
     let sizes = SplitSizes {
@@ -667,6 +690,7 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
 #[test]
 fn an_exported_sym_mp_vin_plans_exactly_like_the_equivariant_one() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(9);
     let train = graphs(24, 4, 6);
     let check = graphs(24, 3, 7);

@@ -3,18 +3,12 @@
 //! gathered rows, per-row and summed outputs, batch and running statistics, ReLU and ELU,
 //! plain (one channel per field) and field-wise statistics; with and without autodiff.
 
+mod common;
+
 use burn::tensor::{Device, Distribution, Tensor};
 use e2plan_planners::GraphBatch;
 use e2plan_planners::fused::{Activation, NormInput, NormParams, composed, norm_act};
 use e2plan_worlds::{GraphWorldConfig, ObstacleRule, Sample, SplitName, generate};
-
-/// burn's random numbers come from one generator per device, shared by the tests of this
-/// binary, which run in parallel: each test holds this lock from seeding to its end, so its
-/// random draws do not depend on how the others interleave.
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
 
 fn samples() -> Vec<Sample> {
     let cfg = GraphWorldConfig {
@@ -48,7 +42,7 @@ enum Rows {
 #[test]
 fn fused_kernel_equals_composed_operations_with_gradients() {
     let device = Device::flex().autodiff();
-    let _serial = serial();
+    let _serial = common::serial();
     device.seed(11);
     let data = samples();
     let refs: Vec<&Sample> = data.iter().collect();
@@ -185,7 +179,7 @@ fn fused_kernel_equals_composed_operations_with_gradients() {
 #[test]
 fn fused_kernel_without_autodiff_equals_composed_operations() {
     let device = Device::flex();
-    let _serial = serial();
+    let _serial = common::serial();
     device.seed(3);
     let data = samples();
     let refs: Vec<&Sample> = data.iter().collect();

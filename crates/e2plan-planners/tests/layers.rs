@@ -1,5 +1,7 @@
 //! The aggregations and baseline graph layers against direct per-node loops.
 
+mod common;
+
 use burn::tensor::{Device, Distribution, Tensor};
 use e2plan_planners::{Aggregation, GraphBatch};
 use e2plan_worlds::{Graph, GraphWorldConfig, Sample, SplitName, generate};
@@ -44,6 +46,7 @@ fn incoming(batch: &GraphBatch) -> Vec<Vec<(usize, usize)>> {
 #[test]
 fn aggregations_match_loops_and_max_sends_its_gradient_to_the_winner() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(3);
     let data = [sample(20, 0), sample(25, 1)];
     let batch = GraphBatch::new(&[&data[0], &data[1]], &device);
@@ -111,6 +114,7 @@ fn dot_rows(x: &[f32], w: &[Vec<f32>], col: usize) -> f32 {
 fn gcn_and_gat_layers_match_their_formulas() {
     use e2plan_planners::gnn::{GatConv, GcnConv};
     let device = Device::flex();
+    let _serial = common::serial();
     device.seed(4);
     let data = sample(18, 2);
     let batch = GraphBatch::new(&[&data], &device);

@@ -1,20 +1,15 @@
 //! The fast message passing computes the same function as the per-edge reference, with the
 //! same gradients, on random graphs, batched and unbatched, in training and inference mode.
 
+mod common;
+
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use e2plan_planners::{
-    Aggregation, GraphBatch, MessagePassing, MessagePassingConfig, PositionMode,
+    Aggregation, GraphBatch, MessagePassing, MessagePassingConfig, MpVinConfig, PlannerConfig,
+    PolicyHead, PositionMode, SymMpVinConfig,
 };
 use e2plan_worlds::{GraphWorldConfig, ObstacleRule, Sample, SplitName, generate};
-
-/// burn's random numbers come from one generator per device, shared by the tests of this
-/// binary, which run in parallel: each test holds this lock from seeding to its end, so its
-/// random draws do not depend on how the others interleave.
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
 
 fn samples(n: usize, nodes: usize) -> Vec<Sample> {
     let cfg = GraphWorldConfig {
@@ -46,7 +41,7 @@ const AGGREGATIONS: [Aggregation; 3] = [Aggregation::Sum, Aggregation::Mean, Agg
 #[test]
 fn fast_equals_reference_outputs_and_gradients() {
     let device = Device::flex().autodiff();
-    let _serial = serial();
+    let _serial = common::serial();
     device.seed(7);
     let data = samples(3, 40);
     let refs: Vec<&Sample> = data.iter().collect();
@@ -64,8 +59,8 @@ fn fast_equals_reference_outputs_and_gradients() {
             let x: Tensor<2> =
                 Tensor::random([n, 5], Distribution::Normal(0.0, 1.0), &device).require_grad();
             let probe: Tensor<2> = Tensor::random([n, 3], Distribution::Normal(0.0, 1.0), &device);
-            let fast = mp.forward(&batch, x.clone());
-            let slow = mp.forward_reference(&batch, x.clone());
+            let fast = mp.forward(&batch, x.clone(), 0);
+            let slow = mp.forward_reference(&batch, x.clone(), 0);
             let err = max_rel_diff(&to_vec(fast.clone()), &to_vec(slow.clone()));
             assert!(err < 1e-4, "{mode:?}: outputs differ by {err}");
             let g_fast = (fast * probe.clone()).sum().backward();
@@ -124,7 +119,7 @@ fn collect_grads(m: &MessagePassing, grads: &burn::tensor::Gradients) -> Vec<Vec
 #[test]
 fn fast_and_reference_training_steps_update_the_running_statistics_alike() {
     let device = Device::flex().autodiff();
-    let _serial = serial();
+    let _serial = common::serial();
     device.seed(13);
     let data = samples(2, 40);
     let refs: Vec<&Sample> = data.iter().collect();
@@ -140,16 +135,16 @@ fn fast_and_reference_training_steps_update_the_running_statistics_alike() {
                 Distribution::Normal(step as f64, 1.0),
                 &device,
             );
-            fast.forward(&batch, x.clone());
-            slow.forward_reference(&batch, x);
+            fast.forward(&batch, x.clone(), 0);
+            slow.forward_reference(&batch, x, 0);
         }
         // Evaluation mode normalises with the running statistics only, so equal outputs
         // there mean every batch norm's running mean and variance agree.
         let (fast, slow) = (fast.valid(), slow.valid());
         let inference = GraphBatch::new(&refs, &Device::flex());
         let x = inference.features.clone();
-        let a = to_vec(fast.forward_reference(&inference, x.clone()));
-        let b = to_vec(slow.forward_reference(&inference, x));
+        let a = to_vec(fast.forward_reference(&inference, x.clone(), 0));
+        let b = to_vec(slow.forward_reference(&inference, x, 0));
         let err = max_rel_diff(&a, &b);
         assert!(
             err < 1e-5,
@@ -161,16 +156,16 @@ fn fast_and_reference_training_steps_update_the_running_statistics_alike() {
 #[test]
 fn batched_equals_unbatched_in_inference_mode() {
     let device = Device::flex();
-    let _serial = serial();
+    let _serial = common::serial();
     device.seed(11);
     let data = samples(3, 30);
     let refs: Vec<&Sample> = data.iter().collect();
     let mp = layer(PositionMode::Relative, 2, 4, &device);
     let all = GraphBatch::new(&refs, &device);
-    let out = to_vec(mp.forward(&all, all.features.clone()));
+    let out = to_vec(mp.forward(&all, all.features.clone(), 0));
     for (g, s) in refs.iter().enumerate() {
         let one = GraphBatch::new(&[*s], &device);
-        let single = to_vec(mp.forward(&one, one.features.clone()));
+        let single = to_vec(mp.forward(&one, one.features.clone(), 0));
         let (a, b) = (all.node_offsets[g] * 4, all.node_offsets[g + 1] * 4);
         assert!(max_rel_diff(&out[a..b], &single) < 1e-5, "graph {g}");
     }
@@ -179,7 +174,7 @@ fn batched_equals_unbatched_in_inference_mode() {
 #[test]
 fn relative_layer_is_translation_invariant_and_absolute_is_not() {
     let device = Device::flex();
-    let _serial = serial();
+    let _serial = common::serial();
     device.seed(5);
     let data = samples(1, 50);
     let batch = GraphBatch::new(&[&data[0]], &device);
@@ -191,13 +186,63 @@ fn relative_layer_is_translation_invariant_and_absolute_is_not() {
         (PositionMode::Absolute, false),
     ] {
         let mp = layer(mode, 2, 4, &device);
-        let a = to_vec(mp.forward(&batch, batch.features.clone()));
-        let b = to_vec(mp.forward(&shifted, shifted.features.clone()));
+        let a = to_vec(mp.forward(&batch, batch.features.clone(), 0));
+        let b = to_vec(mp.forward(&shifted, shifted.features.clone(), 0));
         let err = max_rel_diff(&a, &b);
         if invariant {
             assert!(err < 1e-5, "{mode:?}: {err}");
         } else {
             assert!(err > 1e-2, "{mode:?} should see the shift: {err}");
         }
+    }
+}
+
+/// Batch norm inside value iteration: the Q layer runs K times per pass and each application
+/// sees other activations (`V` starts at zero and grows). Running statistics gathered on one
+/// batch (many training-mode passes) make evaluation mode reproduce training mode on that
+/// batch — only because every application keeps its own statistics; with one shared
+/// average the early iterations are normalised by the late ones' statistics.
+#[test]
+fn evaluation_reproduces_training_on_the_batch_its_statistics_came_from() {
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(17);
+    let data = samples(2, 30);
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let inference = GraphBatch::new(&refs, &Device::flex());
+    let head = PolicyHead::Continuous;
+    let configs = [
+        PlannerConfig::MpVin(
+            MpVinConfig::new(PositionMode::Relative, head)
+                .with_l_h(12)
+                .with_l_q(8)
+                .with_mp_h(24)
+                .with_mp_q(24)
+                .with_k(6)
+                .with_aggregation(Aggregation::Mean),
+        ),
+        PlannerConfig::SymMpVin(
+            SymMpVinConfig::new("d4".parse().unwrap(), PositionMode::Relative, head)
+                .with_l_h(12)
+                .with_l_q(8)
+                .with_mp_h(16)
+                .with_mp_q(16)
+                .with_k(6),
+        ),
+    ];
+    for config in configs {
+        let model = config.init(&device).unwrap();
+        let training = to_vec(model.forward(&batch).values);
+        // Momentum 0.1: after 150 passes the initial statistics weigh 0.9¹⁵⁰ ≈ 1.4e-7.
+        for _ in 0..150 {
+            let _ = model.forward(&batch).values;
+        }
+        let evaluation = to_vec(model.valid().forward(&inference).values);
+        let e = max_rel_diff(&training, &evaluation);
+        assert!(
+            e < 1e-3,
+            "{config:?}: evaluation differs from training by {e:e}"
+        );
     }
 }

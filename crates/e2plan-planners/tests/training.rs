@@ -1,6 +1,8 @@
 //! Training behaves like the paper's recipe: RMSprop with PyTorch semantics, global clipping,
 //! and a loss that falls on a small Graph World.
 
+mod common;
+
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -73,6 +75,7 @@ fn global_norm_clipping_scales_all_gradients_together() {
 #[test]
 fn a_small_planner_learns_graph_world() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(0);
     let cfg = GraphWorldConfig {
         nodes: 24,
@@ -129,6 +132,7 @@ fn a_small_planner_learns_graph_world() {
 #[test]
 fn a_diverging_run_stops_with_a_clear_error_and_keeps_the_model() {
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(0);
     let cfg = GraphWorldConfig {
         nodes: 16,
@@ -182,6 +186,7 @@ fn a_diverging_run_stops_with_a_clear_error_and_keeps_the_model() {
 fn every_baseline_and_sym_mp_vin_learn_on_small_graphs() {
     use e2plan_planners::{GnnKind, GnnVinConfig, PlannerConfig, VinConfig};
     let device = Device::flex().autodiff();
+    let _serial = common::serial();
     device.seed(2);
     let cfg = GraphWorldConfig {
         nodes: 36,
