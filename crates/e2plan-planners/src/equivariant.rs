@@ -315,7 +315,7 @@ fn cat_or_single<const D: usize>(mut parts: Vec<Tensor<D>>, dim: usize) -> Tenso
 /// (`V` starts at zero and grows), so one shared running average — dominated by the last
 /// iterations — would normalise the early ones wrongly in evaluation mode. (Measured: a
 /// planner scoring 50 % with batch statistics scored 7 % with one shared average.) The
-/// training-mode function is unchanged; momentum 0.1, ε 1e-5 as burn's [`BatchNorm`].
+/// training-mode function is unchanged; momentum 0.1, ε 1e-5 as burn's [`burn::nn::BatchNorm`].
 #[derive(Module, Debug)]
 pub struct FieldBatchNorm {
     /// Scale per field `[n]`.

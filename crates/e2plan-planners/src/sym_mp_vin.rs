@@ -298,7 +298,7 @@ impl SymMpVin {
 
     /// The whole planner with plain dense weights for inference: every equivariant linear
     /// layer assembled once into a [`Linear`], every field batch norm into a per-channel
-    /// [`BatchNorm`] in evaluation mode. The same outputs as this planner in evaluation
+    /// [`FieldBatchNorm`] (one channel per field) in evaluation mode. The same outputs as this planner in evaluation
     /// mode, without the per-call weight assembly; no symmetry library needed to run it.
     pub fn export(&self) -> DenseSymMpVin {
         let dense = |mp: &MessagePassing<SymMlp>| mp.map_mlps(SymMlp::export);
