@@ -23,7 +23,7 @@ use burn::nn::Linear;
 use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
 use e2plan_symmetry::{Embedding, FieldType, Group, Representation, SymmetryError, hom_basis};
 
-use crate::fused::{Normalisation, update_running};
+use crate::fused::{Normalisation, statistics_row, update_running};
 use crate::message_passing::BIAS_INIT;
 
 /// Consecutive fields of one representation.
@@ -442,10 +442,7 @@ impl FieldBatchNorm {
     /// applied).
     pub fn running(&self, step: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
         let row = |t: &RunningState<Tensor<2>>| {
-            let t = t.value_sync().to_device(device);
-            let n = t.dims()[1];
-            let r = self.row(step);
-            t.slice([r..r + 1, 0..n]).reshape([n])
+            statistics_row(t.value_sync().to_device(device), self.row(step))
         };
         (row(&self.running_mean), row(&self.running_var))
     }

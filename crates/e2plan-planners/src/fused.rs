@@ -284,9 +284,7 @@ impl Normalisation<'_> {
             epsilon: self.epsilon,
             running: (!training).then(|| {
                 let row = |t: &RunningState<Tensor<2>>| {
-                    let t = t.value().to_device(&device);
-                    let n = t.dims()[1];
-                    t.slice([self.row..self.row + 1, 0..n]).reshape([n])
+                    statistics_row(t.value().to_device(&device), self.row)
                 };
                 (row(self.running_mean), row(self.running_var))
             }),
@@ -298,6 +296,12 @@ impl Normalisation<'_> {
         }
         y
     }
+}
+
+/// Row `row` of running statistics `[steps, n]`, as `[n]`.
+pub fn statistics_row(all: Tensor<2>, row: usize) -> Tensor<1> {
+    let n = all.dims()[1];
+    all.slice([row..row + 1, 0..n]).reshape([n])
 }
 
 /// Replaces row `row` of running statistics `[steps, n]` by
