@@ -43,9 +43,10 @@ pub struct BenchArgs {
     /// Print JSON lines instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// The group of sym-mp-vin (c4, d4, c8, d8, …).
-    #[arg(long, default_value = "d8")]
-    pub group: Group,
+    /// The group of sym-mp-vin (c4, d4, c8, d8, …; default d8) and sym-vin (c4, d4, c8 or d8;
+    /// default d4).
+    #[arg(long)]
+    pub group: Option<Group>,
     /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     pub device: e2plan_planners::Backend,
@@ -88,8 +89,12 @@ fn config(args: &BenchArgs, model: &str, extent: f32) -> CliResult<PlannerConfig
         variant: "r2".into(),
         head: PolicyHead::Continuous,
         aggregation: None,
-        grid: (model == "vin").then_some((extent.ceil() as usize, true)),
-        group: (model == "sym-mp-vin").then_some(args.group),
+        grid: (model == "vin" || model == "sym-vin").then_some((extent.ceil() as usize, true)),
+        group: match model {
+            "sym-mp-vin" => Some(args.group.unwrap_or(Group::dihedral(8)?)),
+            "sym-vin" => Some(args.group.unwrap_or(Group::dihedral(4)?)),
+            _ => None,
+        },
     };
     Ok(preset(&args.preset, &choice)?.0)
 }

@@ -595,13 +595,14 @@ fn every_baseline_trains_evaluates_and_plans() {
         ok(&["export-graph", "tiny.npz", "--index", "0"], f.path()),
     )
     .unwrap();
-    let runs: [&[&str]; 6] = [
+    let runs: [&[&str]; 7] = [
         &["--model", "gcn-vin"],
         &["--model", "gat-vin"],
         &["--model", "vin"],
         &["--model", "mp-vin", "--aggregation", "max"],
         &["--model", "sym-mp-vin", "--variant", "r2", "--group", "c4"],
         &["--model", "sym-vin", "--group", "c4"],
+        &["--model", "sym-vin", "--group", "d8"],
     ];
     for (k, extra) in runs.iter().enumerate() {
         let out = format!("run{k}");
@@ -637,21 +638,21 @@ fn every_baseline_trains_evaluates_and_plans() {
             .unwrap();
     assert_eq!(config["planner"]["model"], "sym-mp-vin");
     assert_eq!(config["planner"]["group"], "C4");
-    // 45° groups have no exact grid convolution: one line, nothing written.
+    // 60° rotations have no grid counterpart, not even a ring shift: one line, nothing written.
     fails(
         &[
             "train",
             "--model",
             "sym-vin",
             "--group",
-            "d8",
+            "c6",
             "--data",
             "tiny.npz",
             "--out",
             "bad-symvin",
         ],
         f.path(),
-        &["sym-vin D8", "exact grid convolutions"],
+        &["sym-vin C6", "rotation order 1, 2, 4 or 8"],
     );
     assert!(!f.file("bad-symvin").exists());
     // A GPU run in a build without the wgpu feature: one line naming the feature, no run.

@@ -138,7 +138,7 @@ pub fn preset(
                 Error::Input("SymVIN expected a grid size, found none".to_string())
             })?;
             let group = choice.group.ok_or_else(|| {
-                Error::Input("sym-vin expected a group (c4 or d4), found none".into())
+                Error::Input("sym-vin expected a group (c4, d4, c8 or d8), found none".into())
             })?;
             let c = SymVinConfig::new(group, m)
                 .with_discretise(discretise)

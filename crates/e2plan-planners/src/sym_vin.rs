@@ -1,5 +1,6 @@
-//! SymVIN (SPEC §5.5): VIN with steerable convolutions, exactly equivariant on the pixel grid
-//! for the 90° groups C4 and D4 (D4 by default, as the paper's baseline).
+//! SymVIN (SPEC §5.5): VIN with steerable convolutions on the pixel grid, exactly equivariant
+//! for the 90° groups C4 and D4 (D4 by default, as the paper's baseline) and approximately for
+//! the 45° groups C8 and D8.
 //!
 //! ```text
 //! h = conv3×3([free, goal]) (2 trivial → l_h trivial, bias)   R = conv1×1(h) (→ 1 regular)
@@ -8,15 +9,19 @@
 //! ```
 //!
 //! Every kernel is a combination of [`e2plan_symmetry::conv_basis`] kernels, which satisfy
-//! `K(g·x) = ρ_out(g) K(x) ρ_in(g)⁻¹` on the 3×3 offsets exactly when `g` maps the grid onto
-//! itself. 45° groups (C8, D8) would need interpolated kernels, equivariant only
-//! approximately; they are refused with one line rather than run inexactly. `n_q` is
-//! `int(l_q / √|G|) + 1` regular fields (D4: 40 → 15).
+//! `K(g·x) = ρ_out(g) K(x) ρ_in(g)⁻¹` on the 3×3 offsets. A grid map has no exact 45° rotation:
+//! for C8 and D8 the 45° rotation turns the ring of 8 neighbours by one cell
+//! ([`e2plan_symmetry::grid_offset`]), so the planner is exactly equivariant under its 90°
+//! subgroup (C4 in C8, D4 in D8) and only approximately under 45° — the 8 neighbours are
+//! weighted as if they were equally far. The policy head maps `Q`, restricted to that
+//! subgroup, to the 4 grid actions, on which the subgroup acts geometrically (a permutation
+//! action of C8 on 4 moves cannot turn them by a quarter on a 90° turn). `n_q` is
+//! `int(l_q / √|G|) + 1` regular fields (D4: 40 → 15, D8: 40 → 11).
 
 use burn::config::Config;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
-use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
+use e2plan_symmetry::{Embedding, FieldType, Group, Representation, SymmetryError};
 
 use crate::batch::GraphBatch;
 use crate::equivariant::EquivariantConv2d;
@@ -27,7 +32,7 @@ use crate::vin::{grid_maps, per_node};
 /// SymVIN hyperparameters; the defaults are the paper's.
 #[derive(Config, Debug)]
 pub struct SymVinConfig {
-    /// The group (C4 or D4, or a subgroup of D4).
+    /// The group: C4 or D4 (exact), C8 or D8 (exact on the 90° subgroup).
     pub group: Group,
     /// The grid side `m`.
     pub grid_size: usize,
@@ -64,35 +69,62 @@ impl SymVinConfig {
     /// As [`SymVinConfig::init`].
     pub fn validate(&self) -> Result<(), SymmetryError> {
         let trivial = Representation::trivial(self.group);
-        Representation::grid_actions(self.group)?;
         e2plan_symmetry::conv_basis(&trivial, &trivial, 3)?;
+        Representation::grid_actions(grid_subgroup(self.group)?.sub())?;
         Ok(())
     }
 
     /// Builds the planner (fan-in normalised kernels, a bias on `h` only, as VIN).
     ///
     /// # Errors
-    /// [`SymmetryError::InvalidRepresentation`] for a group with 45° rotations or one whose
-    /// rotation order is not a multiple of 4 (the grid actions).
+    /// [`SymmetryError::InvalidRepresentation`] for a group whose rotation order is not 4 or 8.
     pub fn init(&self, device: &Device) -> Result<SymVin, SymmetryError> {
+        self.validate()?;
         let g = self.group;
         let trivial = Representation::trivial(g);
         let regular = Representation::regular(g);
         let input = FieldType::repeated(&trivial, 2);
         let h = FieldType::repeated(&trivial, self.l_h);
         let value = FieldType::repeated(&regular, 1);
-        let q = FieldType::repeated(&regular, regular_fields(self.l_q, g));
-        let actions = FieldType::repeated(&Representation::grid_actions(g)?, 1);
+        let n_q = regular_fields(self.l_q, g);
+        let q = FieldType::repeated(&regular, n_q);
+        let exact = grid_subgroup(g)?;
+        let q_exact = FieldType::repeated(&regular.restrict(&exact)?, n_q);
+        let actions = FieldType::repeated(&Representation::grid_actions(exact.sub())?, 1);
         Ok(SymVin {
             h: EquivariantConv2d::new(&input, &h, 3, true, device)?,
             r: EquivariantConv2d::new(&h, &value, 1, false, device)?,
             q: EquivariantConv2d::new(&value.concat(&value)?, &q, 3, false, device)?,
-            policy: EquivariantConv2d::new(&q, &actions, 1, false, device)?,
+            policy: EquivariantConv2d::new(&q_exact, &actions, 1, false, device)?,
             k: self.k,
             grid_size: self.grid_size,
             group_order: g.order(),
         })
     }
+}
+
+/// The largest subgroup of `group` that maps the square grid onto itself, as an embedding:
+/// `group` itself for rotation order 1, 2 or 4, its 90° subgroup (C4 in C8, D4 in D8) for 8.
+///
+/// # Errors
+/// [`SymmetryError::InvalidRepresentation`] for any other rotation order.
+pub fn grid_subgroup(group: Group) -> Result<Embedding, SymmetryError> {
+    let n = group.rotation_order();
+    let k = match n {
+        1 | 2 | 4 => n,
+        8 => 4,
+        _ => {
+            return Err(SymmetryError::InvalidRepresentation(format!(
+                "grid planners need a group of rotation order 1, 2, 4 or 8, found {group}"
+            )));
+        }
+    };
+    let sub = if group.is_dihedral() {
+        Group::dihedral(k)?
+    } else {
+        Group::cyclic(k)?
+    };
+    Embedding::new(sub, group)
 }
 
 impl SymVin {

@@ -15,7 +15,7 @@ use e2plan_planners::train::{OptimizerSettings, Trainer};
 use e2plan_planners::{
     Aggregation, GraphBatch, MpVinConfig, PlannerConfig, PolicyHead, PositionMode, SymMpVinConfig,
 };
-use e2plan_symmetry::{Element, FieldType, Group, Representation};
+use e2plan_symmetry::{Element, Embedding, FieldType, Group, Representation};
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitSizes, generate};
 
 const GROUPS: [&str; 4] = ["c4", "d4", "c8", "d8"];
@@ -581,13 +581,16 @@ fn the_lift_is_exact_for_the_camera_rotations_only_and_needs_a_subgroup() {
     assert!(err.to_string().contains("not a subgroup"), "{err}");
 }
 
-/// The worst relative error over the group of `forward` on rotated/reflected mazes against
-/// its outputs `[R, V, Q, actions]` transformed by `types` and moved to the turned cells.
+/// The worst relative error, over the elements `h` of `exact` (a subgroup of the planner's
+/// group `G` that maps the grid onto itself), of `forward` on mazes turned by `h` against its
+/// outputs `R, V, Q` transformed by `types` (fields of `G`, acted on by `h`'s image) and the
+/// actions by `actions` (a field of the subgroup), moved to the turned cells.
 fn grid_equivariance_error(
     mazes: &[Sample],
     m: usize,
-    grp: Group,
-    types: &[FieldType; 4],
+    exact: &Embedding,
+    types: &[FieldType; 3],
+    actions: &FieldType,
     forward: impl Fn(&GraphBatch) -> e2plan_planners::PlannerOutput,
     device: &Device,
 ) -> f32 {
@@ -599,8 +602,10 @@ fn grid_equivariance_error(
     };
     let base = outputs(&GraphBatch::new(&refs, device));
     let h = (m as f64 - 1.0) / 2.0;
+    let grp = exact.parent();
     let mut worst = 0f32;
-    for g in grp.elements() {
+    for sub in exact.sub().elements() {
+        let g = exact.map(sub);
         // Node (r, c) moves to the cell g·(r − h, c − h) + h, in every maze of the batch.
         let mut target = vec![0usize; mazes.len() * m * m];
         for b in 0..mazes.len() {
@@ -621,9 +626,14 @@ fn grid_equivariance_error(
         let mut batch = GraphBatch::new(&refs, device);
         batch.features = batch.features.select(0, idx);
         let moved = outputs(&batch);
-        for (k, t) in types.iter().enumerate() {
+        for (k, (t, e)) in types
+            .iter()
+            .map(|t| (t, g))
+            .chain([(actions, sub)])
+            .enumerate()
+        {
             let d = t.dim();
-            let turned = act(t, g, &base[k]);
+            let turned = act(t, e, &base[k]);
             let mut want = vec![0.0; turned.len()];
             for (from, &to) in target.iter().enumerate() {
                 want[to * d..(to + 1) * d].copy_from_slice(&turned[from * d..(from + 1) * d]);
@@ -635,7 +645,8 @@ fn grid_equivariance_error(
 }
 
 #[test]
-fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
+fn sym_vin_is_exactly_equivariant_on_the_grid_under_its_90_degree_subgroup_and_vin_is_not() {
+    use e2plan_planners::sym_vin::grid_subgroup;
     use e2plan_planners::{SymVinConfig, VinConfig};
     use e2plan_worlds::GridWorldConfig;
     let device = Device::flex().autodiff();
@@ -650,7 +661,7 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
     let mazes = generate::grid_world(&GridWorldConfig { size: m }, sizes, 6, &|_| {})
         .unwrap()
         .train;
-    for name in ["c4", "d4"] {
+    for name in ["c4", "d4", "c8", "d8"] {
         let grp = group(name);
         let planner = SymVinConfig::new(grp, m)
             .with_l_h(6)
@@ -658,14 +669,26 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
             .with_k(6)
             .init(&device)
             .unwrap();
+        // C4 and D4 are their own 90° subgroup; C8 and D8 are exact on C4 and D4.
+        let exact = grid_subgroup(grp).unwrap();
+        assert_eq!(exact.sub().rotation_order(), 4, "{name}");
+        assert_eq!(exact.sub().is_dihedral(), grp.is_dihedral(), "{name}");
         let reg = Representation::regular(grp);
         let types = [
             FieldType::repeated(&reg, 1),
             FieldType::repeated(&reg, 1),
             FieldType::repeated(&reg, regular_fields(10, grp)),
-            FieldType::repeated(&Representation::grid_actions(grp).unwrap(), 1),
         ];
-        let e = grid_equivariance_error(&mazes, m, grp, &types, |b| planner.forward(b), &device);
+        let actions = FieldType::repeated(&Representation::grid_actions(exact.sub()).unwrap(), 1);
+        let e = grid_equivariance_error(
+            &mazes,
+            m,
+            &exact,
+            &types,
+            &actions,
+            |b| planner.forward(b),
+            &device,
+        );
         assert!(e < 1e-5, "SymVIN {name}: relative error {e:e}");
         // The same check on plain VIN (R, V, Q claimed invariant) fails.
         let vin = VinConfig::new(m)
@@ -678,13 +701,22 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_for_c4_and_d4_and_vin_is_not() {
             FieldType::repeated(&tri, 1),
             FieldType::repeated(&tri, 1),
             FieldType::repeated(&tri, 6),
-            FieldType::repeated(&Representation::grid_actions(grp).unwrap(), 1),
         ];
-        let e = grid_equivariance_error(&mazes, m, grp, &types, |b| vin.forward(b), &device);
+        let e = grid_equivariance_error(
+            &mazes,
+            m,
+            &exact,
+            &types,
+            &actions,
+            |b| vin.forward(b),
+            &device,
+        );
         assert!(e > 1e-2, "plain VIN looks {name}-equivariant: {e:e}");
     }
-    let err = SymVinConfig::new(group("d8"), m).init(&device).unwrap_err();
-    assert!(err.to_string().contains("D8"), "{err}");
+    let err = SymVinConfig::new(group("c6"), m).init(&device).unwrap_err();
+    assert!(err.to_string().contains("C6"), "{err}");
+    let err = SymVinConfig::new(group("c2"), m).init(&device).unwrap_err();
+    assert!(err.to_string().contains("C2"), "{err}");
 }
 
 #[test]

@@ -19,7 +19,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use nalgebra::DMatrix;
 
 use crate::SymmetryError;
-use crate::group::Group;
+use crate::group::{Element, Group};
 use crate::representation::Representation;
 
 /// A field type: a list of representations of one group, stacked into one feature vector
@@ -163,16 +163,27 @@ pub fn hom_basis(
 /// constraint matrix (singular values below `1e-9 · max(1, σ_max)`), orthonormal in the
 /// Frobenius inner product.
 pub fn solve_hom(rep_in: &Representation, rep_out: &Representation) -> Vec<DMatrix<f64>> {
-    let group = rep_in.group();
-    let (di, d_o) = (rep_in.dim(), rep_out.dim());
+    let gens = rep_in.group().generators();
+    commutant(
+        gens.iter().map(|&g| (rep_in.matrix(g), rep_out.matrix(g))),
+        rep_in.dim(),
+        rep_out.dim(),
+    )
+}
+
+/// The `d_out × d_in` matrices `W` with `ρ_out W = W ρ_in` for every given pair `(ρ_in, ρ_out)`:
+/// the right null space of the stacked constraints (singular values below
+/// `1e-9 · max(1, σ_max)`), orthonormal in the Frobenius inner product.
+fn commutant<'a>(
+    pairs: impl ExactSizeIterator<Item = (&'a DMatrix<f64>, &'a DMatrix<f64>)>,
+    di: usize,
+    d_o: usize,
+) -> Vec<DMatrix<f64>> {
     let unknowns = di * d_o;
-    let gens = group.generators();
     // Always at least `unknowns` rows so the SVD returns a full set of right vectors.
-    let rows = unknowns * gens.len().max(1);
+    let rows = unknowns * pairs.len().max(1);
     let mut c = DMatrix::<f64>::zeros(rows, unknowns);
-    for (gi, &g) in gens.iter().enumerate() {
-        let ri = rep_in.matrix(g);
-        let ro = rep_out.matrix(g);
+    for (gi, (ri, ro)) in pairs.enumerate() {
         for a in 0..d_o {
             for b in 0..di {
                 let row = gi * unknowns + a * di + b;
@@ -321,17 +332,80 @@ pub fn regular_convolution_indices(group: Group) -> Vec<usize> {
     idx
 }
 
+/// Where `g` moves a kernel offset `x = (Δrow, Δcol)` of the pixel grid.
+///
+/// An element that maps the grid onto itself — every element of a group of rotation order 1,
+/// 2 or 4, and for rotation order 8 the even rotations and their reflections — moves `x` as it
+/// moves the plane (SPEC §2.1), exactly. A 45° rotation has no image on the grid; for rotation
+/// order 8 the rotation `r` moves `x` one eighth of the way round its square ring (the `8ρ`
+/// offsets with `max(|Δrow|, |Δcol|) = ρ`, shifted by `ρ` cells counter-clockwise), the ring
+/// permutation behind approximately 45°-equivariant grid kernels. Either way this is an action
+/// of the group (`grid_offset(ab, x) = grid_offset(a, grid_offset(b, x))`, tested), and on
+/// `r²` (90°) the ring shift is the exact rotation.
+///
+/// # Errors
+/// [`SymmetryError::InvalidRepresentation`] for a rotation order other than 1, 2, 4 or 8.
+pub fn grid_offset(group: Group, g: Element, x: [i64; 2]) -> Result<[i64; 2], SymmetryError> {
+    let n = group.rotation_order();
+    if 4usize.is_multiple_of(n) {
+        let q = group.act(g, [x[0] as f64, x[1] as f64]);
+        return Ok([q[0].round() as i64, q[1].round() as i64]);
+    }
+    if n != 8 {
+        return Err(SymmetryError::InvalidRepresentation(format!(
+            "grid kernels need a group of rotation order 1, 2, 4 or 8 (the square grid has \
+             no image of a {}° rotation), found {group}",
+            360 / n
+        )));
+    }
+    // `r^k f` is `R^k F` with `F = diag(1, −1)`: flip first, then k eighth-turns of the ring.
+    let x = if g.flip { [x[0], -x[1]] } else { x };
+    let rho = x[0].abs().max(x[1].abs());
+    if rho == 0 {
+        return Ok(x);
+    }
+    let ring = square_ring(rho);
+    let t = ring
+        .iter()
+        .position(|&c| c == x)
+        .expect("every offset lies on its ring");
+    Ok(ring[(t + g.rotation * rho as usize) % ring.len()])
+}
+
+/// The `8ρ` offsets with `max(|a|, |b|) = ρ ≥ 1`, counter-clockwise (from the first axis towards
+/// the second, as the rotation matrices turn) starting at `(ρ, 0)`.
+fn square_ring(rho: i64) -> Vec<[i64; 2]> {
+    let mut ring = Vec::with_capacity(8 * rho as usize);
+    let mut at = [rho, 0];
+    for (step, count) in [
+        ([0, 1], rho),
+        ([-1, 0], 2 * rho),
+        ([0, -1], 2 * rho),
+        ([1, 0], 2 * rho),
+        ([0, 1], rho),
+    ] {
+        for _ in 0..count {
+            ring.push(at);
+            at = [at[0] + step[0], at[1] + step[1]];
+        }
+    }
+    ring
+}
+
 /// The basis of `size × size` steerable convolution kernels from `ρ_in` to `ρ_out` on the
 /// pixel grid: `K(g·x) = ρ_out(g) K(x) ρ_in(g)⁻¹` for every offset `x = (Δrow, Δcol)` and every
-/// `g`, with `g` acting on offsets as on positions (SPEC §2.1). Only groups whose rotations map
-/// the grid onto itself (rotation order 1, 2 or 4) are exact here; 45° groups would need
-/// interpolated kernels and are refused.
+/// `g`, with `g` acting on offsets by [`grid_offset`]: as on positions (SPEC §2.1) for the
+/// groups whose rotations map the grid onto itself (rotation order 1, 2 or 4), where the
+/// convolution is exactly equivariant; for rotation order 8 (C8, D8) the 45° rotation turns
+/// each square ring of offsets by an eighth, so the convolution is exactly equivariant under
+/// the 90° subgroup and only approximately under 45° (a grid map has no exact 45° rotation).
 ///
 /// Each basis kernel is row-major `[d_out, d_in, size, size]`, orthonormal (Frobenius).
 ///
 /// # Errors
 /// [`SymmetryError::GroupMismatch`] for representations of different groups;
-/// [`SymmetryError::InvalidRepresentation`] for an even size or a group with 45° rotations.
+/// [`SymmetryError::InvalidRepresentation`] for an even size or a rotation order other than
+/// 1, 2, 4 or 8.
 pub fn conv_basis(
     rep_in: &Representation,
     rep_out: &Representation,
@@ -344,56 +418,78 @@ pub fn conv_basis(
             found: rep_out.group(),
         });
     }
-    if size.is_multiple_of(2) || !4usize.is_multiple_of(group.rotation_order()) {
+    if size.is_multiple_of(2) {
         return Err(SymmetryError::InvalidRepresentation(format!(
-            "exact grid convolutions need an odd kernel and a group whose rotations map the grid onto itself (C1, C2, C4, D1, D2, D4), found a {size}×{size} kernel and {group}"
+            "grid convolutions need an odd kernel size, found {size}×{size}"
         )));
     }
+    grid_offset(group, group.identity(), [0, 0])?;
     let (di, d_o) = (rep_in.dim(), rep_out.dim());
     let cells = size * size;
     let half = (size / 2) as i64;
-    let index = |r: i64, c: i64| ((r + half) as usize) * size + (c + half) as usize;
-    let unknown = |a: usize, b: usize, x: usize| (a * di + b) * cells + x;
-    let unknowns = d_o * di * cells;
-    let gens = group.generators();
-    let mut m = DMatrix::<f64>::zeros(unknowns * gens.len().max(1), unknowns);
-    for (gi, &g) in gens.iter().enumerate() {
-        let (ri, ro) = (rep_in.matrix(g), rep_out.matrix(g));
-        for r in -half..=half {
-            for c in -half..=half {
-                let x = index(r, c);
-                let moved = group.act(g, [r as f64, c as f64]);
-                let gx = index(moved[0].round() as i64, moved[1].round() as i64);
-                for a in 0..d_o {
-                    for b in 0..di {
-                        let row = gi * unknowns + unknown(a, b, x);
-                        m[(row, unknown(a, b, gx))] += 1.0;
-                        // − Σ_{c,d} ρ_out[a,c] K[c,d](x) ρ_in[b,d]
-                        for cc in 0..d_o {
-                            for dd in 0..di {
-                                m[(row, unknown(cc, dd, x))] -= ro[(a, cc)] * ri[(b, dd)];
-                            }
+    let index = |x: [i64; 2]| ((x[0] + half) as usize) * size + (x[1] + half) as usize;
+    let elements: Vec<Element> = group.elements().collect();
+    // Solved orbit by orbit of the offsets: on the orbit of `x₀` a kernel is fixed by
+    // `K(x₀)`, any map that commutes with the stabiliser of `x₀`, through
+    // `K(g·x₀) = ρ_out(g) K(x₀) ρ_in(g)⁻¹` — small systems instead of one over every offset.
+    let mut seen = vec![false; cells];
+    let mut basis = Vec::new();
+    for r in -half..=half {
+        for c in -half..=half {
+            let x0 = [r, c];
+            if seen[index(x0)] {
+                continue;
+            }
+            // Each orbit point with one element that takes x₀ there, and the stabiliser.
+            let mut orbit = Vec::new();
+            let mut stabiliser = Vec::new();
+            for &g in &elements {
+                let y = index(grid_offset(group, g, x0)?);
+                if y == index(x0) {
+                    stabiliser.push(g);
+                }
+                if !seen[y] {
+                    seen[y] = true;
+                    orbit.push((y, g));
+                }
+            }
+            let values = commutant(
+                stabiliser
+                    .iter()
+                    .map(|&s| (rep_in.matrix(s), rep_out.matrix(s))),
+                di,
+                d_o,
+            );
+            let first = basis.len();
+            for m in values {
+                let mut k = vec![0.0; d_o * di * cells];
+                for &(y, g) in &orbit {
+                    let ky = rep_out.matrix(g) * &m * rep_in.matrix(group.inverse(g));
+                    for a in 0..d_o {
+                        for b in 0..di {
+                            k[(a * di + b) * cells + y] = ky[(a, b)];
                         }
                     }
                 }
+                // Gram–Schmidt against this orbit's earlier kernels (the others have disjoint
+                // support), so the basis is orthonormal whatever the representations.
+                for done in &basis[first..] {
+                    let done: &Vec<f64> = done;
+                    let dot: f64 = k.iter().zip(done).map(|(a, b)| a * b).sum();
+                    k.iter_mut().zip(done).for_each(|(a, b)| *a -= dot * b);
+                }
+                let norm = k.iter().map(|v| v * v).sum::<f64>().sqrt();
+                for v in &mut k {
+                    *v /= norm;
+                    if v.abs() < 1e-12 {
+                        *v = 0.0;
+                    }
+                }
+                basis.push(k);
             }
         }
     }
-    let svd = m.svd(false, true);
-    let v_t = svd.v_t.expect("requested V^T");
-    let sigma_max = svd.singular_values.max().max(1.0);
-    Ok(svd
-        .singular_values
-        .iter()
-        .enumerate()
-        .filter(|&(_, &s)| s < 1e-9 * sigma_max)
-        .map(|(i, _)| {
-            v_t.row(i)
-                .iter()
-                .map(|&x| if x.abs() < 1e-12 { 0.0 } else { x })
-                .collect()
-        })
-        .collect())
+    Ok(basis)
 }
 
 #[cfg(test)]
@@ -588,14 +684,67 @@ mod tests {
     }
 
     #[test]
+    fn grid_offsets_are_a_group_action_exact_wherever_the_plane_maps_the_grid_to_itself() {
+        for name in ["c1", "c2", "c4", "d1", "d2", "d4", "c8", "d8"] {
+            let grp = g(name);
+            for x0 in -3i64..=3 {
+                for x1 in -3i64..=3 {
+                    let x = [x0, x1];
+                    let rho = x0.abs().max(x1.abs());
+                    for a in grp.elements() {
+                        let ax = grid_offset(grp, a, x).unwrap();
+                        // Stays on its square ring: a permutation of the kernel's cells.
+                        assert_eq!(ax[0].abs().max(ax[1].abs()), rho, "{name} {a} {x:?}");
+                        for b in grp.elements() {
+                            let lhs = grid_offset(grp, grp.compose(a, b), x).unwrap();
+                            let rhs = grid_offset(grp, a, grid_offset(grp, b, x).unwrap()).unwrap();
+                            assert_eq!(lhs, rhs, "{name}: ({a})({b}) on {x:?}");
+                        }
+                        let exact = grp.act(a, [x0 as f64, x1 as f64]);
+                        let on_grid = (exact[0] - exact[0].round()).abs() < 1e-9
+                            && (exact[1] - exact[1].round()).abs() < 1e-9;
+                        if a.rotation * 4 % grp.rotation_order() == 0 {
+                            // 90° multiples and their reflections: the plane's own action.
+                            let want = [exact[0].round() as i64, exact[1].round() as i64];
+                            assert_eq!(ax, want, "{name} {a} {x:?}");
+                        } else if x != [0, 0] {
+                            // A 45° turn of a grid offset lands off the grid (or, on the
+                            // diagonals, at another radius): the ring shift is the stand-in.
+                            assert!(
+                                !on_grid || exact[0].abs().max(exact[1].abs()) != rho as f64,
+                                "{name} {a} {x:?}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        // r of C8 turns the 3×3 ring by one cell counter-clockwise: (1, 0) → (1, 1) → (0, 1).
+        let c8 = g("c8");
+        assert_eq!(grid_offset(c8, c8.rotation(1), [1, 0]).unwrap(), [1, 1]);
+        assert_eq!(grid_offset(c8, c8.rotation(1), [1, 1]).unwrap(), [0, 1]);
+        assert_eq!(grid_offset(c8, c8.rotation(1), [2, 1]).unwrap(), [1, 2]);
+        let err = grid_offset(g("c6"), g("c6").rotation(1), [1, 0]).unwrap_err();
+        assert!(err.to_string().contains("C6"), "{err}");
+    }
+
+    #[test]
     fn conv_bases_satisfy_the_kernel_constraint_and_have_the_expected_size() {
-        for name in ["c4", "d4", "c2", "d1"] {
+        for name in ["c4", "d4", "c2", "d1", "c8", "d8"] {
             let grp = g(name);
             let reps = [Representation::trivial(grp), Representation::regular(grp)];
             for a in &reps {
                 for b in &reps {
                     let basis = conv_basis(a, b, 3).unwrap();
                     let (di, d_o) = (a.dim(), b.dim());
+                    // Orthonormal, hence independent: with the counts below, a basis.
+                    for (i, u) in basis.iter().enumerate() {
+                        for (j, v) in basis.iter().enumerate() {
+                            let dot: f64 = u.iter().zip(v).map(|(x, y)| x * y).sum();
+                            let want = if i == j { 1.0 } else { 0.0 };
+                            assert!((dot - want).abs() < 1e-9, "{name} {a}→{b} ⟨{i}, {j}⟩ {dot}");
+                        }
+                    }
                     for k in &basis {
                         for e in grp.elements() {
                             let (ri, ro) = (a.matrix(e), b.matrix(e));
@@ -605,8 +754,8 @@ mod tests {
                                         let x = ((r + 1) * 3 + c + 1) as usize;
                                         DMatrix::from_fn(d_o, di, |p, q| k[(p * di + q) * 9 + x])
                                     };
-                                    let m = grp.act(e, [r as f64, c as f64]);
-                                    let lhs = at(m[0].round() as i64, m[1].round() as i64);
+                                    let m = grid_offset(grp, e, [r, c]).unwrap();
+                                    let lhs = at(m[0], m[1]);
                                     let rhs = ro * at(r, c) * ri.transpose();
                                     assert!((lhs - rhs).abs().max() < 1e-9, "{name} {a}→{b} {e}");
                                 }
@@ -623,19 +772,23 @@ mod tests {
             // Trivial → trivial: one value per orbit of the 3×3 offsets.
             let t = Representation::trivial(grp);
             let orbits = match name {
+                "c8" | "d8" => 2, // the centre and the whole ring
                 "c4" | "d4" => 3,
                 "c2" => 5,
                 _ => 6, // d1: the flip of the column pairs 3 columns… (r, c) ~ (r, −c)
             };
             assert_eq!(conv_basis(&t, &t, 3).unwrap().len(), orbits, "{name}");
         }
+        // 5×5 under C8: the centre, the inner ring and the outer ring, whose 16 cells form two
+        // orbits of the eighth-turn (shifts by 2 cells).
+        let t8 = Representation::trivial(g("c8"));
+        assert_eq!(conv_basis(&t8, &t8, 5).unwrap().len(), 4);
+        let t6 = Representation::trivial(g("c6"));
+        let err = conv_basis(&t6, &t6, 3).unwrap_err();
         assert!(
-            conv_basis(
-                &Representation::trivial(g("c8")),
-                &Representation::trivial(g("c8")),
-                3
-            )
-            .is_err()
+            err.to_string().contains("rotation order 1, 2, 4 or 8"),
+            "{err}"
         );
+        assert!(conv_basis(&t8, &t8, 4).is_err());
     }
 }

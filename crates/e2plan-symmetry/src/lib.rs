@@ -18,8 +18,8 @@ mod group;
 mod representation;
 
 pub use equivariant::{
-    Basis, BasisBlock, FieldBasis, FieldType, conv_basis, hom_basis, regular_convolution_indices,
-    solve_hom,
+    Basis, BasisBlock, FieldBasis, FieldType, conv_basis, grid_offset, hom_basis,
+    regular_convolution_indices, solve_hom,
 };
 pub use group::{Element, Embedding, Group, Subgroup};
 pub use representation::Representation;
