@@ -638,6 +638,24 @@ fn every_baseline_trains_evaluates_and_plans() {
             .unwrap();
     assert_eq!(config["planner"]["model"], "sym-mp-vin");
     assert_eq!(config["planner"]["group"], "C4");
+    // Weights that do not fit the run's config (here K changed by hand, so every per-step
+    // batch-norm statistic has the wrong length; the same as a checkpoint from before per-step
+    // statistics): one line naming the file and the first tensor, nothing else.
+    let path = f.file("run3/config.json");
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let k = config["planner"]["k"].as_u64().unwrap();
+    config["planner"]["k"] = (k + 1).into();
+    std::fs::write(&path, config.to_string()).unwrap();
+    fails(
+        &["eval", "--run", "run3", "--data", "tiny.npz"],
+        f.path(),
+        &[
+            "best.safetensors",
+            "cannot load weights",
+            &format!("running_mean is [{k}, "),
+        ],
+    );
     // 60° rotations have no grid counterpart, not even a ring shift: one line, nothing written.
     fails(
         &[

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use e2plan_worlds::metric::{Budget, EvalReport, evaluate};
 use e2plan_worlds::npz::write_atomically;
@@ -107,10 +107,43 @@ pub fn load_weights(config: &PlannerConfig, path: &Path, device: &Device) -> Res
         return Err(io_err(path, "expected a checkpoint", "no such file"));
     }
     let mut model = config.init(device)?;
-    let mut store = SafetensorsStore::from_file(path);
-    model
+    // Checked here rather than by the store, so that a mismatch is one readable line.
+    let mut store = SafetensorsStore::from_file(path)
+        .validate(false)
+        .allow_partial(true);
+    let result = model
         .load_from(&mut store)
         .map_err(|e| io_err(path, "cannot load weights", e))?;
+    let first = result
+        .errors
+        .first()
+        .map(|e| match e {
+            ApplyError::ShapeMismatch {
+                path,
+                expected,
+                found,
+            } => format!(
+                "{path} is {:?} in the checkpoint, the planner has {:?}",
+                found.as_slice(),
+                expected.as_slice()
+            ),
+            other => other.to_string(),
+        })
+        .or_else(|| {
+            result
+                .missing
+                .first()
+                .map(|(p, _)| format!("{p} is not in the checkpoint"))
+        });
+    if let Some(first) = first {
+        return Err(Error::Run(format!(
+            "{}: cannot load weights: expected the tensors of the planner in config.json, found {} \
+             that do not fit (first: {first}) — a checkpoint of another configuration, or of an \
+             e2plan from before batch norms kept running statistics per value-iteration step",
+            path.display(),
+            result.errors.len() + result.missing.len()
+        )));
+    }
     Ok(model)
 }
 
