@@ -6,7 +6,8 @@
 //!   planners; goal and obstacle features are trivial; the edge list is unchanged (a kNN
 //!   graph is E(2)-invariant).
 //! * Outputs: `R`, `V`, `Q` by their field types and the action by the standard
-//!   representation (continuous) or the 4-action permutation (discrete). A plain planner's
+//!   representation (continuous) or the 4-action permutation (discrete; compared under the
+//!   group's 90° subgroup only, [`Group::grid_subgroup`]: 4 moves have no 45° image). A plain planner's
 //!   channels are claimed invariant (trivial), so the checker shows where it is not
 //!   equivariant.
 //! * R² planners are also shifted by random translations (`g = e`, `t ≠ 0`), and continuous
@@ -159,7 +160,7 @@ fn output_types(config: &PlannerConfig, group: Group) -> Result<(OutputTypes, bo
         let trivial = |n| FieldType::repeated(&Representation::trivial(group), n);
         let action = match head {
             PolicyHead::Continuous => Representation::standard(group),
-            PolicyHead::Discrete => Representation::grid_actions(group)
+            PolicyHead::Discrete => Representation::grid_actions(group.grid_subgroup().sub())
                 .map_err(|e| Error::Input(format!("check-equivariance: {e}")))?,
         };
         Ok(OutputTypes {
@@ -452,9 +453,24 @@ fn compare_element(types: &OutputTypes, g: Element, base: &Outputs, moved: &Outp
         ("R", &types.reward, &base.reward, &moved.reward),
         ("V", &types.values, &base.values, &moved.values),
         ("Q", &types.q, &base.q, &moved.q),
-        ("action", &types.actions, &base.actions, &moved.actions),
     ] {
         tally.add(name, m, &transform_rows(t, g, b));
+    }
+    // Discrete actions are a field of the 90° subgroup only: compared under its elements.
+    let group = types.values.group();
+    let actions = types.actions.group();
+    let exact = if actions == group {
+        Some(g)
+    } else {
+        let embedding = group.grid_subgroup();
+        actions.elements().find(|&h| embedding.map(h) == g)
+    };
+    if let Some(h) = exact {
+        tally.add(
+            "action",
+            &moved.actions,
+            &transform_rows(&types.actions, h, &base.actions),
+        );
     }
     tally.into_check(Transform::Element {
         element: g.to_string(),

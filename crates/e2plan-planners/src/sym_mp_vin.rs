@@ -12,12 +12,19 @@
 //! | latent `h`, message, MLP hidden | `n` × regular |
 //! | `R`, `V` | 1 × regular |
 //! | `Q` | `n_q` × regular |
-//! | 4 discrete actions | [`Representation::grid_actions`] (regular for C4) |
+//! | 4 discrete actions | [`Representation::grid_actions`] of the 90° subgroup (regular for C4) |
 //!
 //! A plain width `w` becomes `int(w / √|G|) + 1` regular fields (D8: 256 → 65, 150 → 38,
 //! 40 → 11). ψ and φ are `EqLinear → FieldBatchNorm → ELU → EqLinear`; messages are
 //! hidden-width regular fields; φ never sees positions, so R²⋊G is exactly
 //! translation invariant. `V` is the max over `Q`'s copies, keeping the `|G|` group channels.
+//!
+//! The 4 grid moves have no image under a 45° (or 60°, …) rotation, and no action of C8 on 4
+//! moves turns them by a quarter on a 90° turn (C8's quotient onto C4 turns them by a half
+//! there, against the expert's labels). So a discrete head is equivariant under the group's
+//! 90° subgroup [`Group::grid_subgroup`] (C4 in C8, D4 in D8): the policy layer is a
+//! message passing over that subgroup from `Q` restricted to it (hidden fields with the same
+//! channels), to the 4 moves with their geometric action. For C4 and D4 it is the whole group.
 
 use burn::config::Config;
 use burn::module::Module;
@@ -224,7 +231,8 @@ pub struct SymTypes {
     pub value: FieldType,
     /// `Q`.
     pub q: FieldType,
-    /// The policy output.
+    /// The policy output: one standard field of `G`, or the 4 grid actions as a field of
+    /// `G`'s 90° subgroup ([`Group::grid_subgroup`]).
     pub action: FieldType,
 }
 
@@ -239,7 +247,7 @@ impl SymMpVinConfig {
         let regular = Representation::regular(g);
         let action = match self.head {
             PolicyHead::Continuous => Representation::standard(g),
-            PolicyHead::Discrete => Representation::grid_actions(g)?,
+            PolicyHead::Discrete => Representation::grid_actions(g.grid_subgroup().sub())?,
         };
         Ok(SymTypes {
             input: FieldType::repeated(&Representation::trivial(g), 2),
@@ -266,7 +274,19 @@ impl SymMpVinConfig {
             embed: mp(&t.input, &t.latent, h, 1)?,
             reward: mp(&t.latent, &t.value, h, 1)?,
             q: mp(&t.value.concat(&t.value)?, &t.q, hq, self.k)?,
-            policy: mp(&t.q, &t.action, h, 1)?,
+            policy: if t.action.group() == g {
+                mp(&t.q, &t.action, h, 1)?
+            } else {
+                // A discrete head of a group larger than its 90° subgroup H: Q restricted to
+                // H, and as many hidden channels as over G (|G|/|H| regular fields of H each).
+                let exact = g.grid_subgroup();
+                let q = FieldType::repeated(
+                    &Representation::regular(g).restrict(&exact)?,
+                    t.q.fields().len(),
+                );
+                let copies = g.order() / exact.sub().order();
+                mp(&q, &t.action, h * copies, 1)?
+            },
             k: self.k,
             group_order: g.order(),
         })

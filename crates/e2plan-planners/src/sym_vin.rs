@@ -21,7 +21,7 @@
 use burn::config::Config;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
-use e2plan_symmetry::{Embedding, FieldType, Group, Representation, SymmetryError};
+use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use crate::batch::GraphBatch;
 use crate::equivariant::EquivariantConv2d;
@@ -70,7 +70,7 @@ impl SymVinConfig {
     pub fn validate(&self) -> Result<(), SymmetryError> {
         let trivial = Representation::trivial(self.group);
         e2plan_symmetry::conv_basis(&trivial, &trivial, 3)?;
-        Representation::grid_actions(grid_subgroup(self.group)?.sub())?;
+        Representation::grid_actions(self.group.grid_subgroup().sub())?;
         Ok(())
     }
 
@@ -88,7 +88,7 @@ impl SymVinConfig {
         let value = FieldType::repeated(&regular, 1);
         let n_q = regular_fields(self.l_q, g);
         let q = FieldType::repeated(&regular, n_q);
-        let exact = grid_subgroup(g)?;
+        let exact = g.grid_subgroup();
         let q_exact = FieldType::repeated(&regular.restrict(&exact)?, n_q);
         let actions = FieldType::repeated(&Representation::grid_actions(exact.sub())?, 1);
         Ok(SymVin {
@@ -101,30 +101,6 @@ impl SymVinConfig {
             group_order: g.order(),
         })
     }
-}
-
-/// The largest subgroup of `group` that maps the square grid onto itself, as an embedding:
-/// `group` itself for rotation order 1, 2 or 4, its 90° subgroup (C4 in C8, D4 in D8) for 8.
-///
-/// # Errors
-/// [`SymmetryError::InvalidRepresentation`] for any other rotation order.
-pub fn grid_subgroup(group: Group) -> Result<Embedding, SymmetryError> {
-    let n = group.rotation_order();
-    let k = match n {
-        1 | 2 | 4 => n,
-        8 => 4,
-        _ => {
-            return Err(SymmetryError::InvalidRepresentation(format!(
-                "grid planners need a group of rotation order 1, 2, 4 or 8, found {group}"
-            )));
-        }
-    };
-    let sub = if group.is_dihedral() {
-        Group::dihedral(k)?
-    } else {
-        Group::cyclic(k)?
-    };
-    Embedding::new(sub, group)
 }
 
 impl SymVin {

@@ -646,7 +646,6 @@ fn grid_equivariance_error(
 
 #[test]
 fn sym_vin_is_exactly_equivariant_on_the_grid_under_its_90_degree_subgroup_and_vin_is_not() {
-    use e2plan_planners::sym_vin::grid_subgroup;
     use e2plan_planners::{SymVinConfig, VinConfig};
     use e2plan_worlds::GridWorldConfig;
     let device = Device::flex().autodiff();
@@ -670,7 +669,7 @@ fn sym_vin_is_exactly_equivariant_on_the_grid_under_its_90_degree_subgroup_and_v
             .init(&device)
             .unwrap();
         // C4 and D4 are their own 90° subgroup; C8 and D8 are exact on C4 and D4.
-        let exact = grid_subgroup(grp).unwrap();
+        let exact = grp.grid_subgroup();
         assert_eq!(exact.sub().rotation_order(), 4, "{name}");
         assert_eq!(exact.sub().is_dihedral(), grp.is_dihedral(), "{name}");
         let reg = Representation::regular(grp);

@@ -157,6 +157,24 @@ impl Group {
         }
     }
 
+    /// The largest subgroup that maps the square grid `Z²` onto itself — rotations by
+    /// multiples of 90° that the group contains, with its reflections — as an embedding:
+    /// `C_gcd(N,4)` (`D_gcd(N,4)`); C4 in C8, D4 in D8, the group itself for C4 and D4.
+    pub fn grid_subgroup(&self) -> Embedding {
+        let k = if self.rotations.is_multiple_of(4) {
+            4
+        } else if self.rotations.is_multiple_of(2) {
+            2
+        } else {
+            1
+        };
+        let sub = Self {
+            rotations: k,
+            reflections: self.reflections,
+        };
+        Embedding::new(sub, *self).expect("k divides N")
+    }
+
     /// Generators: `[r]` for `C_N`, `[r, f]` for `D_N`.
     pub fn generators(&self) -> Vec<Element> {
         let mut gens = vec![self.rotation(1)];
@@ -465,6 +483,29 @@ mod tests {
         let b = d5.rotation(2); // r^2
         assert_eq!(d5.compose(a, b), d5.reflection(4).unwrap()); // 1 - 2 = -1 = 4
         assert_eq!(d5.compose(b, a), d5.reflection(3).unwrap()); // 2 + 1 = 3
+    }
+
+    #[test]
+    fn grid_subgroups_are_the_90_degree_elements() {
+        for (name, sub) in [
+            ("c8", "C4"),
+            ("d8", "D4"),
+            ("c4", "C4"),
+            ("d4", "D4"),
+            ("c12", "C4"),
+            ("d6", "D2"),
+            ("c3", "C1"),
+        ] {
+            let g: Group = name.parse().unwrap();
+            let e = g.grid_subgroup();
+            assert_eq!(e.sub().to_string(), sub, "{name}");
+            // Its image is exactly the elements whose matrices are integer (map Z² to Z²).
+            for x in g.elements() {
+                let m = g.matrix(x);
+                let integer = m.iter().flatten().all(|v| (v - v.round()).abs() < 1e-12);
+                assert_eq!(e.subgroup().contains(x), integer, "{name} {x}");
+            }
+        }
     }
 
     #[test]

@@ -183,7 +183,9 @@ impl Representation {
     /// coordinate) swaps W and E. For C4 this is the regular representation and for D4 the
     /// geometric action on the four moves; for C8 and D8 the 45° rotation acts as a quarter
     /// turn of the actions (the structure of the quotient, not a geometric rotation — a 45°
-    /// move is not one of the four).
+    /// move is not one of the four), so the 90° rotation `r²` turns them by a half, not a
+    /// quarter: planners act on the moves through the 90° subgroup
+    /// ([`Group::grid_subgroup`](crate::Group::grid_subgroup)) instead.
     ///
     /// # Errors
     /// [`SymmetryError::InvalidRepresentation`] when `N` is not a multiple of 4.
@@ -537,5 +539,12 @@ mod tests {
             let g: Group = name.parse().unwrap();
             assert!(Representation::grid_actions(g).is_err(), "{name}");
         }
+        // C8's quotient turns the moves by a half on the 90° rotation r², where the moves
+        // themselves turn by a quarter — why planners use the 90° subgroup's action.
+        let c8: Group = "c8".parse().unwrap();
+        let rep = Representation::grid_actions(c8).unwrap();
+        assert_eq!(permutation(rep.matrix(c8.rotation(2))), [2, 3, 0, 1]);
+        let geometric = Representation::grid_actions(c8.grid_subgroup().sub()).unwrap();
+        assert_eq!(permutation(geometric.matrix(c4.rotation(1))), [1, 2, 3, 0]);
     }
 }
