@@ -162,6 +162,7 @@ pub fn run(args: &DemoArgs) -> CliResult {
                 head: None,
                 seed: args.seed,
                 device: e2plan_planners::Backend::Cpu,
+                precise_bn: 0,
             })?;
             trained.push((label, report, run_dir));
         }

@@ -3,8 +3,10 @@
 use std::path::{Path, PathBuf};
 
 use clap::Args;
+use e2plan_planners::burn::module::Module;
 use e2plan_planners::preset::{MODELS, ModelChoice, preset};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
+use e2plan_planners::train::{calibration_batches, recalibrate_batch_norm};
 use e2plan_planners::{Aggregation, Backend, PolicyHead};
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
@@ -57,6 +59,11 @@ pub struct TrainArgs {
     /// keeps the device it was started on.
     #[arg(long, default_value = "cpu", conflicts_with = "resume")]
     pub device: Backend,
+    /// Precise batch norm: before each validation, re-estimate the batch-norm statistics with
+    /// the current weights from this many training-mode passes over training batches (no
+    /// weight change; 0 = off, the running averages kept during training).
+    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
+    pub precise_bn: usize,
 }
 
 impl TrainArgs {
@@ -162,6 +169,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
             seed: args.seed,
             data: std::path::absolute(&data_path).unwrap_or(data_path),
             backend: args.device,
+            precise_bn: args.precise_bn,
         };
         let out = args
             .out
@@ -368,6 +376,14 @@ pub struct EvalArgs {
     /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`).
     #[arg(long, default_value = "cpu")]
     pub device: Backend,
+    /// Precise batch norm: re-estimate each run's batch-norm statistics with this many
+    /// training-mode passes over batches of the dataset's training split before scoring
+    /// (0 = off: the statistics saved with the checkpoint).
+    #[arg(long, default_value_t = 0)]
+    pub precise_bn: usize,
+    /// Score the last checkpoint instead of the best one.
+    #[arg(long)]
+    pub last: bool,
 }
 
 fn mean_std(xs: &[f64]) -> (f64, f64) {
@@ -389,7 +405,20 @@ pub fn eval(args: &EvalArgs) -> CliResult {
     let mut reports = Vec::new();
     for dir in &args.run {
         let run = Run::open(dir)?;
-        let model = run.best_model(&device)?;
+        let mut model = if args.last {
+            run.last_model(&device)?
+        } else {
+            run.best_model(&device)?
+        };
+        if args.precise_bn > 0 {
+            let cfg = &run.config;
+            let train = cfg.planner.prepare(&data.train, cfg.seed)?;
+            let batches = calibration_batches(&train, cfg.optimizer.batch_size, cfg.seed, 0);
+            let training = args.device.training_device()?;
+            model = recalibrate_batch_norm(&model, &batches, args.precise_bn, &training)
+                .valid()
+                .fork(&device);
+        }
         reports.push(score(
             &run.config.planner,
             &model,

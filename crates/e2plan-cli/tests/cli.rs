@@ -599,7 +599,14 @@ fn every_baseline_trains_evaluates_and_plans() {
         &["--model", "gcn-vin"],
         &["--model", "gat-vin"],
         &["--model", "vin"],
-        &["--model", "mp-vin", "--aggregation", "max"],
+        &[
+            "--model",
+            "mp-vin",
+            "--aggregation",
+            "max",
+            "--precise-bn",
+            "3",
+        ],
         &["--model", "sym-mp-vin", "--variant", "r2", "--group", "c4"],
         &["--model", "sym-vin", "--group", "c4"],
         &["--model", "sym-vin", "--group", "d8"],
@@ -638,6 +645,28 @@ fn every_baseline_trains_evaluates_and_plans() {
             .unwrap();
     assert_eq!(config["planner"]["model"], "sym-mp-vin");
     assert_eq!(config["planner"]["group"], "C4");
+    // Precise batch norm: recorded in the run, and available to `eval` for any checkpoint.
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run3/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["precise_bn"], 3);
+    let v: serde_json::Value = serde_json::from_str(&ok(
+        &[
+            "eval",
+            "--run",
+            "run3",
+            "--data",
+            "tiny.npz",
+            "--json",
+            "--last",
+            "--precise-bn",
+            "4",
+        ],
+        f.path(),
+    ))
+    .unwrap();
+    let success = v["summary"]["success_rate"]["mean"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&success), "{v}");
     // Weights that do not fit the run's config (here K changed by hand, so every per-step
     // batch-norm statistic has the wrong length; the same as a checkpoint from before per-step
     // statistics): one line naming the file and the first tensor, nothing else.

@@ -243,14 +243,8 @@ fn rotation(degrees: f64) -> [[f64; 2]; 2] {
 /// variance 1) leave an untrained planner's evaluation mode unnormalised — its activations
 /// grow to ~1e12 over K iterations — which is not the evaluation mode of any trained model.
 pub fn calibrate_batch_norm(model: &Planner, samples: &[Sample], passes: usize) -> Planner {
-    let device = Device::flex().autodiff();
-    let model = model.clone().fork(&device).train();
     let refs: Vec<&Sample> = samples.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
-    for _ in 0..passes {
-        let _ = host(model.forward(&batch).values);
-    }
-    model
+    crate::train::recalibrate_batch_norm(model, &[refs], passes, &Device::flex().autodiff())
 }
 
 /// Checks `model` (built from `config`) on `samples` under every element of `group`.

@@ -123,6 +123,8 @@ pub trait EdgeMlp: Module + core::fmt::Debug {
     fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2>;
     /// The last layer's weight `[hidden, d_out]` and bias.
     fn last(&self) -> Affine;
+    /// Its batch norms (for [`crate::train::recalibrate_batch_norm`]).
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm>;
 
     /// `[rows, d_in] → [rows, d_out]`.
     fn forward(&self, x: Tensor<2>, step: usize) -> Tensor<2> {
@@ -177,6 +179,10 @@ impl EdgeMlp for Mlp {
 
     fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
         self.fused_middle(b, u, v, step, true)
+    }
+
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        vec![&mut self.n1, &mut self.n2]
     }
 }
 
@@ -246,6 +252,13 @@ impl PositionMode {
 }
 
 impl<M: EdgeMlp> MessagePassing<M> {
+    /// The batch norms of ψ and φ.
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        let mut all = self.psi.batch_norms_mut();
+        all.extend(self.phi.batch_norms_mut());
+        all
+    }
+
     /// A layer from its MLPs: ψ on `[positions, f_i, f_j]` (positions first, as
     /// [`PositionMode::fields`] says), φ on `[f_i, m_i]`; `d_input` is the width of `f`.
     pub fn from_mlps(

@@ -10,6 +10,7 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
+use crate::equivariant::FieldBatchNorm;
 use crate::message_passing::{MessagePassing, MessagePassingConfig, PositionMode};
 use crate::value_iteration::{PlannerOutput, value_iteration};
 
@@ -90,6 +91,20 @@ impl MpVinConfig {
 }
 
 impl MpVin {
+    /// Every batch norm of the planner.
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        let layers = [
+            &mut self.embed,
+            &mut self.reward,
+            &mut self.q,
+            &mut self.policy,
+        ];
+        layers
+            .into_iter()
+            .flat_map(|l| l.batch_norms_mut())
+            .collect()
+    }
+
     /// Plans on a batch with the fast message passing.
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
         self.run(batch, MessagePassing::forward)

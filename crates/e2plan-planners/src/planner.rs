@@ -11,6 +11,7 @@ use e2plan_worlds::{ActionField, Sample};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::GraphBatch;
+use crate::equivariant::FieldBatchNorm;
 use crate::gnn::{GnnKind, GnnVin, GnnVinConfig};
 use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
 use crate::sym_mp_vin::{SymMpVin, SymMpVinConfig};
@@ -227,6 +228,15 @@ impl PlannerConfig {
 }
 
 impl Planner {
+    /// Every batch norm of the planner (none for VIN, SymVIN, GCN-VIN and GAT-VIN).
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        match self {
+            Self::MpVin(m) => m.batch_norms_mut(),
+            Self::SymMpVin(m) => m.batch_norms_mut(),
+            Self::GnnVin(_) | Self::Vin(_) | Self::SymVin(_) => Vec::new(),
+        }
+    }
+
     /// Plans on a batch (of prepared samples).
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
         match self {

@@ -25,7 +25,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::backend::Backend;
 use crate::planner::{Planner, PlannerConfig};
-use crate::train::{OptimizerSettings, Trainer, predict};
+use crate::train::{
+    OptimizerSettings, Trainer, calibration_batches, predict, recalibrate_batch_norm,
+};
 use crate::{Error, Result};
 
 /// Everything that defines a run.
@@ -50,6 +52,11 @@ pub struct RunConfig {
     /// The device trained on (runs written before this field train on the CPU).
     #[serde(default)]
     pub backend: Backend,
+    /// Precise batch norm: before each validation, re-estimate the batch-norm statistics with
+    /// this many training-mode passes over training batches (0 = off, the running averages
+    /// of training; runs written before this field have it off).
+    #[serde(default)]
+    pub precise_bn: usize,
 }
 
 /// Progress of a run, saved after every epoch.
@@ -233,6 +240,15 @@ impl Run {
         )
     }
 
+    /// The last checkpoint's planner, for inference.
+    pub fn last_model(&self, device: &Device) -> Result<Planner> {
+        load_weights(
+            &self.config.planner,
+            &self.dir.join("last.safetensors"),
+            device,
+        )
+    }
+
     /// Trains (or continues training) until `config.epochs`, validating every epoch, keeping
     /// the best checkpoint by validation success, and testing it at the end. `on_epoch` is
     /// called after each epoch; `on_step` after each batch with the running loss.
@@ -275,6 +291,13 @@ impl Run {
                 trainer.epoch_with(&train, cfg.seed, epoch as u64, &device, &|b, n, l| {
                     on_step(b, n, l)
                 })?;
+            if cfg.precise_bn > 0 {
+                let batches =
+                    calibration_batches(&train, cfg.optimizer.batch_size, cfg.seed, epoch as u64);
+                // Only the running statistics change; the optimizer's state is untouched.
+                trainer.model =
+                    recalibrate_batch_norm(&trainer.model, &batches, cfg.precise_bn, &device);
+            }
             let model = trainer.model.clone();
             let val = score(
                 &cfg.planner,

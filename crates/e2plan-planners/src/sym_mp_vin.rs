@@ -92,6 +92,10 @@ impl EdgeMlp for SymMlp {
     fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
         elu_edges(&self.norm, b, u, v, step, true)
     }
+
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        vec![&mut self.norm]
+    }
 }
 
 /// A [`SymMlp`] exported to plain dense weights: `Linear → batch norm → ELU → Linear` in
@@ -137,6 +141,10 @@ impl EdgeMlp for DenseMlp {
 
     fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
         elu_edges(&self.norm, b, u, v, step, true)
+    }
+
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        vec![&mut self.norm]
     }
 }
 
@@ -305,6 +313,20 @@ pub struct SymMpVin {
 }
 
 impl SymMpVin {
+    /// Every batch norm of the planner.
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        let layers = [
+            &mut self.embed,
+            &mut self.reward,
+            &mut self.q,
+            &mut self.policy,
+        ];
+        layers
+            .into_iter()
+            .flat_map(|l| l.batch_norms_mut())
+            .collect()
+    }
+
     /// Plans on a batch with the fast message passing. `values` is the regular field `V`
     /// `[N, |G|]`, `q` the `n_q` regular fields of the last `Q`.
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {

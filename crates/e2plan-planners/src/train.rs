@@ -230,6 +230,64 @@ impl Trainer {
     }
 }
 
+/// `samples` in seeded random batches of `batch_size` (round `round` of the stream), for
+/// [`recalibrate_batch_norm`].
+pub fn calibration_batches(
+    samples: &[Sample],
+    batch_size: usize,
+    seed: u64,
+    round: u64,
+) -> Vec<Vec<&Sample>> {
+    let mut order: Vec<usize> = (0..samples.len()).collect();
+    order.shuffle(&mut e2plan_worlds::seed::stream(
+        seed,
+        e2plan_worlds::seed::Purpose::BatchNormCalibration,
+        round,
+        0,
+    ));
+    order
+        .chunks(batch_size.max(1))
+        .map(|c| c.iter().map(|&i| &samples[i]).collect())
+        .collect()
+}
+
+/// Precise batch norm: replaces every batch norm's per-step running statistics by the
+/// average of its batch statistics over `passes` training-mode forward passes with the
+/// model's *current* weights (over `batches` in turn; no backward pass, no weight change).
+/// The running averages kept during training trail weights that still move (momentum 0.1:
+/// the last ≈ 10 batches); here pass `t` enters with weight `1/(t+1)`, so nothing of the old
+/// statistics is left. Returns the model in training mode on `device` (autodiff), its
+/// momenta restored; `.valid()` is the inference model. A planner without batch norm comes
+/// back with the same outputs.
+pub fn recalibrate_batch_norm(
+    model: &Planner,
+    batches: &[Vec<&Sample>],
+    passes: usize,
+    device: &Device,
+) -> Planner {
+    // Training mode, but untracked: no autodiff graph is kept for passes with no backward.
+    let mut model = model.clone().fork(device).train().set_require_grad(false);
+    let momenta: Vec<f64> = model.batch_norms_mut().iter().map(|n| n.momentum).collect();
+    let batches = batches
+        .iter()
+        .filter(|b| !b.is_empty())
+        .cycle()
+        .take(passes);
+    for (t, refs) in batches.enumerate() {
+        for norm in model.batch_norms_mut() {
+            norm.momentum = 1.0 / (t as f64 + 1.0);
+        }
+        let _ = model
+            .forward(&GraphBatch::new(refs, device))
+            .values
+            .into_data();
+    }
+    for (norm, m) in model.batch_norms_mut().into_iter().zip(momenta) {
+        norm.momentum = m;
+    }
+    model.set_require_grad(true)
+}
+
 /// Runs the planner (inference mode) on samples, `batch_size` graphs at a time, and returns
 /// one action field per sample for [`e2plan_worlds::metric::evaluate`].
 pub fn predict(

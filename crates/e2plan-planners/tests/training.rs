@@ -262,3 +262,90 @@ fn every_baseline_and_sym_mp_vin_learn_on_small_graphs() {
         assert_eq!(report.graphs, 16, "{}", config.name());
     }
 }
+
+#[test]
+fn precise_batch_norm_fits_the_current_weights_and_changes_nothing_else() {
+    use e2plan_planners::batch::GraphBatch;
+    use e2plan_planners::train::{calibration_batches, recalibrate_batch_norm};
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(3);
+    let cfg = GraphWorldConfig {
+        nodes: 24,
+        k: 6,
+        extent: 6.0,
+        ..Default::default()
+    };
+    let sizes = SplitSizes {
+        train: 48,
+        val: 0,
+        test: 0,
+    };
+    let data = generate::graph_world(&cfg, sizes, 2, &|_| {}).unwrap();
+    let model = Planner::MpVin(
+        MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
+            .with_l_h(16)
+            .with_l_q(8)
+            .with_mp_h(32)
+            .with_mp_q(32)
+            .with_k(6)
+            .init(&device),
+    );
+    let settings = OptimizerSettings {
+        learning_rate: 1e-2,
+        batch_size: 8,
+        ..OptimizerSettings::paper()
+    };
+    let mut trainer = Trainer::new(model, settings, PolicyHead::Continuous);
+    for e in 0..3 {
+        trainer.epoch(&data.train, 0, e, &device);
+    }
+    let values = |m: &Planner, batch: &GraphBatch| -> Vec<f32> {
+        m.forward(batch)
+            .values
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    let rel = |a: &[f32], b: &[f32]| {
+        let d = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        d / b.iter().map(|y| y.abs()).fold(1e-12, f32::max)
+    };
+    // One batch; its batch statistics are what the running ones should become.
+    let batches = calibration_batches(&data.train, 16, 0, 0);
+    assert_eq!(batches.len(), 3);
+    assert_eq!(
+        calibration_batches(&data.train, 16, 0, 0),
+        batches,
+        "seeded"
+    );
+    let batch = GraphBatch::new(&batches[0], &device);
+    let trained = trainer.model.clone();
+    let want = values(&trained, &batch);
+    let stale = rel(&values(&trained.valid(), &batch), &want);
+    let precise = recalibrate_batch_norm(&trained, &batches[..1], 3, &device);
+    let fitted = rel(&values(&precise.valid(), &batch), &want);
+    assert!(fitted < 1e-3, "after recalibration: {fitted:e}");
+    assert!(
+        stale > 10.0 * fitted,
+        "stale {stale:e}, recalibrated {fitted:e}"
+    );
+    // The weights are untouched: training mode (batch statistics) gives the same bits.
+    assert_eq!(values(&precise, &batch), want);
+    // A planner without batch norm plans the same after recalibration.
+    let gcn =
+        e2plan_planners::GnnVinConfig::new(e2plan_planners::GnnKind::Gcn, PolicyHead::Continuous)
+            .with_k(4)
+            .init(&device);
+    let gcn = Planner::GnnVin(gcn);
+    let before = values(&gcn.valid(), &batch);
+    let after = values(
+        &recalibrate_batch_norm(&gcn, &batches, 5, &device).valid(),
+        &batch,
+    );
+    assert_eq!(before, after);
+}

@@ -23,6 +23,8 @@ pub enum Purpose {
     Discretise = 6,
     /// Centres and translations of the equivariance checker.
     EquivarianceCheck = 7,
+    /// The batches that re-estimate batch-norm statistics (precise batch norm).
+    BatchNormCalibration = 8,
 }
 
 /// The stream for `(seed, purpose, a, b)`; `a` and `b` are e.g. split and item index.
