@@ -259,6 +259,11 @@ impl<M: EdgeMlp> MessagePassing<M> {
         all
     }
 
+    /// The batch norms of several layers (a planner's H, Rw, Qw and Π).
+    pub fn batch_norms_of<const L: usize>(layers: [&mut Self; L]) -> Vec<&mut FieldBatchNorm> {
+        layers.into_iter().flat_map(Self::batch_norms_mut).collect()
+    }
+
     /// A layer from its MLPs: ψ on `[positions, f_i, f_j]` (positions first, as
     /// [`PositionMode::fields`] says), φ on `[f_i, m_i]`; `d_input` is the width of `f`.
     pub fn from_mlps(

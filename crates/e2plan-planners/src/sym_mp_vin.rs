@@ -315,16 +315,12 @@ pub struct SymMpVin {
 impl SymMpVin {
     /// Every batch norm of the planner.
     pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
-        let layers = [
+        MessagePassing::batch_norms_of([
             &mut self.embed,
             &mut self.reward,
             &mut self.q,
             &mut self.policy,
-        ];
-        layers
-            .into_iter()
-            .flat_map(|l| l.batch_norms_mut())
-            .collect()
+        ])
     }
 
     /// Plans on a batch with the fast message passing. `values` is the regular field `V`

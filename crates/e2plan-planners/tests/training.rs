@@ -72,37 +72,42 @@ fn global_norm_clipping_scales_all_gradients_together() {
     );
 }
 
-#[test]
-fn a_small_planner_learns_graph_world() {
-    let device = Device::flex().autodiff();
-    let _serial = common::serial();
-    device.seed(0);
+/// 24-node Graph World graphs (`train` / no validation / `test`).
+fn small_world(train: usize, test: usize, seed: u64) -> e2plan_worlds::Dataset {
     let cfg = GraphWorldConfig {
         nodes: 24,
         k: 6,
         extent: 6.0,
         ..Default::default()
     };
-    let data = generate::graph_world(
-        &cfg,
-        SplitSizes {
-            train: 64,
-            val: 0,
-            test: 32,
-        },
-        1,
-        &|_| {},
-    )
-    .unwrap();
-    let model = Planner::MpVin(
+    let sizes = SplitSizes {
+        train,
+        val: 0,
+        test,
+    };
+    generate::graph_world(&cfg, sizes, seed, &|_| {}).unwrap()
+}
+
+/// A narrow R² MP-VIN (K = 6) with batch norms.
+fn small_mp_vin(device: &Device) -> Planner {
+    Planner::MpVin(
         MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
             .with_l_h(16)
             .with_l_q(8)
             .with_mp_h(32)
             .with_mp_q(32)
             .with_k(6)
-            .init(&device),
-    );
+            .init(device),
+    )
+}
+
+#[test]
+fn a_small_planner_learns_graph_world() {
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(0);
+    let data = small_world(64, 32, 1);
+    let model = small_mp_vin(&device);
     let settings = OptimizerSettings {
         learning_rate: 3e-3,
         batch_size: 16,
@@ -270,27 +275,8 @@ fn precise_batch_norm_fits_the_current_weights_and_changes_nothing_else() {
     let device = Device::flex().autodiff();
     let _serial = common::serial();
     device.seed(3);
-    let cfg = GraphWorldConfig {
-        nodes: 24,
-        k: 6,
-        extent: 6.0,
-        ..Default::default()
-    };
-    let sizes = SplitSizes {
-        train: 48,
-        val: 0,
-        test: 0,
-    };
-    let data = generate::graph_world(&cfg, sizes, 2, &|_| {}).unwrap();
-    let model = Planner::MpVin(
-        MpVinConfig::new(PositionMode::Relative, PolicyHead::Continuous)
-            .with_l_h(16)
-            .with_l_q(8)
-            .with_mp_h(32)
-            .with_mp_q(32)
-            .with_k(6)
-            .init(&device),
-    );
+    let data = small_world(48, 0, 2);
+    let model = small_mp_vin(&device);
     let settings = OptimizerSettings {
         learning_rate: 1e-2,
         batch_size: 8,
