@@ -26,7 +26,8 @@ use serde::{Deserialize, Serialize};
 use crate::backend::Backend;
 use crate::planner::{Planner, PlannerConfig};
 use crate::train::{
-    OptimizerSettings, Trainer, calibration_batches, predict, recalibrate_batch_norm,
+    OptimizerSettings, Trainer, calibration_batches, copy_batch_norm_statistics, predict,
+    recalibrate_batch_norm,
 };
 use crate::{Error, Result};
 
@@ -294,9 +295,10 @@ impl Run {
             if cfg.precise_bn > 0 {
                 let batches =
                     calibration_batches(&train, cfg.optimizer.batch_size, cfg.seed, epoch as u64);
-                // Only the running statistics change; the optimizer's state is untouched.
-                trainer.model =
+                // Only the running statistics change: the trained module itself is kept.
+                let mut precise =
                     recalibrate_batch_norm(&trainer.model, &batches, cfg.precise_bn, &device);
+                copy_batch_norm_statistics(&mut trainer.model, &mut precise);
             }
             let model = trainer.model.clone();
             let val = score(

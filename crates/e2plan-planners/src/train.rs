@@ -256,9 +256,10 @@ pub fn calibration_batches(
 /// model's *current* weights (over `batches` in turn; no backward pass, no weight change).
 /// The running averages kept during training trail weights that still move (momentum 0.1:
 /// the last ≈ 10 batches); here pass `t` enters with weight `1/(t+1)`, so nothing of the old
-/// statistics is left. Returns the model in training mode on `device` (autodiff), its
-/// momenta restored; `.valid()` is the inference model. A planner without batch norm comes
-/// back with the same outputs.
+/// statistics is left. Returns a copy in training mode on `device` (autodiff), its momenta
+/// restored; `.valid()` is the inference model. To keep training the original, move the
+/// statistics into it with [`copy_batch_norm_statistics`] rather than training the copy. A
+/// planner without batch norm comes back with the same outputs.
 pub fn recalibrate_batch_norm(
     model: &Planner,
     batches: &[Vec<&Sample>],
@@ -286,6 +287,17 @@ pub fn recalibrate_batch_norm(
         norm.momentum = m;
     }
     model.set_require_grad(true)
+}
+
+/// Gives every batch norm of `to` the running statistics of its counterpart in `from` (a copy
+/// of the same planner, e.g. from [`recalibrate_batch_norm`]), leaving `to`'s parameters as
+/// they are — and with them an optimizer's state for them: a module forked or re-flagged for
+/// the passes trains differently afterwards (measured: another loss after the next epoch).
+pub fn copy_batch_norm_statistics(to: &mut Planner, from: &mut Planner) {
+    for (dst, src) in to.batch_norms_mut().into_iter().zip(from.batch_norms_mut()) {
+        dst.running_mean = src.running_mean.clone();
+        dst.running_var = src.running_var.clone();
+    }
 }
 
 /// Runs the planner (inference mode) on samples, `batch_size` graphs at a time, and returns

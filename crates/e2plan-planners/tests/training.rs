@@ -6,6 +6,7 @@ mod common;
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
+use e2plan_planners::GraphBatch;
 use e2plan_planners::train::{OptimizerSettings, Trainer, clip_global_norm, predict};
 use e2plan_planners::{MpVinConfig, Planner, PolicyHead, PositionMode};
 use e2plan_worlds::metric::{Budget, evaluate};
@@ -270,7 +271,6 @@ fn every_baseline_and_sym_mp_vin_learn_on_small_graphs() {
 
 #[test]
 fn precise_batch_norm_fits_the_current_weights_and_changes_nothing_else() {
-    use e2plan_planners::batch::GraphBatch;
     use e2plan_planners::train::{calibration_batches, recalibrate_batch_norm};
     let device = Device::flex().autodiff();
     let _serial = common::serial();
@@ -334,4 +334,44 @@ fn precise_batch_norm_fits_the_current_weights_and_changes_nothing_else() {
         &batch,
     );
     assert_eq!(before, after);
+}
+
+#[test]
+fn precise_batch_norm_between_epochs_leaves_training_unchanged() {
+    use e2plan_planners::train::{
+        calibration_batches, copy_batch_norm_statistics, recalibrate_batch_norm,
+    };
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    let data = small_world(32, 0, 4);
+    let settings = OptimizerSettings {
+        learning_rate: 1e-2,
+        batch_size: 8,
+        ..OptimizerSettings::paper()
+    };
+    // Per epoch: the training loss, and evaluation-mode values on the first batch.
+    let run = |precise: bool| -> Vec<(f32, Vec<f32>)> {
+        device.seed(5);
+        let model = small_mp_vin(&device);
+        let mut trainer = Trainer::new(model, settings.clone(), PolicyHead::Continuous);
+        (0..3)
+            .map(|e| {
+                let loss = trainer.epoch(&data.train, 0, e, &device);
+                let batches = calibration_batches(&data.train, 8, 0, e);
+                if precise {
+                    let mut fitted = recalibrate_batch_norm(&trainer.model, &batches, 3, &device);
+                    copy_batch_norm_statistics(&mut trainer.model, &mut fitted);
+                }
+                let batch = GraphBatch::new(&batches[0], &device);
+                let v = trainer.model.valid().forward(&batch).values;
+                (loss, v.into_data().try_to_vec::<f32>().unwrap())
+            })
+            .collect()
+    };
+    let (plain, precise) = (run(false), run(true));
+    for (e, (a, b)) in plain.iter().zip(&precise).enumerate() {
+        // Training is untouched to the bit; evaluation sees other statistics.
+        assert_eq!(a.0, b.0, "epoch {e}: loss");
+        assert_ne!(a.1, b.1, "epoch {e}: the statistics were not replaced");
+    }
 }
