@@ -7,7 +7,7 @@ use std::time::Instant;
 use clap::Args;
 use e2plan_planners::burn::module::Module;
 use e2plan_planners::preset::{ModelChoice, preset};
-use e2plan_planners::train::{Trainer, imitation_loss};
+use e2plan_planners::train::{StepTimes, Trainer, imitation_loss};
 use e2plan_planners::{GraphBatch, Planner, PlannerConfig, PolicyHead};
 use e2plan_symmetry::Group;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
@@ -40,6 +40,15 @@ pub struct BenchArgs {
     /// backward).
     #[arg(long)]
     pub reference: bool,
+    /// Also split the training step into forward, backward, and clipping with the RMSprop
+    /// update (medians of each part alone).
+    #[arg(long)]
+    pub breakdown: bool,
+    /// Also time the three matrix products of ψ's hidden layer at the paper preset's shapes
+    /// (52 346 edge rows × 256 × 256: forward, and the two of the backward) and print the
+    /// rate in GFLOP/s: the floor of MP-VIN's training step on this machine.
+    #[arg(long)]
+    pub matmul: bool,
     /// Print JSON lines instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -55,19 +64,59 @@ pub struct BenchArgs {
 /// Median seconds of `reps` runs of `f` after one warm-up run.
 fn median_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
-    let mut times: Vec<f64> = (0..reps.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    let n = times.len();
+    median(
+        (0..reps.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+/// The median of `values` (not empty).
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
     if n % 2 == 1 {
-        times[n / 2]
+        values[n / 2]
     } else {
-        0.5 * (times[n / 2 - 1] + times[n / 2])
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+/// `bench --matmul`: the rate of ψ's hidden-layer products, `[E, 256] × [256, 256]` (forward),
+/// `[E, 256] × [256, 256]ᵀ` (gradient of the input) and `[E, 256]ᵀ × [E, 256]` (gradient of
+/// the weight), E = 52 346 (a batch of 32 Graph World 128 graphs).
+fn matmul_rates(reps: usize, threads: usize, json: bool) {
+    use e2plan_planners::burn::tensor::{Device, Distribution, Tensor};
+    let device = Device::flex();
+    let (e, h): (usize, usize) = (52_346, 256);
+    let random = |rows, cols| -> Tensor<2> {
+        Tensor::random([rows, cols], Distribution::Normal(0.0, 1.0), &device)
+    };
+    let (x, w, g) = (random(e, h), random(h, h), random(e, h));
+    let flop = 2.0 * (e * h * h) as f64;
+    for name in ["x w", "g wᵀ", "xᵀ g"] {
+        let product = || match name {
+            "x w" => x.clone().matmul(w.clone()),
+            "g wᵀ" => g.clone().matmul(w.clone().transpose()),
+            _ => x.clone().transpose().matmul(g.clone()),
+        };
+        let s = median_seconds(reps, || sync(product()));
+        let rate = flop / s / 1e9;
+        if json {
+            say!(
+                "{}",
+                serde_json::json!({"matmul": name, "rows": e, "width": h, "s": s, "gflops": rate, "threads": threads})
+            );
+        } else {
+            say!(
+                "matmul {name:<5} [{e} × {h}] · [{h} × {h}]: {:.1} ms, {rate:.0} GFLOP/s ({threads} threads)",
+                1e3 * s
+            );
+        }
     }
 }
 
@@ -109,7 +158,10 @@ pub fn run(args: &BenchArgs) -> CliResult {
     let train_device = args.device.training_device()?;
     train_device.seed(0);
     let device = args.device.device()?;
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = rayon::current_num_threads(); // the pool burn-flex and the kernels use
+    if args.matmul {
+        matmul_rates(args.reps, threads, args.json);
+    }
     if !args.json {
         say!(
             "e2plan bench: preset {}, device {}, Graph World batches of 32 graphs, median of {} runs, {} threads",
@@ -147,15 +199,14 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let train_batch = GraphBatch::new(&refs, &train_device);
             let edges: usize = samples.iter().map(|s| s.graph().num_edges()).sum();
             let head = cfg.head();
+            let mut parts = Vec::new();
             let step = (!large).then(|| {
                 let mut trainer = Trainer::new(
                     planner.clone(),
                     e2plan_planners::train::OptimizerSettings::paper(),
                     head,
                 );
-                median_seconds(args.reps, || {
-                    trainer.step(&train_batch);
-                })
+                median_seconds(args.reps, || parts.push(trainer.step_timed(&train_batch).1))
             });
             let inference: Planner = planner.valid();
             let one = GraphBatch::new(&refs[..1], &device);
@@ -190,6 +241,29 @@ pub fn run(args: &BenchArgs) -> CliResult {
                     fmt(Some(infer_one)),
                     fmt(infer_batch)
                 );
+            }
+            if args.breakdown && step.is_some() {
+                // The same timed steps (the warm-up left out), each part's median.
+                let part = |f: fn(&StepTimes) -> f64| median(parts[1..].iter().map(f).collect());
+                let forward = part(|t| t.forward);
+                let backward = part(|t| t.backward);
+                let update = part(|t| t.update);
+                if args.json {
+                    say!(
+                        "{}",
+                        serde_json::json!({
+                            "model": model, "nodes": nodes, "graphs": count,
+                            "forward_s": forward, "backward_s": backward, "clip_update_s": update,
+                        })
+                    );
+                } else {
+                    say!(
+                        "  training step: forward {:.1} ms, backward {:.1} ms, clipping + RMSprop {:.1} ms (medians)",
+                        1e3 * forward,
+                        1e3 * backward,
+                        1e3 * update
+                    );
+                }
             }
             if args.reference && (model == "mp-vin" || model == "sym-mp-vin") && !large {
                 let backward = |reference: bool| {

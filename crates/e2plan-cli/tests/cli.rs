@@ -821,3 +821,51 @@ fn check_equivariance_passes_for_sym_mp_vin_and_fails_for_plain_mp_vin() {
         &["expected a group name"],
     );
 }
+
+/// `bench --breakdown --matmul --json` splits the training step into its parts (a functional
+/// check: no timing is compared with a threshold).
+#[test]
+fn bench_splits_the_training_step_and_rates_the_hidden_layer_products() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = ok(
+        &[
+            "bench",
+            "--models",
+            "mp-vin",
+            "--preset",
+            "cpu",
+            "--nodes",
+            "8",
+            "--large",
+            "0",
+            "--reps",
+            "1",
+            "--breakdown",
+            "--matmul",
+            "--json",
+        ],
+        dir.path(),
+    );
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    let matmuls: Vec<&serde_json::Value> =
+        lines.iter().filter(|v| v.get("matmul").is_some()).collect();
+    assert_eq!(matmuls.len(), 3, "{out}");
+    assert!(matmuls.iter().all(|m| m["gflops"].as_f64().unwrap() > 0.0));
+    let step = lines
+        .iter()
+        .find(|v| v.get("train_step_s").is_some())
+        .unwrap();
+    assert_eq!(step["params"], 56_359);
+    let parts = lines.iter().find(|v| v.get("forward_s").is_some()).unwrap();
+    let total: f64 = ["forward_s", "backward_s", "clip_update_s"]
+        .iter()
+        .map(|k| parts[*k].as_f64().unwrap())
+        .inspect(|&t| assert!(t >= 0.0, "{parts}"))
+        .sum();
+    // With one timed step the parts are sub-intervals of the step's own interval.
+    let whole = step["train_step_s"].as_f64().unwrap();
+    assert!(total > 0.0 && total <= whole, "{parts} vs {whole}");
+}

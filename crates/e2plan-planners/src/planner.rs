@@ -258,8 +258,46 @@ impl Planner {
         }
     }
 
-    /// The number of learned scalars.
+    /// The number of learned scalars: burn's [`Module::num_params`] without the batch norms'
+    /// running statistics, which burn counts as parameters (PyTorch's count, the one the
+    /// paper's authors report, leaves buffers out; MP-VIN keeps one set per application of
+    /// its value-iteration layer, so burn's count would grow with `K`).
     pub fn num_parameters(&self) -> usize {
-        Module::num_params(self)
+        learned_parameters(self)
     }
+}
+
+/// The float parameters of `module` that are not running statistics of a
+/// [`FieldBatchNorm`].
+pub fn learned_parameters<M: Module>(module: &M) -> usize {
+    struct Count {
+        path: Vec<String>,
+        total: usize,
+    }
+    impl burn::module::ModuleVisitor for Count {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(
+            &mut self,
+            param: &burn::module::Param<burn::tensor::Tensor<D>>,
+        ) {
+            let running = matches!(
+                self.path.last().map(String::as_str),
+                Some("running_mean" | "running_var")
+            );
+            if !running {
+                self.total += param.lazy_shape().num_elements();
+            }
+        }
+    }
+    let mut count = Count {
+        path: Vec::new(),
+        total: 0,
+    };
+    module.visit(&mut count);
+    count.total
 }

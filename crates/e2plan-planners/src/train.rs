@@ -1,6 +1,8 @@
 //! Training by imitation of the expert (SPEC §6): RMSprop with PyTorch semantics, global
 //! gradient-norm clipping, masked losses.
 
+use std::time::Instant;
+
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, ModuleOptimizer, RmsPropConfig};
 use burn::tensor::activation::log_softmax;
@@ -121,6 +123,17 @@ pub fn clip_global_norm<M: Module>(grads: &mut GradientsParams, module: &M, max_
     norm
 }
 
+/// Seconds spent in the parts of one [`Trainer::step_timed`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepTimes {
+    /// Forward pass and loss (in training mode, recording the autodiff graph).
+    pub forward: f64,
+    /// The backward pass.
+    pub backward: f64,
+    /// Global-norm clipping and the RMSprop update.
+    pub update: f64,
+}
+
 /// The model and its optimizer.
 pub struct Trainer {
     /// The planner being trained.
@@ -143,19 +156,31 @@ impl Trainer {
 
     /// One step: forward, masked loss, backward, global clipping, RMSprop. Returns the loss.
     pub fn step(&mut self, batch: &GraphBatch) -> f32 {
+        self.step_timed(batch).0
+    }
+
+    /// [`Trainer::step`], with the wall time of its parts (for `e2plan bench --breakdown`).
+    pub fn step_timed(&mut self, batch: &GraphBatch) -> (f32, StepTimes) {
+        let start = Instant::now();
         let out = self.model.forward(batch);
         let loss = imitation_loss(&out, batch, self.head);
         let value = loss.clone().into_scalar::<f32>();
+        let forward = start.elapsed().as_secs_f64();
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let backward = start.elapsed().as_secs_f64() - forward;
         clip_global_norm(&mut grads, &self.model, self.settings.clip_norm);
-        if !value.is_finite() {
-            return value; // keep the model as it was; the caller stops the run
-        }
-        let model = self.model.clone();
-        self.model = self
-            .optimizer
-            .step(self.settings.learning_rate, model, grads);
-        value
+        if value.is_finite() {
+            let model = self.model.clone();
+            self.model = self
+                .optimizer
+                .step(self.settings.learning_rate, model, grads);
+        } // else keep the model as it was; the caller stops the run
+        let times = StepTimes {
+            forward,
+            backward,
+            update: start.elapsed().as_secs_f64() - forward - backward,
+        };
+        (value, times)
     }
 
     /// One epoch over `samples` in a seeded random order. Returns the mean loss.

@@ -200,6 +200,54 @@ fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
     }
 }
 
+/// The authors count PyTorch parameters, which leave batch-norm buffers out; burn's
+/// `num_params` counts running statistics too, and MP-VIN keeps one set per application of its
+/// value-iteration layer.
+#[test]
+fn parameter_counts_leave_running_statistics_out_and_do_not_grow_with_k() {
+    use e2plan_planners::PlannerConfig;
+    use e2plan_planners::PolicyHead;
+    use e2plan_planners::preset::{ModelChoice, preset};
+    let device = Device::flex();
+    let choice = ModelChoice {
+        model: "mp-vin".into(),
+        variant: "r2".into(),
+        head: PolicyHead::Continuous,
+        aggregation: None,
+        grid: None,
+        group: None,
+    };
+    let (cfg, _, _) = preset("paper", &choice).unwrap();
+    let PlannerConfig::MpVin(mp) = cfg else {
+        panic!("mp-vin preset")
+    };
+    let counts: Vec<usize> = [1, 5, 20]
+        .iter()
+        .map(|&k| {
+            PlannerConfig::MpVin(mp.clone().with_k(k))
+                .init(&device)
+                .unwrap()
+                .num_parameters()
+        })
+        .collect();
+    // Counted by hand: a message-passing layer from d to o channels with hidden width h has
+    // ψ = Linear(2 + 2d, h), BN(h), Linear(h, h), BN(h), Linear(h, d) and φ = Linear(2d, h),
+    // BN(h), Linear(h, h), BN(h), Linear(h, o), each BN with a scale and a shift per channel.
+    let linear = |a: usize, b: usize| a * b + b;
+    let mlp = |a, h, b| linear(a, h) + 2 * h + linear(h, h) + 2 * h + linear(h, b);
+    let layer = |d: usize, o, h| mlp(2 + 2 * d, h, d) + mlp(2 * d, h, o);
+    // H: 2 → l_h 150, R: 150 → 1, Q: 2 → l_q 40, Π: 40 → 2, hidden 256 (the authors': 842 891).
+    let want = layer(2, 150, 256) + layer(150, 1, 256) + layer(2, 40, 256) + layer(40, 2, 256);
+    assert_eq!(want, 836_739);
+    assert_eq!(counts, vec![want; 3]);
+    let planner = PlannerConfig::MpVin(mp).init(&device).unwrap();
+    let burn_count = burn::module::Module::num_params(&planner);
+    assert!(
+        burn_count > want,
+        "burn counts the running statistics: {burn_count}"
+    );
+}
+
 #[test]
 fn the_cpu_preset_averages_messages_the_paper_preset_sums_and_a_choice_wins() {
     use e2plan_planners::preset::{ModelChoice, preset};
