@@ -49,6 +49,9 @@ pub struct BenchArgs {
     /// rate in GFLOP/s: the floor of MP-VIN's training step on this machine.
     #[arg(long)]
     pub matmul: bool,
+    /// Sym-MP-VIN's policy layer: equivariant (default) or plain (not equivariant).
+    #[arg(long, value_parser = ["equivariant", "plain"])]
+    pub policy: Option<String>,
     /// Print JSON lines instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -145,7 +148,11 @@ fn config(args: &BenchArgs, model: &str, extent: f32) -> CliResult<PlannerConfig
             _ => None,
         },
     };
-    Ok(preset(&args.preset, &choice)?.0)
+    let mut config = preset(&args.preset, &choice)?.0;
+    if let (Some(policy), "sym-mp-vin") = (&args.policy, model) {
+        config.set_policy(crate::train::policy_kind(policy))?;
+    }
+    Ok(config)
 }
 
 /// Forces a lazily computed tensor.

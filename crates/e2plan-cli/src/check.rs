@@ -71,6 +71,10 @@ pub struct CheckArgs {
     /// Print one JSON object per mode instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Policy layer of fresh Sym-MP-VIN weights: equivariant (default) or plain (not
+    /// equivariant: the checker then shows the actions failing).
+    #[arg(long, value_parser = ["equivariant", "plain"])]
+    pub policy: Option<String>,
 }
 
 fn samples(args: &CheckArgs, head: PolicyHead) -> CliResult<Vec<Sample>> {
@@ -140,6 +144,9 @@ pub fn run(args: &CheckArgs) -> CliResult {
             let (mut config, _, _) = preset(&args.preset, &choice)?;
             if let Some(k) = args.k {
                 config.set_k(k);
+            }
+            if let Some(policy) = &args.policy {
+                config.set_policy(crate::train::policy_kind(policy))?;
             }
             let model = config.init(&device)?;
             (config, model)
@@ -241,12 +248,20 @@ fn print_report(report: &EquivarianceReport, tolerance: f64, graphs: usize) {
             w.max_rel,
             w.worst_quantity
         ),
-        Some(w) => say!(
-            "  => NOT equivariant under {}: worst relative error {:.3e} ({}); 1 ulp of position round-off changes the output by {floor:.3e}",
-            report.group,
-            w.max_rel,
-            w.worst_quantity
-        ),
+        Some(w) => {
+            let per: Vec<String> = report
+                .worst_per_quantity()
+                .iter()
+                .map(|(name, rel)| format!("{name} {rel:.3e}"))
+                .collect();
+            say!(
+                "  => NOT equivariant under {}: worst relative error {:.3e} ({}; per quantity: {}); 1 ulp of position round-off changes the output by {floor:.3e}",
+                report.group,
+                w.max_rel,
+                w.worst_quantity,
+                per.join(", ")
+            )
+        }
         None => {}
     }
 }

@@ -163,6 +163,7 @@ pub fn run(args: &DemoArgs) -> CliResult {
                 seed: args.seed,
                 device: e2plan_planners::Backend::Cpu,
                 precise_bn: 0,
+                policy: None,
             })?;
             trained.push((label, report, run_dir));
         }

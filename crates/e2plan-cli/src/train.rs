@@ -7,7 +7,7 @@ use e2plan_planners::burn::module::Module;
 use e2plan_planners::preset::{MODELS, ModelChoice, preset};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
 use e2plan_planners::train::{calibration_batches, recalibrate_batch_norm};
-use e2plan_planners::{Aggregation, Backend, PolicyHead};
+use e2plan_planners::{Aggregation, Backend, PolicyHead, PolicyKind};
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
@@ -64,6 +64,19 @@ pub struct TrainArgs {
     /// weight change; 0 = off, the running averages kept during training).
     #[arg(long, default_value_t = 0, conflicts_with = "resume")]
     pub precise_bn: usize,
+    /// Sym-MP-VIN's policy layer: equivariant (the default), or plain — a non-equivariant
+    /// message passing on Q's channels, as the authors' release offers.
+    #[arg(long, value_parser = ["equivariant", "plain"])]
+    pub policy: Option<String>,
+}
+
+/// `--policy equivariant|plain` as a [`PolicyKind`].
+pub fn policy_kind(policy: &str) -> PolicyKind {
+    if policy == "plain" {
+        PolicyKind::Plain
+    } else {
+        PolicyKind::Equivariant
+    }
 }
 
 impl TrainArgs {
@@ -150,13 +163,18 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
                 _ => None,
             },
         };
-        let (planner, optimizer, epochs) = preset(&args.preset, &choice)?;
+        let (mut planner, optimizer, epochs) = preset(&args.preset, &choice)?;
+        if let Some(policy) = &args.policy {
+            planner.set_policy(policy_kind(policy))?;
+        }
+        let plain = args.policy.as_deref() == Some("plain");
         let config = RunConfig {
             model: args.model.clone(),
             variant: if args.model == "mp-vin" {
                 args.variant.clone()
             } else if args.model == "sym-mp-vin" {
-                format!("{}-{}", args.variant, args.sym_mp_vin_group())
+                let policy = if plain { "-plain-policy" } else { "" };
+                format!("{}-{}{policy}", args.variant, args.sym_mp_vin_group())
             } else if args.model == "sym-vin" {
                 args.sym_vin_group().to_string()
             } else {

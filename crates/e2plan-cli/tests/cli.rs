@@ -595,7 +595,7 @@ fn every_baseline_trains_evaluates_and_plans() {
         ok(&["export-graph", "tiny.npz", "--index", "0"], f.path()),
     )
     .unwrap();
-    let runs: [&[&str]; 7] = [
+    let runs: [&[&str]; 8] = [
         &["--model", "gcn-vin"],
         &["--model", "gat-vin"],
         &["--model", "vin"],
@@ -610,6 +610,14 @@ fn every_baseline_trains_evaluates_and_plans() {
         &["--model", "sym-mp-vin", "--variant", "r2", "--group", "c4"],
         &["--model", "sym-vin", "--group", "c4"],
         &["--model", "sym-vin", "--group", "d8"],
+        &[
+            "--model",
+            "sym-mp-vin",
+            "--group",
+            "c4",
+            "--policy",
+            "plain",
+        ],
     ];
     for (k, extra) in runs.iter().enumerate() {
         let out = format!("run{k}");
@@ -645,6 +653,21 @@ fn every_baseline_trains_evaluates_and_plans() {
             .unwrap();
     assert_eq!(config["planner"]["model"], "sym-mp-vin");
     assert_eq!(config["planner"]["group"], "C4");
+    assert_eq!(config["planner"]["policy"], serde_json::Value::Null);
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run7/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["planner"]["policy"], "plain");
+    assert_eq!(config["variant"], "r2-C4-plain-policy");
+    // Only Sym-MP-VIN has the choice.
+    fails(
+        &[
+            "train", "--data", "tiny.npz", "--out", "bad", "--model", "mp-vin", "--policy", "plain",
+        ],
+        f.path(),
+        &["sym-mp-vin", "mp-vin", "policy"],
+    );
+    assert!(!f.file("bad").exists(), "nothing written for refused input");
     // Precise batch norm: recorded in the run, and available to `eval` for any checkpoint.
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(f.file("run3/config.json")).unwrap())

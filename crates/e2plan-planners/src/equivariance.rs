@@ -101,6 +101,19 @@ pub struct Check {
     pub max_rel: f64,
     /// The quantity with the largest relative difference.
     pub worst_quantity: &'static str,
+    /// The relative difference of each compared quantity (`R`, `V`, `Q`, `action`), in
+    /// that order: a planner with a plain policy layer keeps the first three exact.
+    pub quantities: Vec<(&'static str, f64)>,
+}
+
+impl Check {
+    /// The relative difference of one quantity, if it was compared.
+    pub fn quantity(&self, name: &str) -> Option<f64> {
+        self.quantities
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|&(_, rel)| rel)
+    }
 }
 
 /// The checker's findings.
@@ -125,6 +138,19 @@ impl EquivarianceReport {
                 Transform::Element { .. } | Transform::Translation { .. }
             )
         })
+    }
+
+    /// The largest relative difference of each quantity over the group-element and
+    /// translation checks, in the checks' order of quantities.
+    pub fn worst_per_quantity(&self) -> Vec<(&'static str, f64)> {
+        let mut out: Vec<(&'static str, f64)> = Vec::new();
+        for (name, rel) in self.exact().flat_map(|c| c.quantities.iter().copied()) {
+            match out.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, worst)) => *worst = worst.max(rel),
+                None => out.push((name, rel)),
+            }
+        }
+        out
     }
 
     /// The relative output change from a one-ulp change of the positions.
@@ -410,6 +436,7 @@ struct Tally {
     max_abs: f64,
     max_rel: f64,
     worst: &'static str,
+    quantities: Vec<(&'static str, f64)>,
 }
 
 impl Tally {
@@ -418,6 +445,7 @@ impl Tally {
             max_abs: 0.0,
             max_rel: -1.0,
             worst: "none",
+            quantities: Vec::new(),
         }
     }
 
@@ -425,6 +453,7 @@ impl Tally {
         let (d, scale) = difference(found, expected);
         let rel = d / scale.max(1e-12);
         self.max_abs = self.max_abs.max(d);
+        self.quantities.push((name, rel));
         if rel > self.max_rel {
             self.max_rel = rel;
             self.worst = name;
@@ -437,6 +466,7 @@ impl Tally {
             max_abs: self.max_abs,
             max_rel: self.max_rel.max(0.0),
             worst_quantity: self.worst,
+            quantities: self.quantities,
         }
     }
 }

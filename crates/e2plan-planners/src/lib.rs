@@ -29,7 +29,7 @@ pub use gnn::{GnnKind, GnnVin, GnnVinConfig};
 pub use message_passing::{EdgeMlp, MessagePassing, MessagePassingConfig, PositionMode};
 pub use mp_vin::{MpVin, MpVinConfig, PolicyHead};
 pub use planner::{Planner, PlannerConfig};
-pub use sym_mp_vin::{SymMpVin, SymMpVinConfig};
+pub use sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
 pub use sym_vin::{SymVin, SymVinConfig};
 pub use value_iteration::{PlannerOutput, Stage, value_iteration, value_iteration_pooled};
 pub use vin::{Vin, VinConfig};

@@ -14,7 +14,7 @@ use crate::batch::GraphBatch;
 use crate::equivariant::FieldBatchNorm;
 use crate::gnn::{GnnKind, GnnVin, GnnVinConfig};
 use crate::mp_vin::{MpVin, MpVinConfig, PolicyHead};
-use crate::sym_mp_vin::{SymMpVin, SymMpVinConfig};
+use crate::sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
 use crate::sym_vin::{SymVin, SymVinConfig};
 use crate::train::action_fields;
 use crate::value_iteration::PlannerOutput;
@@ -117,6 +117,23 @@ impl PlannerConfig {
             Self::Vin(c) => c.k = k,
             Self::SymMpVin(c) => c.k = k,
             Self::SymVin(c) => c.k = k,
+        }
+    }
+
+    /// Sets Sym-MP-VIN's policy layer (equivariant or plain).
+    ///
+    /// # Errors
+    /// [`Error::Input`] for any other planner, which has no such choice.
+    pub fn set_policy(&mut self, kind: PolicyKind) -> Result<()> {
+        match self {
+            Self::SymMpVin(c) => {
+                c.policy = Some(kind);
+                Ok(())
+            }
+            other => Err(Error::Input(format!(
+                "expected --model sym-mp-vin for a choice of policy layer, found {}",
+                other.name()
+            ))),
         }
     }
 

@@ -32,13 +32,14 @@ use burn::nn::Linear;
 use burn::tensor::activation::elu;
 use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
+use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
 use crate::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_copies};
 use crate::fused::{Activation, NormInput};
-use crate::message_passing::{Affine, EdgeMlp, MessagePassing, PositionMode};
+use crate::message_passing::{Affine, EdgeMlp, MessagePassing, MessagePassingConfig, PositionMode};
 use crate::mp_vin::PolicyHead;
-use crate::value_iteration::{PlannerOutput, value_iteration_pooled};
+use crate::value_iteration::{PlannerOutput, Stage, value_iteration_pooled};
 
 /// `EqLinear → FieldBatchNorm → ELU → EqLinear`.
 #[derive(Module, Debug)]
@@ -226,6 +227,22 @@ pub struct SymMpVinConfig {
     /// Message aggregation of every layer.
     #[config(default = "Aggregation::Sum")]
     pub aggregation: Aggregation,
+    /// The policy layer Π: equivariant (`None`, the default, or `Some(Equivariant)`), or a
+    /// plain message passing on `Q`'s channels, as the authors' release offers.
+    pub policy: Option<PolicyKind>,
+}
+
+/// Whether Sym-MP-VIN's policy layer is equivariant.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyKind {
+    /// Π is a Sym-MP-VIN layer from `Q` to the action field: the planner is equivariant.
+    Equivariant,
+    /// Π is a plain MP-VIN layer (Linear, batch norm, ReLU) from `Q`'s `n_q·|G|` channels,
+    /// seen as untyped, to the action (the authors' "non-equivariant policy"), with
+    /// `int(mp_h / √|G|) + 1` hidden channels — the equivariant layer's field count, which
+    /// keeps the planner near the authors' size. Only `R`, `V` and `Q` stay equivariant.
+    Plain,
 }
 
 /// The field types of the planner's quantities.
@@ -278,12 +295,20 @@ impl SymMpVinConfig {
             let (p, a) = (self.positions, self.aggregation);
             sym_message_passing(i, o, hidden, p, a, steps, device)
         };
+        let plain = self.policy == Some(PolicyKind::Plain);
         Ok(SymMpVin {
             embed: mp(&t.input, &t.latent, h, 1)?,
             reward: mp(&t.latent, &t.value, h, 1)?,
             q: mp(&t.value.concat(&t.value)?, &t.q, hq, self.k)?,
-            policy: if t.action.group() == g {
-                mp(&t.q, &t.action, h, 1)?
+            plain_policy: plain.then(|| {
+                MessagePassingConfig::new(t.q.dim(), t.action.dim(), h, self.positions)
+                    .with_aggregation(self.aggregation)
+                    .init(device)
+            }),
+            policy: if plain {
+                None
+            } else if t.action.group() == g {
+                Some(mp(&t.q, &t.action, h, 1)?)
             } else {
                 // A discrete head of a group larger than its 90° subgroup H: Q restricted to
                 // H, and as many hidden channels as over G (|G|/|H| regular fields of H each).
@@ -293,7 +318,7 @@ impl SymMpVinConfig {
                     t.q.fields().len(),
                 );
                 let copies = g.order() / exact.sub().order();
-                mp(&q, &t.action, h * copies, 1)?
+                Some(mp(&q, &t.action, h * copies, 1)?)
             },
             k: self.k,
             group_order: g.order(),
@@ -307,7 +332,11 @@ pub struct SymMpVin {
     embed: MessagePassing<SymMlp>,
     reward: MessagePassing<SymMlp>,
     q: MessagePassing<SymMlp>,
-    policy: MessagePassing<SymMlp>,
+    /// The equivariant Π (absent with a plain policy; an absent module adds no name to the
+    /// checkpoint, so its tensors keep the names they had before the plain option).
+    policy: Option<MessagePassing<SymMlp>>,
+    /// The plain Π of [`PolicyKind::Plain`].
+    plain_policy: Option<MessagePassing>,
     k: usize,
     group_order: usize,
 }
@@ -315,23 +344,31 @@ pub struct SymMpVin {
 impl SymMpVin {
     /// Every batch norm of the planner.
     pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
-        MessagePassing::batch_norms_of([
-            &mut self.embed,
-            &mut self.reward,
-            &mut self.q,
-            &mut self.policy,
-        ])
+        let mut all =
+            MessagePassing::batch_norms_of([&mut self.embed, &mut self.reward, &mut self.q]);
+        if let Some(p) = &mut self.policy {
+            all.extend(p.batch_norms_mut());
+        }
+        if let Some(p) = &mut self.plain_policy {
+            all.extend(p.batch_norms_mut());
+        }
+        all
     }
 
     /// Plans on a batch with the fast message passing. `values` is the regular field `V`
     /// `[N, |G|]`, `q` the `n_q` regular fields of the last `Q`.
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
-        self.run(batch, MessagePassing::forward)
+        self.run(batch, false)
     }
 
     /// Plans with the per-edge reference message passing (the tests' oracle).
     pub fn forward_reference(&self, batch: &GraphBatch) -> PlannerOutput {
-        self.run(batch, MessagePassing::forward_reference)
+        self.run(batch, true)
+    }
+
+    /// Whether Π is the plain layer of [`PolicyKind::Plain`].
+    pub fn plain_policy(&self) -> bool {
+        self.plain_policy.is_some()
     }
 
     /// The whole planner with plain dense weights for inference: every equivariant linear
@@ -344,35 +381,53 @@ impl SymMpVin {
             embed: dense(&self.embed),
             reward: dense(&self.reward),
             q: dense(&self.q),
-            policy: dense(&self.policy),
+            policy: self.policy.as_ref().map(dense),
+            plain_policy: self.plain_policy.clone(),
             k: self.k,
             group_order: self.group_order,
         }
     }
 
-    fn run(
-        &self,
-        batch: &GraphBatch,
-        mp: fn(&MessagePassing<SymMlp>, &GraphBatch, Tensor<2>, usize) -> Tensor<2>,
-    ) -> PlannerOutput {
-        let layers = [&self.embed, &self.reward, &self.q, &self.policy];
-        plan_pooled(layers, self.k, self.group_order, batch, mp)
+    fn run(&self, batch: &GraphBatch, reference: bool) -> PlannerOutput {
+        let layers = [&self.embed, &self.reward, &self.q];
+        let policy = (self.policy.as_ref(), self.plain_policy.as_ref());
+        plan_pooled(layers, policy, self.k, self.group_order, batch, reference)
     }
 }
 
-/// The Sym-MP-VIN skeleton on its four layers (H, Rw, Qw, Π): value iteration with `V` the
-/// max over `Q`'s copies, keeping the `order` group channels.
+/// The Sym-MP-VIN skeleton on its layers H, Rw, Qw and Π (equivariant or plain): value
+/// iteration with `V` the max over `Q`'s copies, keeping the `order` group channels.
 fn plan_pooled<M: EdgeMlp>(
-    [embed, reward, q, policy]: [&MessagePassing<M>; 4],
+    [embed, reward, q]: [&MessagePassing<M>; 3],
+    (policy, plain_policy): (Option<&MessagePassing<M>>, Option<&MessagePassing>),
     k: usize,
     order: usize,
     batch: &GraphBatch,
-    mp: fn(&MessagePassing<M>, &GraphBatch, Tensor<2>, usize) -> Tensor<2>,
+    reference: bool,
 ) -> PlannerOutput {
+    fn apply<N: EdgeMlp>(
+        layer: &MessagePassing<N>,
+        batch: &GraphBatch,
+        x: Tensor<2>,
+        step: usize,
+        reference: bool,
+    ) -> Tensor<2> {
+        if reference {
+            layer.forward_reference(batch, x, step)
+        } else {
+            layer.forward(batch, x, step)
+        }
+    }
     value_iteration_pooled(
         k,
         batch.features.clone(),
-        |stage, step, x| mp(stage.pick(embed, reward, q, policy), batch, x, step),
+        |stage, step, x| match (stage, policy, plain_policy) {
+            (Stage::Policy, Some(p), _) => apply(p, batch, x, step, reference),
+            (Stage::Policy, None, Some(p)) => apply(p, batch, x, step, reference),
+            (Stage::Embed, ..) => apply(embed, batch, x, step, reference),
+            (Stage::Reward, ..) => apply(reward, batch, x, step, reference),
+            _ => apply(q, batch, x, step, reference),
+        },
         |values| max_over_copies(values, order),
     )
 }
@@ -383,7 +438,8 @@ pub struct DenseSymMpVin {
     embed: MessagePassing<DenseMlp>,
     reward: MessagePassing<DenseMlp>,
     q: MessagePassing<DenseMlp>,
-    policy: MessagePassing<DenseMlp>,
+    policy: Option<MessagePassing<DenseMlp>>,
+    plain_policy: Option<MessagePassing>,
     k: usize,
     group_order: usize,
 }
@@ -391,13 +447,8 @@ pub struct DenseSymMpVin {
 impl DenseSymMpVin {
     /// Plans on a batch (the fast message passing), as [`SymMpVin::forward`].
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
-        let layers = [&self.embed, &self.reward, &self.q, &self.policy];
-        plan_pooled(
-            layers,
-            self.k,
-            self.group_order,
-            batch,
-            MessagePassing::forward,
-        )
+        let layers = [&self.embed, &self.reward, &self.q];
+        let policy = (self.policy.as_ref(), self.plain_policy.as_ref());
+        plan_pooled(layers, policy, self.k, self.group_order, batch, false)
     }
 }

@@ -13,7 +13,8 @@ use e2plan_planners::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_c
 use e2plan_planners::sym_mp_vin::{regular_fields, sym_message_passing};
 use e2plan_planners::train::{OptimizerSettings, Trainer};
 use e2plan_planners::{
-    Aggregation, GraphBatch, MpVinConfig, PlannerConfig, PolicyHead, PositionMode, SymMpVinConfig,
+    Aggregation, GraphBatch, MpVinConfig, Planner, PlannerConfig, PolicyHead, PositionMode,
+    SymMpVinConfig,
 };
 use e2plan_symmetry::{Element, Embedding, FieldType, Group, Representation};
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitSizes, generate};
@@ -762,4 +763,91 @@ fn an_exported_sym_mp_vin_plans_exactly_like_the_equivariant_one() {
             );
         }
     }
+}
+
+/// The authors' "non-equivariant policy" option: Π is a plain message passing on `Q`'s
+/// channels. `R`, `V` and `Q` stay exact under every element; the actions do not, and the
+/// checker says so (per quantity). Fast and reference forms agree, and so does the export.
+#[test]
+fn a_plain_policy_keeps_r_v_and_q_exact_and_only_the_actions_break() {
+    use e2plan_planners::PolicyKind;
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(10);
+    let check = graphs(24, 2, 8);
+    let refs: Vec<&Sample> = check.iter().collect();
+    let to_vec = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+    for name in ["c4", "d8"] {
+        let grp = group(name);
+        for head in [PolicyHead::Continuous, PolicyHead::Discrete] {
+            let mut config = small_sym(grp, PositionMode::Relative, head);
+            config.set_policy(PolicyKind::Plain).unwrap();
+            let model = config.init(&device).unwrap();
+            let batch = GraphBatch::new(&refs, &device);
+            let fast = to_vec(model.forward(&batch).actions);
+            let slow = to_vec(model.forward_reference(&batch).actions);
+            assert!(
+                rel(&fast, &slow) < 1e-4,
+                "{name} {head:?}: fast vs reference"
+            );
+            for mode in [Mode::Train, Mode::Eval] {
+                let report = check_equivariance(
+                    &config,
+                    &model,
+                    &check,
+                    grp,
+                    mode,
+                    &CheckOptions::default(),
+                )
+                .unwrap();
+                for c in report.exact() {
+                    for q in ["R", "V", "Q"] {
+                        let e = c.quantity(q).unwrap();
+                        assert!(
+                            e < 1e-4,
+                            "{name} {head:?} {mode:?} {:?}: {q} {e:e}",
+                            c.transform
+                        );
+                    }
+                }
+                let actions = report
+                    .exact()
+                    .filter_map(|c| c.quantity("action"))
+                    .fold(0.0, f64::max);
+                assert!(
+                    actions > 1e-2,
+                    "{name} {head:?} {mode:?}: actions look equivariant"
+                );
+                assert!(!report.passes(1e-4));
+            }
+            let valid = model.valid();
+            let batch = GraphBatch::new(&refs, &Device::flex());
+            let Planner::SymMpVin(sym) = &valid else {
+                unreachable!("a Sym-MP-VIN")
+            };
+            assert!(sym.plain_policy());
+            let (a, b) = (sym.forward(&batch), sym.export().forward(&batch));
+            let (a, b) = (to_vec(a.actions), to_vec(b.actions));
+            assert!(rel(&a, &b) < 1e-5, "{name} {head:?}: export");
+        }
+    }
+}
+
+/// Configurations written before the policy option (no `policy` key) load as equivariant.
+#[test]
+fn a_config_without_a_policy_key_is_the_equivariant_planner() {
+    let config = small_sym(group("d4"), PositionMode::Relative, PolicyHead::Continuous);
+    let mut json = serde_json::to_value(&config).unwrap();
+    let removed = json.as_object_mut().unwrap().remove("policy");
+    assert_eq!(removed, Some(serde_json::Value::Null));
+    let back: PlannerConfig = serde_json::from_value(json).unwrap();
+    let PlannerConfig::SymMpVin(c) = &back else {
+        unreachable!("a Sym-MP-VIN config")
+    };
+    assert_eq!(c.policy, None);
+    let model = back.init(&Device::flex()).unwrap();
+    let Planner::SymMpVin(sym) = &model else {
+        unreachable!("a Sym-MP-VIN")
+    };
+    assert!(!sym.plain_policy());
 }

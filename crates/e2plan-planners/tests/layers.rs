@@ -181,21 +181,26 @@ fn gcn_and_gat_layers_match_their_formulas() {
     }
 }
 
-#[test]
-fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
+/// The paper preset's configuration of a graph planner (R² variant, continuous actions).
+fn paper_config(model: &str) -> e2plan_planners::PlannerConfig {
     use e2plan_planners::PolicyHead;
     use e2plan_planners::preset::{ModelChoice, preset};
+    let choice = ModelChoice {
+        model: model.into(),
+        variant: "r2".into(),
+        head: PolicyHead::Continuous,
+        aggregation: None,
+        grid: None,
+        group: None,
+    };
+    preset("paper", &choice).unwrap().0
+}
+
+#[test]
+fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
     let device = Device::flex();
     for (model, want) in [("gcn-vin", 1189), ("gat-vin", 1571)] {
-        let choice = ModelChoice {
-            model: model.into(),
-            variant: "r2".into(),
-            head: PolicyHead::Continuous,
-            aggregation: None,
-            grid: None,
-            group: None,
-        };
-        let (cfg, _, _) = preset("paper", &choice).unwrap();
+        let cfg = paper_config(model);
         assert_eq!(cfg.init(&device).unwrap().num_parameters(), want, "{model}");
     }
 }
@@ -206,19 +211,8 @@ fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
 #[test]
 fn parameter_counts_leave_running_statistics_out_and_do_not_grow_with_k() {
     use e2plan_planners::PlannerConfig;
-    use e2plan_planners::PolicyHead;
-    use e2plan_planners::preset::{ModelChoice, preset};
     let device = Device::flex();
-    let choice = ModelChoice {
-        model: "mp-vin".into(),
-        variant: "r2".into(),
-        head: PolicyHead::Continuous,
-        aggregation: None,
-        grid: None,
-        group: None,
-    };
-    let (cfg, _, _) = preset("paper", &choice).unwrap();
-    let PlannerConfig::MpVin(mp) = cfg else {
+    let PlannerConfig::MpVin(mp) = paper_config("mp-vin") else {
         panic!("mp-vin preset")
     };
     let counts: Vec<usize> = [1, 5, 20]
