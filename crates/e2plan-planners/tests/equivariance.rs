@@ -776,7 +776,6 @@ fn a_plain_policy_keeps_r_v_and_q_exact_and_only_the_actions_break() {
     device.seed(10);
     let check = graphs(24, 2, 8);
     let refs: Vec<&Sample> = check.iter().collect();
-    let to_vec = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
     for name in ["c4", "d8"] {
         let grp = group(name);
         for head in [PolicyHead::Continuous, PolicyHead::Discrete] {
@@ -784,8 +783,8 @@ fn a_plain_policy_keeps_r_v_and_q_exact_and_only_the_actions_break() {
             config.set_policy(PolicyKind::Plain).unwrap();
             let model = config.init(&device).unwrap();
             let batch = GraphBatch::new(&refs, &device);
-            let fast = to_vec(model.forward(&batch).actions);
-            let slow = to_vec(model.forward_reference(&batch).actions);
+            let fast = host(model.forward(&batch).actions);
+            let slow = host(model.forward_reference(&batch).actions);
             assert!(
                 rel(&fast, &slow) < 1e-4,
                 "{name} {head:?}: fast vs reference"
@@ -827,7 +826,7 @@ fn a_plain_policy_keeps_r_v_and_q_exact_and_only_the_actions_break() {
             };
             assert!(sym.plain_policy());
             let (a, b) = (sym.forward(&batch), sym.export().forward(&batch));
-            let (a, b) = (to_vec(a.actions), to_vec(b.actions));
+            let (a, b) = (host(a.actions), host(b.actions));
             assert!(rel(&a, &b) < 1e-5, "{name} {head:?}: export");
         }
     }
