@@ -7,7 +7,7 @@ use e2plan_planners::burn::module::Module;
 use e2plan_planners::preset::{MODELS, ModelChoice, preset};
 use e2plan_planners::run::{EpochMetrics, Run, RunConfig, score};
 use e2plan_planners::train::{calibration_batches, recalibrate_batch_norm};
-use e2plan_planners::{Aggregation, Backend, PolicyHead, PolicyKind};
+use e2plan_planners::{Aggregation, Backend, PlannerConfig, PolicyHead, PolicyKind};
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::{ActionField, Dataset, GraphJson, SplitName, WorldKind};
@@ -167,7 +167,8 @@ pub fn train(args: &TrainArgs) -> CliResult<(e2plan_worlds::EvalReport, PathBuf)
         if let Some(policy) = &args.policy {
             planner.set_policy(policy_kind(policy))?;
         }
-        let plain = args.policy.as_deref() == Some("plain");
+        let plain =
+            matches!(&planner, PlannerConfig::SymMpVin(c) if c.policy_kind() == PolicyKind::Plain);
         let config = RunConfig {
             model: args.model.clone(),
             variant: if args.model == "mp-vin" {

@@ -262,6 +262,11 @@ pub struct SymTypes {
 }
 
 impl SymMpVinConfig {
+    /// The policy layer this configuration builds (`policy` absent: equivariant).
+    pub fn policy_kind(&self) -> PolicyKind {
+        self.policy.unwrap_or(PolicyKind::Equivariant)
+    }
+
     /// The field types for this configuration.
     ///
     /// # Errors
@@ -295,7 +300,7 @@ impl SymMpVinConfig {
             let (p, a) = (self.positions, self.aggregation);
             sym_message_passing(i, o, hidden, p, a, steps, device)
         };
-        let plain = self.policy == Some(PolicyKind::Plain);
+        let plain = self.policy_kind() == PolicyKind::Plain;
         Ok(SymMpVin {
             embed: mp(&t.input, &t.latent, h, 1)?,
             reward: mp(&t.latent, &t.value, h, 1)?,
@@ -421,12 +426,15 @@ fn plan_pooled<M: EdgeMlp>(
     value_iteration_pooled(
         k,
         batch.features.clone(),
-        |stage, step, x| match (stage, policy, plain_policy) {
-            (Stage::Policy, Some(p), _) => apply(p, batch, x, step, reference),
-            (Stage::Policy, None, Some(p)) => apply(p, batch, x, step, reference),
-            (Stage::Embed, ..) => apply(embed, batch, x, step, reference),
-            (Stage::Reward, ..) => apply(reward, batch, x, step, reference),
-            _ => apply(q, batch, x, step, reference),
+        |stage, step, x| match stage {
+            Stage::Embed => apply(embed, batch, x, step, reference),
+            Stage::Reward => apply(reward, batch, x, step, reference),
+            Stage::Q => apply(q, batch, x, step, reference),
+            Stage::Policy => match (policy, plain_policy) {
+                (Some(p), _) => apply(p, batch, x, step, reference),
+                (None, Some(p)) => apply(p, batch, x, step, reference),
+                (None, None) => unreachable!("a Sym-MP-VIN is built with one policy layer"),
+            },
         },
         |values| max_over_copies(values, order),
     )
