@@ -5,15 +5,24 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn e2plan(args: &[&str], dir: &Path) -> Output {
+    e2plan_with_env(args, dir, &[])
+}
+
+fn e2plan_with_env(args: &[&str], dir: &Path, env: &[(&str, &str)]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_e2plan"))
         .args(args)
+        .envs(env.iter().copied())
         .current_dir(dir)
         .output()
         .expect("e2plan runs")
 }
 
 fn ok(args: &[&str], dir: &Path) -> String {
-    let out = e2plan(args, dir);
+    ok_with_env(args, dir, &[])
+}
+
+fn ok_with_env(args: &[&str], dir: &Path, env: &[(&str, &str)]) -> String {
+    let out = e2plan_with_env(args, dir, env);
     assert!(
         out.status.success(),
         "e2plan {args:?} failed: {}",
@@ -427,7 +436,8 @@ fn tiny_training_data(f: &Fixture) {
 fn train_eval_plan_end_to_end() {
     let f = Fixture::new();
     tiny_training_data(&f);
-    let out = ok(
+    // One compute thread, so run.json must record the pool used rather than the machine's cores.
+    let out = ok_with_env(
         &[
             "train",
             "--data",
@@ -440,6 +450,7 @@ fn train_eval_plan_end_to_end() {
             "no-sym",
         ],
         f.path(),
+        &[("RAYON_NUM_THREADS", "1")],
     );
     assert!(
         out.contains("epoch 2/2") && out.contains("test (best checkpoint)"),
@@ -467,6 +478,9 @@ fn train_eval_plan_end_to_end() {
         1e-8
     );
     assert_eq!(config["planner"]["positions"], "absolute");
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run/run.json")).unwrap()).unwrap();
+    assert_eq!(run_json["threads"], 1, "{run_json}");
 
     let v: serde_json::Value = serde_json::from_str(&ok(
         &[

@@ -23,6 +23,7 @@
 //! implementation never uses it, so the tests that compare the fast message passing with the
 //! reference also check this kernel and its gradients.
 
+use std::mem::MaybeUninit;
 use std::ops::Range;
 use std::sync::Arc;
 
@@ -452,7 +453,7 @@ fn flex_inputs<T>(
 }
 
 /// The same tensor with contiguous storage (no copy when it already is).
-fn contiguous(t: FlexTensor) -> FlexTensor {
+pub(crate) fn contiguous(t: FlexTensor) -> FlexTensor {
     if t.as_slice::<f32>().is_some() {
         t
     } else {
@@ -461,11 +462,11 @@ fn contiguous(t: FlexTensor) -> FlexTensor {
 }
 
 /// The values of a contiguous f32 tensor.
-fn values(t: &FlexTensor) -> &[f32] {
+pub(crate) fn values(t: &FlexTensor) -> &[f32] {
     t.as_slice::<f32>().expect("a contiguous f32 tensor")
 }
 
-fn flex_tensor(values: Vec<f32>, shape: [usize; 2]) -> FlexTensor {
+pub(crate) fn flex_tensor(values: Vec<f32>, shape: [usize; 2]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }
 
@@ -627,15 +628,65 @@ fn field_means(sums: &[f64], field_dim: usize, count: f64) -> Vec<f64> {
         .collect()
 }
 
-/// Splits `buf` into consecutive mutable pieces of the given lengths.
-fn split_rows(mut buf: &mut [f32], lengths: impl Iterator<Item = usize>) -> Vec<&mut [f32]> {
-    let mut out = Vec::new();
-    for len in lengths {
-        let (head, tail) = buf.split_at_mut(len);
-        out.push(head);
-        buf = tail;
+/// The rows of one piece of a buffer under construction, each zeroed as it is handed out.
+struct ZeroedRows<'a> {
+    rest: &'a mut [MaybeUninit<f32>],
+    width: usize,
+}
+
+impl<'a> Iterator for ZeroedRows<'a> {
+    type Item = &'a mut [f32];
+
+    fn next(&mut self) -> Option<&'a mut [f32]> {
+        if self.rest.is_empty() || self.width == 0 {
+            return None;
+        }
+        let (row, rest) = std::mem::take(&mut self.rest).split_at_mut(self.width);
+        self.rest = rest;
+        for x in row.iter_mut() {
+            x.write(0.0);
+        }
+        // SAFETY: every element of `row` was initialised just above.
+        Some(unsafe { &mut *(row as *mut [MaybeUninit<f32>] as *mut [f32]) })
     }
-    out
+}
+
+/// A `[rows, width]` buffer built in parallel, piece `p` of `lengths[p]` consecutive rows
+/// by `fill(p, rows)` (rows come zeroed, in order), with what each `fill` returns, in piece
+/// order. Unlike `vec![0.0; n]` and a split, nothing is zeroed serially before the parallel
+/// work: each row is zeroed by the task that writes it, while it is in that core's cache (the
+/// serial zero-fill of the kernels' 50 MB edge buffers was a visible share of a step).
+fn par_rows<T: Send>(
+    width: usize,
+    lengths: impl Iterator<Item = usize>,
+    fill: impl Fn(usize, &mut ZeroedRows<'_>) -> T + Sync,
+) -> (Vec<f32>, Vec<T>) {
+    let lengths: Vec<usize> = lengths.collect();
+    let total = lengths.iter().sum::<usize>() * width;
+    let mut out = Vec::<f32>::with_capacity(total);
+    let results = {
+        let mut rest = &mut out.spare_capacity_mut()[..total];
+        let mut pieces = Vec::with_capacity(lengths.len());
+        for len in lengths {
+            let (head, tail) = rest.split_at_mut(len * width);
+            pieces.push(head);
+            rest = tail;
+        }
+        pieces
+            .into_par_iter()
+            .enumerate()
+            .map(|(p, piece)| {
+                let mut rows = ZeroedRows { rest: piece, width };
+                let result = fill(p, &mut rows);
+                rows.for_each(drop); // rows `fill` did not take are zeros too
+                result
+            })
+            .collect::<Vec<T>>()
+    };
+    // SAFETY: the pieces cover all `total` elements, and every row of every piece was
+    // zeroed when handed out or after `fill` returned.
+    unsafe { out.set_len(total) };
+    (out, results)
 }
 
 fn normalisation(spec: &Spec, rows: Rows<'_>, chunks: &[Chunk]) -> Norm {
@@ -704,36 +755,29 @@ fn forward_with<A: Pointwise>(spec: &Spec, a: &[f32], b: Option<&[f32]>) -> (Fle
     let chunks = chunks(spec);
     let norm = normalisation(spec, rows, &chunks);
     let c = spec.channels;
-    let mut out = vec![0f32; spec.out_rows() * c];
     let apply = |buf: &mut [f32]| {
         buf.iter_mut()
             .zip(norm.scale.iter().zip(&norm.shift))
             .for_each(|(x, (&s, &t))| *x = A::apply(*x * s + t));
     };
-    match &spec.sum {
-        None => {
-            let pieces = split_rows(&mut out, chunks.iter().map(|ch| ch.rows.len() * c));
-            chunks.par_iter().zip(pieces).for_each(|(ch, piece)| {
-                for (r, o) in ch.rows.clone().zip(piece.chunks_mut(c)) {
-                    rows.fill(r, o);
-                    apply(o);
+    let (out, _) = match &spec.sum {
+        None => par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+            for (r, o) in chunks[p].rows.clone().zip(out) {
+                rows.fill(r, o);
+                apply(o);
+            }
+        }),
+        Some(edges) => par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
+            let mut buf = vec![0f32; c];
+            for (i, o) in chunks[p].nodes.clone().zip(out) {
+                for r in edges.offsets[i]..edges.offsets[i + 1] {
+                    rows.fill(r, &mut buf);
+                    apply(&mut buf);
+                    o.iter_mut().zip(&buf).for_each(|(o, y)| *o += y);
                 }
-            });
-        }
-        Some(edges) => {
-            let pieces = split_rows(&mut out, chunks.iter().map(|ch| ch.nodes.len() * c));
-            chunks.par_iter().zip(pieces).for_each(|(ch, piece)| {
-                let mut buf = vec![0f32; c];
-                for (i, o) in ch.nodes.clone().zip(piece.chunks_mut(c)) {
-                    for r in edges.offsets[i]..edges.offsets[i + 1] {
-                        rows.fill(r, &mut buf);
-                        apply(&mut buf);
-                        o.iter_mut().zip(&buf).for_each(|(o, y)| *o += y);
-                    }
-                }
-            });
-        }
-    }
+            }
+        }),
+    };
     (flex_tensor(out, [spec.out_rows(), c]), norm)
 }
 
@@ -817,23 +861,18 @@ fn backward_with<A: Pointwise>(
     let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<_>>();
     let (ga, gb) = match &spec.gather {
         None => {
-            let mut gx = vec![0f32; spec.rows * c];
-            let pieces = split_rows(&mut gx, chunks.iter().map(|ch| ch.rows.len() * c));
-            let bias_sums = chunks
-                .par_iter()
-                .zip(pieces)
-                .map(|(ch, piece)| {
-                    let mut xhat = vec![0f32; c];
-                    let mut acc = vec![0f64; c];
-                    for (r, o) in ch.rows.clone().zip(piece.chunks_mut(c)) {
-                        dx(r, o, &mut xhat);
-                        acc.iter_mut()
-                            .zip(o.iter())
-                            .for_each(|(a, &g)| *a += g as f64);
-                    }
-                    acc
-                })
-                .collect::<Vec<_>>()
+            let (gx, bias_sums) = par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+                let mut xhat = vec![0f32; c];
+                let mut acc = vec![0f64; c];
+                for (r, o) in chunks[p].rows.clone().zip(out) {
+                    dx(r, o, &mut xhat);
+                    acc.iter_mut()
+                        .zip(o.iter())
+                        .for_each(|(a, &g)| *a += g as f64);
+                }
+                acc
+            });
+            let bias_sums = bias_sums
                 .into_iter()
                 .reduce(add_into)
                 .unwrap_or_else(|| vec![0f64; c]);
@@ -841,29 +880,24 @@ fn backward_with<A: Pointwise>(
         }
         Some(edges) => {
             let n = edges.num_nodes();
-            let mut gu = vec![0f32; n * c];
-            let pieces = split_rows(&mut gu, chunks.iter().map(|ch| ch.nodes.len() * c));
-            let gv = chunks
-                .par_iter()
-                .zip(pieces)
-                .map(|(ch, piece)| {
-                    // One buffer per chunk, summed in chunk order below.
-                    let mut gv = vec![0f32; n * c];
-                    let (mut buf, mut xhat) = (vec![0f32; c], vec![0f32; c]);
-                    for (i, o) in ch.nodes.clone().zip(piece.chunks_mut(c)) {
-                        for r in edges.offsets[i]..edges.offsets[i + 1] {
-                            dx(r, &mut buf, &mut xhat);
-                            let j = edges.src[r] as usize;
-                            o.iter_mut().zip(&buf).for_each(|(o, g)| *o += g);
-                            gv[j * c..(j + 1) * c]
-                                .iter_mut()
-                                .zip(&buf)
-                                .for_each(|(o, g)| *o += g);
-                        }
+            let (gu, gv) = par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
+                // One buffer per chunk, summed in chunk order below.
+                let mut gv = vec![0f32; n * c];
+                let (mut buf, mut xhat) = (vec![0f32; c], vec![0f32; c]);
+                for (i, o) in chunks[p].nodes.clone().zip(out) {
+                    for r in edges.offsets[i]..edges.offsets[i + 1] {
+                        dx(r, &mut buf, &mut xhat);
+                        let j = edges.src[r] as usize;
+                        o.iter_mut().zip(&buf).for_each(|(o, g)| *o += g);
+                        gv[j * c..(j + 1) * c]
+                            .iter_mut()
+                            .zip(&buf)
+                            .for_each(|(o, g)| *o += g);
                     }
-                    gv
-                })
-                .collect::<Vec<_>>()
+                }
+                gv
+            });
+            let gv = gv
                 .into_iter()
                 .reduce(add_into)
                 .unwrap_or_else(|| vec![0f32; n * c]);

@@ -16,6 +16,7 @@ pub mod message_passing;
 pub mod mp_vin;
 pub mod planner;
 pub mod preset;
+pub mod product;
 pub mod run;
 pub mod sym_mp_vin;
 pub mod sym_vin;

@@ -80,10 +80,11 @@ pub(crate) fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
 /// The initial value of every bias (SPEC §6).
 pub(crate) const BIAS_INIT: f32 = 0.01;
 
-/// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]`.
+/// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]` (fast form only,
+/// by [`crate::product::matmul`]).
 fn rows_matmul(x: Tensor<2>, w: &Tensor<2>, rows: std::ops::Range<usize>) -> Tensor<2> {
     let d_out = w.dims()[1];
-    x.matmul(w.clone().slice([rows, 0..d_out]))
+    crate::product::matmul(x, w.clone().slice([rows, 0..d_out]))
 }
 
 impl Mlp {
@@ -103,7 +104,16 @@ pub type Affine = (Tensor<2>, Option<Tensor<1>>);
 
 /// `x W + b`.
 pub fn apply_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
-    let y = x.matmul(w.clone());
+    add_bias(x.matmul(w.clone()), b)
+}
+
+/// `x W + b` by [`crate::product::matmul`]: the fast form's products (the per-edge reference
+/// keeps burn's matmul, so the tests comparing the two also check the product).
+fn fast_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
+    add_bias(crate::product::matmul(x, w.clone()), b)
+}
+
+fn add_bias(y: Tensor<2>, b: &Option<Tensor<1>>) -> Tensor<2> {
     match b {
         Some(b) => y + b.clone().unsqueeze_dim(0),
         None => y,
@@ -188,8 +198,8 @@ impl EdgeMlp for Mlp {
 
 impl Mlp {
     /// [`EdgeMlp::middle`] on `u_i + v_j` per edge, optionally summed per node: two fused
-    /// normalise-and-ReLU kernels around the hidden layer's product (its bias goes into the
-    /// second kernel's input).
+    /// normalise-and-ReLU kernels around the hidden layer's product ([`crate::product`]; its
+    /// bias goes into the second kernel's input).
     fn fused_middle(
         &self,
         batch: &GraphBatch,
@@ -201,7 +211,7 @@ impl Mlp {
         let relu = Activation::Relu;
         let n1 = self.n1.normalisation(step);
         let h = n1.apply(NormInput::Edges { u, v, batch }, relu, None);
-        let x = h.matmul(self.l2.weight.val());
+        let x = crate::product::matmul(h, self.l2.weight.val());
         let bias = self.l2.bias.as_ref().map(|b| b.val());
         let sum_into = summed.then_some(batch);
         let n2 = self.n2.normalisation(step);
@@ -323,10 +333,11 @@ impl<M: EdgeMlp> MessagePassing<M> {
         let messages = match self.aggregation {
             Aggregation::Max => {
                 let h = self.psi.middle_edges(batch, u, v, step); // [E, hidden]
-                batch.segment_max(apply_affine(h, &(w_last, b_last)))
+                batch.segment_max(fast_affine(h, &(w_last, b_last)))
             }
             Aggregation::Sum | Aggregation::Mean => {
-                let mut m = self.psi.middle_summed(batch, u, v, step).matmul(w_last);
+                let summed = self.psi.middle_summed(batch, u, v, step);
+                let mut m = crate::product::matmul(summed, w_last);
                 if let Some(bias) = b_last {
                     m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
                 }
@@ -344,7 +355,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             Some(b) => pre + b.unsqueeze_dim(0),
             None => pre,
         };
-        apply_affine(self.phi.middle(pre, step), &self.phi.last())
+        fast_affine(self.phi.middle(pre, step), &self.phi.last())
     }
 
     /// The plain per-edge form: the oracle for [`MessagePassing::forward`].

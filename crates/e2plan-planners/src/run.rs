@@ -195,7 +195,8 @@ impl Run {
             "e2plan_version": env!("CARGO_PKG_VERSION"),
             "burn_version": "0.22.1",
             "backend": config.backend.describe(),
-            "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            // The pool the CPU backend computes on (RAYON_NUM_THREADS), not the machine's cores.
+            "threads": rayon::current_num_threads(),
         });
         write_json(&dir.join("run.json"), &run_json)?;
         write_atomically(&dir.join("metrics.csv"), |w| {
