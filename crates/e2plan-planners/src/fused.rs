@@ -119,9 +119,9 @@ fn exp_non_positive(x: f32) -> f32 {
 /// edges as one run `offsets[i]..offsets[i + 1]`.
 #[derive(Debug)]
 pub struct EdgeIndex {
-    src: Vec<u32>,
-    dst: Vec<u32>,
-    offsets: Vec<usize>,
+    pub(crate) src: Vec<u32>,
+    pub(crate) dst: Vec<u32>,
+    pub(crate) offsets: Vec<usize>,
 }
 
 impl EdgeIndex {
@@ -149,11 +149,11 @@ impl EdgeIndex {
         }
     }
 
-    fn num_nodes(&self) -> usize {
+    pub(crate) fn num_nodes(&self) -> usize {
         self.offsets.len() - 1
     }
 
-    fn num_edges(&self) -> usize {
+    pub(crate) fn num_edges(&self) -> usize {
         self.dst.len()
     }
 }
@@ -542,9 +542,9 @@ fn rows_of<'a>(spec: &'a Spec, a: &'a [f32], b: Option<&'a [f32]>) -> Rows<'a> {
 }
 
 /// A piece of the rows for one task; with edges, whole nodes' runs (`nodes`).
-struct Chunk {
-    rows: Range<usize>,
-    nodes: Range<usize>,
+pub(crate) struct Chunk {
+    pub(crate) rows: Range<usize>,
+    pub(crate) nodes: Range<usize>,
 }
 
 /// At most this many chunks, of at least [`MIN_CHUNK_ROWS`] rows: a function of the sizes
@@ -564,27 +564,32 @@ fn chunks(spec: &Spec) -> Vec<Chunk> {
             })
             .filter(|c| !c.rows.is_empty())
             .collect(),
-        Some(e) => {
-            let n = e.num_nodes();
-            let mut out = Vec::new();
-            let mut start = 0;
-            for p in 1..=pieces {
-                let end = if p == pieces {
-                    n
-                } else {
-                    e.offsets.partition_point(|&o| o < p * rows / pieces).min(n)
-                };
-                if end > start {
-                    out.push(Chunk {
-                        rows: e.offsets[start]..e.offsets[end],
-                        nodes: start..end,
-                    });
-                    start = end;
-                }
-            }
-            out
+        Some(e) => edge_chunks(e),
+    }
+}
+
+/// The edges in at most [`MAX_CHUNKS`] pieces of whole nodes' runs, of about equal numbers
+/// of edges (the rule of [`chunks`]).
+pub(crate) fn edge_chunks(e: &EdgeIndex) -> Vec<Chunk> {
+    let (n, rows) = (e.num_nodes(), e.num_edges());
+    let pieces = (rows / MIN_CHUNK_ROWS).clamp(1, MAX_CHUNKS);
+    let mut out = Vec::new();
+    let mut start = 0;
+    for p in 1..=pieces {
+        let end = if p == pieces {
+            n
+        } else {
+            e.offsets.partition_point(|&o| o < p * rows / pieces).min(n)
+        };
+        if end > start {
+            out.push(Chunk {
+                rows: e.offsets[start]..e.offsets[end],
+                nodes: start..end,
+            });
+            start = end;
         }
     }
+    out
 }
 
 /// Per-channel sums over all rows, in f64: `add(row, scratch, acc)` adds one row's terms.
@@ -616,7 +621,7 @@ fn channel_sums<S>(
 
 /// `a += b`, element-wise (partial results are combined in chunk order, never in the order
 /// rayon's threads finish).
-fn add_into<T: Copy + std::ops::AddAssign>(mut a: Vec<T>, b: Vec<T>) -> Vec<T> {
+pub(crate) fn add_into<T: Copy + std::ops::AddAssign>(mut a: Vec<T>, b: Vec<T>) -> Vec<T> {
     a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
     a
 }
@@ -629,7 +634,7 @@ fn field_means(sums: &[f64], field_dim: usize, count: f64) -> Vec<f64> {
 }
 
 /// The rows of one piece of a buffer under construction, each zeroed as it is handed out.
-struct ZeroedRows<'a> {
+pub(crate) struct ZeroedRows<'a> {
     rest: &'a mut [MaybeUninit<f32>],
     width: usize,
 }
@@ -656,7 +661,7 @@ impl<'a> Iterator for ZeroedRows<'a> {
 /// order. Unlike `vec![0.0; n]` and a split, nothing is zeroed serially before the parallel
 /// work: each row is zeroed by the task that writes it, while it is in that core's cache (the
 /// serial zero-fill of the kernels' 50 MB edge buffers was a visible share of a step).
-fn par_rows<T: Send>(
+pub(crate) fn par_rows<T: Send>(
     width: usize,
     lengths: impl Iterator<Item = usize>,
     fill: impl Fn(usize, &mut ZeroedRows<'_>) -> T + Sync,

@@ -13,13 +13,13 @@
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::Initializer;
-use burn::tensor::activation::leaky_relu;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::GraphBatch;
 use crate::message_passing::BIAS_INIT;
 use crate::mp_vin::PolicyHead;
+use crate::propagate::{attention, weighted_sum};
 use crate::value_iteration::{PlannerOutput, value_iteration};
 
 /// Which convolution the layers use.
@@ -116,9 +116,7 @@ impl GcnConv {
     /// `[nodes, d_in] → [nodes, d_out]`.
     pub fn forward(&self, batch: &GraphBatch, x: Tensor<2>) -> Tensor<2> {
         let w = self.weight.val();
-        let propagate = |x: Tensor<2>| {
-            batch.scatter_sum(x.select(0, batch.src.clone()) * batch.gcn_norm.clone())
-        };
+        let propagate = |x: Tensor<2>| weighted_sum(batch, x, batch.gcn_norm.clone());
         propagate_narrower(x, w, propagate) + self.bias.val().unsqueeze_dim(0)
     }
 }
@@ -140,16 +138,10 @@ impl GatConv {
         // a·(x W) = x (W a): the attention logits need only node-level products.
         let a_src = x.clone().matmul(w.clone().matmul(self.att_src.val())); // [N, 1]
         let a_dst = x.clone().matmul(w.clone().matmul(self.att_dst.val()));
-        let e = leaky_relu(
-            a_src.select(0, batch.src.clone()) + a_dst.select(0, batch.dst.clone()),
-            0.2,
-        ); // [E, 1]
-        // Softmax over each node's incoming edges, shifted by the (constant) per-node max.
-        let shift = batch.segment_max(e.clone()).detach();
-        let ex = (e - shift.select(0, batch.dst.clone())).exp();
-        let alpha = ex.clone() / batch.scatter_sum(ex).select(0, batch.dst.clone());
+        // Softmax over each node's incoming edges of LeakyReLU_0.2(a_src,j + a_dst,i): [E, 1].
+        let alpha = attention(batch, a_src, a_dst, 0.2);
         // Σ_j α_ij (x_j W) = (Σ_j α_ij x_j) W.
-        let propagate = |t: Tensor<2>| batch.scatter_sum(t.select(0, batch.src.clone()) * alpha);
+        let propagate = |t: Tensor<2>| weighted_sum(batch, t, alpha);
         propagate_narrower(x, w, propagate) + self.bias.val().unsqueeze_dim(0)
     }
 }

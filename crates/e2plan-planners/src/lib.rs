@@ -17,6 +17,7 @@ pub mod mp_vin;
 pub mod planner;
 pub mod preset;
 pub mod product;
+pub mod propagate;
 pub mod run;
 pub mod sym_mp_vin;
 pub mod sym_vin;

@@ -207,3 +207,85 @@ fn fused_kernel_without_autodiff_equals_composed_operations() {
         assert!(err < 1e-5, "summed={summed}: {err}");
     }
 }
+
+/// GCN's and GAT's propagation kernel against its composition from burn operations: the
+/// output and the gradients of both inputs, with autodiff, and the output without.
+#[test]
+fn weighted_neighbour_sum_equals_composed_operations_with_gradients() {
+    use e2plan_planners::propagate::{composed, weighted_sum};
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(5);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let (n, e) = (batch.num_nodes(), batch.num_edges());
+    for c in [1, 4, 9] {
+        let x = Tensor::<2>::random([n, c], Distribution::Normal(0.3, 1.0), &device).require_grad();
+        let w = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let g = Tensor::<2>::random([n, c], Distribution::Normal(0.0, 1.0), &device);
+        let run = |f: &dyn Fn() -> Tensor<2>| {
+            let y = f();
+            let grads = (y.clone() * g.clone()).sum().backward();
+            let gx = values(x.grad(&grads).expect("dx"));
+            let gw = values(w.grad(&grads).expect("dw"));
+            (values(y), gx, gw)
+        };
+        let fast = run(&|| weighted_sum(&batch, x.clone(), w.clone()));
+        let slow = run(&|| composed(&batch, x.clone(), w.clone()));
+        assert!(rel(&fast.0, &slow.0) < 1e-6, "output, {c} channels");
+        assert!(rel(&fast.1, &slow.1) < 1e-6, "dx, {c} channels");
+        assert!(rel(&fast.2, &slow.2) < 1e-6, "dw, {c} channels");
+    }
+    let plain = Device::flex();
+    let batch = GraphBatch::new(&refs, &plain);
+    let x = Tensor::<2>::random([n, 3], Distribution::Normal(0.0, 1.0), &plain);
+    let w = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &plain);
+    let (fast, slow) = (
+        values(weighted_sum(&batch, x.clone(), w.clone())),
+        values(composed(&batch, x, w)),
+    );
+    assert!(rel(&fast, &slow) < 1e-6, "without autodiff");
+}
+
+/// GAT's attention weights against their composition from burn operations: the weights and
+/// the gradients of both logits, with autodiff, and the weights without.
+#[test]
+fn attention_weights_equal_composed_operations_with_gradients() {
+    use e2plan_planners::propagate::{attention, attention_composed};
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(6);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let (n, e) = (batch.num_nodes(), batch.num_edges());
+    // (Not slope 1: a_dst is then a constant shift of each node's softmax, and its exact
+    // gradient 0 leaves only round-off to compare.)
+    for slope in [0.2, 0.5] {
+        let s = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &device).require_grad();
+        let d = Tensor::<2>::random([n, 1], Distribution::Normal(0.5, 2.0), &device).require_grad();
+        let g = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &device);
+        let run = |f: &dyn Fn() -> Tensor<2>| {
+            let y = f();
+            let grads = (y.clone() * g.clone()).sum().backward();
+            let gs = values(s.grad(&grads).expect("d a_src"));
+            let gd = values(d.grad(&grads).expect("d a_dst"));
+            (values(y), gs, gd)
+        };
+        let fast = run(&|| attention(&batch, s.clone(), d.clone(), slope));
+        let slow = run(&|| attention_composed(&batch, s.clone(), d.clone(), slope));
+        assert!(rel(&fast.0, &slow.0) < 1e-5, "weights, slope {slope}");
+        assert!(rel(&fast.1, &slow.1) < 1e-4, "d a_src, slope {slope}");
+        assert!(rel(&fast.2, &slow.2) < 1e-4, "d a_dst, slope {slope}");
+    }
+    let plain = Device::flex();
+    let batch = GraphBatch::new(&refs, &plain);
+    let s = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &plain);
+    let d = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &plain);
+    let (fast, slow) = (
+        values(attention(&batch, s.clone(), d.clone(), 0.2)),
+        values(attention_composed(&batch, s, d, 0.2)),
+    );
+    assert!(rel(&fast, &slow) < 1e-5, "without autodiff");
+}
