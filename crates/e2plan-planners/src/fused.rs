@@ -40,7 +40,7 @@ use rayon::prelude::*;
 
 use crate::batch::GraphBatch;
 
-type AdTensor = <Autodiff<Flex> as BackendTypes>::FloatTensorPrimitive;
+pub(crate) type AdTensor = <Autodiff<Flex> as BackendTypes>::FloatTensorPrimitive;
 
 /// The pointwise nonlinearity after the normalisation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -918,6 +918,25 @@ fn backward_with<A: Pointwise>(
 }
 
 /// The kernel on `Autodiff<Flex>`, with its hand-written backward.
+/// Records a kernel's output `y` on burn's autodiff graph, with `op` as its backward and
+/// `state` kept for it when any of `inputs` is tracked: the one way the kernels of this crate
+/// ([`norm_act`], [`crate::product`], [`crate::propagate`]) register themselves.
+pub(crate) fn record<O: Backward<Flex, N>, const N: usize>(
+    op: O,
+    inputs: [&AdTensor; N],
+    state: O::State,
+    y: FlexTensor,
+) -> AdTensor {
+    let prep = op
+        .prepare::<NoCheckpointing>(inputs.map(|t| t.node()))
+        .compute_bound()
+        .stateful();
+    match prep {
+        OpsKind::Tracked(prep) => prep.finish(state, y),
+        OpsKind::UnTracked(prep) => prep.finish(y),
+    }
+}
+
 mod autodiff {
     use super::*;
 
@@ -993,24 +1012,15 @@ mod autodiff {
         let (a_shape, b_shape) = (dims(a.primitive()), dims(b.primitive()));
         let (out, norm) = forward(&spec, values(&a_host), b_host.as_ref().map(values));
         let stats = norm.batch_stats(&device);
-        let prep = NormActBackward
-            .prepare::<NoCheckpointing>([a.node(), b.node(), gamma.node(), beta.node()])
-            .compute_bound()
-            .stateful();
-        let out = match prep {
-            OpsKind::Tracked(prep) => prep.finish(
-                State {
-                    spec: Arc::new(spec),
-                    a: a_host,
-                    b: b_host,
-                    norm: Arc::new(norm),
-                    a_shape,
-                    b_shape,
-                },
-                out,
-            ),
-            OpsKind::UnTracked(prep) => prep.finish(out),
+        let state = State {
+            spec: Arc::new(spec),
+            a: a_host,
+            b: b_host,
+            norm: Arc::new(norm),
+            a_shape,
+            b_shape,
         };
+        let out = record(NormActBackward, [&a, &b, &gamma, &beta], state, out);
         (Tensor::from_primitive::<Autodiff<Flex>>(out), stats)
     }
 

@@ -20,16 +20,13 @@
 //! product and its gradients too.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
-use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, BackendTypes, Flex};
+use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 
-use crate::fused::{contiguous, flex_tensor, values};
-
-type AdTensor = <Autodiff<Flex> as BackendTypes>::FloatTensorPrimitive;
+use crate::fused::{AdTensor, contiguous, flex_tensor, record, values};
 
 /// `x · w` for `x: [m, k]`, `w: [k, n]`.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
@@ -178,21 +175,12 @@ fn tracked(x: AdTensor, w: AdTensor, dims: [usize; 3]) -> AdTensor {
         ),
         [m, n],
     );
-    let prep = MatmulBackward
-        .prepare::<NoCheckpointing>([x.node(), w.node()])
-        .compute_bound()
-        .stateful();
-    match prep {
-        OpsKind::Tracked(prep) => prep.finish(
-            State {
-                x: x_host,
-                w: w_host,
-                dims,
-            },
-            y,
-        ),
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    }
+    let state = State {
+        x: x_host,
+        w: w_host,
+        dims,
+    };
+    record(MatmulBackward, [&x, &w], state, y)
 }
 
 #[cfg(test)]

@@ -27,17 +27,16 @@
 use std::sync::Arc;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
-use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, BackendTypes, Flex};
+use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 
 use crate::batch::GraphBatch;
-use crate::fused::{EdgeIndex, add_into, contiguous, edge_chunks, flex_tensor, par_rows, values};
-
-type AdTensor = <Autodiff<Flex> as BackendTypes>::FloatTensorPrimitive;
+use crate::fused::{
+    AdTensor, EdgeIndex, add_into, contiguous, edge_chunks, flex_tensor, par_rows, record, values,
+};
 
 /// `Σ_{j → i} w_ji x_j` per node: `x` `[num_nodes, C]`, `w` `[num_edges, 1]` in the batch's
 /// edge order; returns `[num_nodes, C]`.
@@ -264,23 +263,14 @@ fn attention_tracked(
     let d_host = contiguous(a_dst.primitive().clone());
     let alpha = attention_forward(&edges, slope, values(&s_host), values(&d_host));
     let y = flex_tensor(alpha.clone(), [edges.num_edges(), 1]);
-    let prep = AttentionBackward
-        .prepare::<NoCheckpointing>([a_src.node(), a_dst.node()])
-        .compute_bound()
-        .stateful();
-    match prep {
-        OpsKind::Tracked(prep) => prep.finish(
-            AttentionState {
-                edges,
-                slope,
-                a_src: s_host,
-                a_dst: d_host,
-                alpha,
-            },
-            y,
-        ),
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    }
+    let state = AttentionState {
+        edges,
+        slope,
+        a_src: s_host,
+        a_dst: d_host,
+        alpha,
+    };
+    record(AttentionBackward, [&a_src, &a_dst], state, y)
 }
 
 #[derive(Debug)]
@@ -317,20 +307,11 @@ fn tracked(edges: Arc<EdgeIndex>, c: usize, x: AdTensor, w: AdTensor) -> AdTenso
     let w_host = contiguous(w.primitive().clone());
     let n = edges.num_nodes();
     let y = flex_tensor(forward(&edges, c, values(&x_host), values(&w_host)), [n, c]);
-    let prep = WeightedSumBackward
-        .prepare::<NoCheckpointing>([x.node(), w.node()])
-        .compute_bound()
-        .stateful();
-    match prep {
-        OpsKind::Tracked(prep) => prep.finish(
-            State {
-                edges,
-                channels: c,
-                x: x_host,
-                w: w_host,
-            },
-            y,
-        ),
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    }
+    let state = State {
+        edges,
+        channels: c,
+        x: x_host,
+        w: w_host,
+    };
+    record(WeightedSumBackward, [&x, &w], state, y)
 }
