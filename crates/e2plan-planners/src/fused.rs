@@ -937,6 +937,32 @@ pub(crate) fn record<O: Backward<Flex, N>, const N: usize>(
     }
 }
 
+/// A two-input kernel on the backend both inputs live on: `tracked` when both are autodiff
+/// burn-flex tensors, `plain` (given contiguous inputs) when both are plain burn-flex, and
+/// otherwise `composed`, the same function from burn operations.
+pub(crate) fn dispatch2(
+    a: Tensor<2>,
+    b: Tensor<2>,
+    tracked: impl FnOnce(AdTensor, AdTensor) -> AdTensor,
+    plain: impl FnOnce(&[f32], &[f32]) -> FlexTensor,
+    composed: impl FnOnce(Tensor<2>, Tensor<2>) -> Tensor<2>,
+) -> Tensor<2> {
+    if let (Ok(x), Ok(y)) = (
+        a.clone().try_into_primitive::<Autodiff<Flex>>(),
+        b.clone().try_into_primitive::<Autodiff<Flex>>(),
+    ) {
+        return Tensor::from_primitive::<Autodiff<Flex>>(tracked(x, y));
+    }
+    if let (Ok(x), Ok(y)) = (
+        a.clone().try_into_primitive::<Flex>(),
+        b.clone().try_into_primitive::<Flex>(),
+    ) {
+        let (x, y) = (contiguous(x), contiguous(y));
+        return Tensor::from_primitive::<Flex>(plain(values(&x), values(&y)));
+    }
+    composed(a, b)
+}
+
 mod autodiff {
     use super::*;
 

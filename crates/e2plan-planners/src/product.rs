@@ -19,35 +19,27 @@
 //! passing never uses it, so the tests comparing the fast form with the reference check this
 //! product and its gradients too.
 
+use burn::backend::Flex;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 
-use crate::fused::{AdTensor, contiguous, flex_tensor, record, values};
+use crate::fused::{AdTensor, contiguous, dispatch2, flex_tensor, record, values};
 
 /// `x · w` for `x: [m, k]`, `w: [k, n]`.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
     let [m, k] = x.dims();
     let [k_w, n] = w.dims();
     assert_eq!(k, k_w, "matmul: [{m}, {k}] · [{k_w}, {n}]");
-    if let (Ok(a), Ok(b)) = (
-        x.clone().try_into_primitive::<Autodiff<Flex>>(),
-        w.clone().try_into_primitive::<Autodiff<Flex>>(),
-    ) {
-        return Tensor::from_primitive::<Autodiff<Flex>>(tracked(a, b, [m, k, n]));
-    }
-    if let (Ok(a), Ok(b)) = (
-        x.clone().try_into_primitive::<Flex>(),
-        w.clone().try_into_primitive::<Flex>(),
-    ) {
-        let (a, b) = (contiguous(a), contiguous(b));
-        let y = product([m, k, n], values(&a), Read::Plain, values(&b), Read::Plain);
-        return Tensor::from_primitive::<Flex>(flex_tensor(y, [m, n]));
-    }
-    x.matmul(w)
+    dispatch2(
+        x,
+        w,
+        |a, b| tracked(a, b, [m, k, n]),
+        |a, b| flex_tensor(product([m, k, n], a, Read::Plain, b, Read::Plain), [m, n]),
+        |x, w| x.matmul(w),
+    )
 }
 
 /// How a row-major operand is read.

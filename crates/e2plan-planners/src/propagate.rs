@@ -26,16 +26,17 @@
 
 use std::sync::Arc;
 
+use burn::backend::Flex;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 
 use crate::batch::GraphBatch;
 use crate::fused::{
-    AdTensor, EdgeIndex, add_into, contiguous, edge_chunks, flex_tensor, par_rows, record, values,
+    AdTensor, EdgeIndex, add_into, contiguous, dispatch2, edge_chunks, flex_tensor, par_rows,
+    record, values,
 };
 
 /// `Σ_{j → i} w_ji x_j` per node: `x` `[num_nodes, C]`, `w` `[num_edges, 1]` in the batch's
@@ -44,22 +45,14 @@ pub fn weighted_sum(batch: &GraphBatch, x: Tensor<2>, w: Tensor<2>) -> Tensor<2>
     let [n, c] = x.dims();
     assert_eq!(n, batch.num_nodes(), "one row of x per node");
     assert_eq!(w.dims(), [batch.num_edges(), 1], "one weight per edge");
-    let edges = Arc::clone(&batch.edges);
-    if let (Ok(a), Ok(b)) = (
-        x.clone().try_into_primitive::<Autodiff<Flex>>(),
-        w.clone().try_into_primitive::<Autodiff<Flex>>(),
-    ) {
-        return Tensor::from_primitive::<Autodiff<Flex>>(tracked(edges, c, a, b));
-    }
-    if let (Ok(a), Ok(b)) = (
-        x.clone().try_into_primitive::<Flex>(),
-        w.clone().try_into_primitive::<Flex>(),
-    ) {
-        let (a, b) = (contiguous(a), contiguous(b));
-        let y = forward(&edges, c, values(&a), values(&b));
-        return Tensor::from_primitive::<Flex>(flex_tensor(y, [n, c]));
-    }
-    composed(batch, x, w)
+    let edges = &batch.edges;
+    dispatch2(
+        x,
+        w,
+        |a, b| tracked(Arc::clone(edges), c, a, b),
+        |a, b| flex_tensor(forward(edges, c, a, b), [n, c]),
+        |x, w| composed(batch, x, w),
+    )
 }
 
 /// [`weighted_sum`] from burn operations.
@@ -122,22 +115,19 @@ pub fn attention(batch: &GraphBatch, a_src: Tensor<2>, a_dst: Tensor<2>, slope: 
     let n = batch.num_nodes();
     assert_eq!(a_src.dims(), [n, 1], "one source logit per node");
     assert_eq!(a_dst.dims(), [n, 1], "one destination logit per node");
-    let edges = Arc::clone(&batch.edges);
-    if let (Ok(a), Ok(b)) = (
-        a_src.clone().try_into_primitive::<Autodiff<Flex>>(),
-        a_dst.clone().try_into_primitive::<Autodiff<Flex>>(),
-    ) {
-        return Tensor::from_primitive::<Autodiff<Flex>>(attention_tracked(edges, slope, a, b));
-    }
-    if let (Ok(a), Ok(b)) = (
-        a_src.clone().try_into_primitive::<Flex>(),
-        a_dst.clone().try_into_primitive::<Flex>(),
-    ) {
-        let (a, b) = (contiguous(a), contiguous(b));
-        let alpha = attention_forward(&edges, slope, values(&a), values(&b));
-        return Tensor::from_primitive::<Flex>(flex_tensor(alpha, [edges.num_edges(), 1]));
-    }
-    attention_composed(batch, a_src, a_dst, slope)
+    let edges = &batch.edges;
+    dispatch2(
+        a_src,
+        a_dst,
+        |a, b| attention_tracked(Arc::clone(edges), slope, a, b),
+        |a, b| {
+            flex_tensor(
+                attention_forward(edges, slope, a, b),
+                [edges.num_edges(), 1],
+            )
+        },
+        |a, b| attention_composed(batch, a, b, slope),
+    )
 }
 
 /// [`attention`] from burn operations (the softmax shifted by each node's largest logit).
