@@ -1,10 +1,10 @@
-//! `e2plan`: the command-line program. A thin shell over the library crates: it parses
-//! flags, shows progress, prints text or JSON, and turns every error into one clear line.
+//! `e2plan`: the command-line program. A thin shell over the library crates: `main` parses
+//! the flags and dispatches to one file per command under `commands/`; every error becomes
+//! one clear line and a non-zero exit.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Parser, Subcommand};
+use clap::{Parser, Subcommand};
 
 /// `println!` for command output: a closed pipe (`e2plan inspect F | head`) ends the program
 /// quietly instead of panicking.
@@ -18,6 +18,15 @@ macro_rules! say_raw {
     ($($t:tt)*) => { $crate::emit(format_args!($($t)*)) };
 }
 
+mod alloc;
+mod commands;
+mod files;
+mod plot;
+
+use commands::{
+    bench, check, demo, eval, export_graph, generate, import, inspect, plan, render, train,
+};
+
 /// Writes to standard output; exits 0 on a broken pipe.
 pub fn emit(args: std::fmt::Arguments) {
     use std::io::Write;
@@ -27,63 +36,6 @@ pub fn emit(args: std::fmt::Arguments) {
         std::process::exit(0);
     }
 }
-
-#[cfg(not(target_env = "msvc"))]
-#[global_allocator]
-static ALLOCATOR: ReusingAllocator = ReusingAllocator;
-
-/// jemalloc, except that zeroed allocations are zeroed by `memset`. jemalloc zeroes a recycled
-/// large block by handing its pages back to the OS (`MADV_DONTNEED`), so every `zeros` tensor
-/// of a training step page-faults through fresh memory; a `memset` of the already-mapped pages
-/// is several times cheaper.
-#[cfg(not(target_env = "msvc"))]
-struct ReusingAllocator;
-
-#[cfg(not(target_env = "msvc"))]
-unsafe impl std::alloc::GlobalAlloc for ReusingAllocator {
-    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
-        // SAFETY: forwarded unchanged; the caller upholds `GlobalAlloc::alloc`'s contract.
-        unsafe { tikv_jemallocator::Jemalloc.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
-        // SAFETY: as `alloc`; a non-null result points to `layout.size()` writable bytes.
-        unsafe {
-            let p = tikv_jemallocator::Jemalloc.alloc(layout);
-            if !p.is_null() {
-                std::ptr::write_bytes(p, 0, layout.size());
-            }
-            p
-        }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
-        // SAFETY: `ptr` came from this allocator, i.e. from jemalloc, with this layout.
-        unsafe { tikv_jemallocator::Jemalloc.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, size: usize) -> *mut u8 {
-        // SAFETY: as `dealloc`; the caller upholds `GlobalAlloc::realloc`'s contract.
-        unsafe { tikv_jemallocator::Jemalloc.realloc(ptr, layout, size) }
-    }
-}
-
-/// jemalloc's options: serve the large (≈ 50 MB) training activations from the normal arenas
-/// and keep freed pages mapped for the next step. jemalloc's defaults hand allocations over
-/// 8 MB to an arena that returns them to the OS at once, so every step page-faults through
-/// gigabytes of fresh memory (measured: 3–4× slower element-wise ops).
-#[cfg(not(target_env = "msvc"))]
-#[allow(non_upper_case_globals)]
-#[unsafe(export_name = "_rjem_malloc_conf")]
-pub static malloc_conf: &[u8; 57] = b"oversize_threshold:0,dirty_decay_ms:-1,muzzy_decay_ms:-1\0";
-
-mod bench;
-mod check;
-mod demo;
-mod generate;
-mod inspect;
-mod render;
-mod train;
 
 /// Learned, symmetry-aware path planning on geometric graphs (MP-VIN and baselines).
 #[derive(Parser)]
@@ -104,16 +56,17 @@ enum Command {
     /// Print counts, shapes, metadata, reachability and the expert's own rollout success.
     Inspect(inspect::InspectArgs),
     /// Print one graph of a dataset as JSON (positions, edges, goal, obstacles, labels).
-    ExportGraph(Pick),
+    ExportGraph(files::Pick),
     /// Draw one maze or graph with obstacles, goal and the expert's action arrows.
     Render(render::RenderArgs),
     /// Train a planner by imitation of the expert (checkpoints, metrics.csv, curves.png).
     Train(train::TrainArgs),
     /// Score trained runs with the rollout metric (mean ± std over several runs).
-    Eval(train::EvalArgs),
+    Eval(eval::EvalArgs),
     /// Run a trained planner on a JSON graph: actions and values per node.
-    Plan(train::PlanArgs),
-    /// Generate small datasets of every kind, score the expert, and draw and export examples.
+    Plan(plan::PlanArgs),
+    /// The main job, in a few minutes: datasets, the expert's ceiling, and a symmetric
+    /// planner trained beside the baselines, with a picture of what it learned.
     Demo(demo::DemoArgs),
     /// Time training steps and inference per model (medians), and MP-VIN's fast message
     /// passing against its per-edge reference.
@@ -126,20 +79,7 @@ enum Command {
 #[derive(Subcommand)]
 enum Import {
     /// A GPPN maze file (9 or 12 positional arrays, `np.savez` layout).
-    Gppn(generate::GppnArgs),
-}
-
-/// Selects one graph of a dataset.
-#[derive(Args)]
-struct Pick {
-    /// The dataset file.
-    file: PathBuf,
-    /// train, val or test.
-    #[arg(long, default_value = "test")]
-    split: String,
-    /// Index of the graph within the split.
-    #[arg(long, default_value_t = 0)]
-    index: usize,
+    Gppn(import::GppnArgs),
 }
 
 /// An error for the user: one line, already saying what was expected and found.
@@ -153,13 +93,6 @@ impl<E: std::fmt::Display> From<E> for CliError {
 
 /// The result of a command.
 pub type CliResult<T = ()> = Result<T, CliError>;
-
-fn export_graph(pick: &Pick) -> CliResult {
-    let picked = inspect::pick(pick)?;
-    let json = e2plan_worlds::GraphJson::from_sample(picked.sample());
-    say!("{}", serde_json::to_string(&json)?);
-    Ok(())
-}
 
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -185,13 +118,13 @@ fn main() -> ExitCode {
     };
     let result = match &cli.command {
         Command::Generate(world) => generate::run(world),
-        Command::Import(Import::Gppn(args)) => generate::import_gppn(args),
+        Command::Import(Import::Gppn(args)) => import::run(args),
         Command::Inspect(args) => inspect::run(args),
-        Command::ExportGraph(pick) => export_graph(pick),
+        Command::ExportGraph(pick) => export_graph::run(pick),
         Command::Render(args) => render::run(args),
         Command::Train(args) => train::run(args),
-        Command::Eval(args) => train::eval(args),
-        Command::Plan(args) => train::plan(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Plan(args) => plan::run(args),
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
         Command::CheckEquivariance(args) => check::run(args),

@@ -481,6 +481,8 @@ fn train_eval_plan_end_to_end() {
     let run_json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(f.file("run/run.json")).unwrap()).unwrap();
     assert_eq!(run_json["threads"], 1, "{run_json}");
+    // The burn version comes from the build (burn-store's, pinned with burn), not a literal.
+    assert_eq!(run_json["burn_version"], "0.22.1", "{run_json}");
 
     let v: serde_json::Value = serde_json::from_str(&ok(
         &[
@@ -672,7 +674,10 @@ fn every_baseline_trains_evaluates_and_plans() {
         serde_json::from_str(&std::fs::read_to_string(f.file("run7/config.json")).unwrap())
             .unwrap();
     assert_eq!(config["planner"]["policy"], "plain");
-    assert_eq!(config["variant"], "r2-C4-plain-policy");
+    // The variant is the planner's (config.json holds it once, in `planner`); run.json names it.
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run7/run.json")).unwrap()).unwrap();
+    assert_eq!(run_json["variant"], "r2-C4-plain-policy");
     // Only Sym-MP-VIN has the choice.
     fails(
         &[

@@ -3,8 +3,8 @@
 //! adapter is wgpu's default choice, `CUBECL_WGPU_DEFAULT_DEVICE` overrides it).
 //!
 //! The models are written once on burn's device-generic tensors, so the choice is only the
-//! device. The fused message-passing kernels of [`crate::fused`] are burn-flex code; on wgpu
-//! the same function runs as composed burn operations.
+//! device. The kernels of message passing are burn-flex code; on wgpu the same functions run
+//! as composed burn operations.
 
 use std::fmt;
 use std::str::FromStr;
@@ -12,11 +12,12 @@ use std::str::FromStr;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
-use crate::{Error, Result};
+use crate::Result;
 
 /// A compute backend.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Backend {
     /// burn-flex: pure-Rust CPU, every core through rayon.
     #[default]
@@ -37,18 +38,14 @@ impl Backend {
     /// The device for inference.
     ///
     /// # Errors
-    /// [`Error::Input`] for [`Backend::Wgpu`] in a build without the `wgpu` feature.
+    /// [`crate::Error::Unavailable`] for [`Backend::Wgpu`] in a build without the `wgpu` feature.
     pub fn device(self) -> Result<Device> {
         match self {
             Self::Cpu => Ok(Device::flex()),
             #[cfg(feature = "wgpu")]
             Self::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
             #[cfg(not(feature = "wgpu"))]
-            Self::Wgpu => Err(Error::Input(
-                "--device wgpu: this e2plan was built without GPU support; rebuild it with \
-                 `cargo build --release -p e2plan --features wgpu`"
-                    .into(),
-            )),
+            Self::Wgpu => Err(crate::Error::Unavailable { device: "wgpu" }),
         }
     }
 

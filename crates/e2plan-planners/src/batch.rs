@@ -1,12 +1,11 @@
-//! A batch of graphs as tensors: nodes of all graphs concatenated, edges re-indexed.
+//! A batch of graphs as tensors: nodes of all graphs concatenated, edges re-indexed, with the
+//! same edges as a host-side index ([`EdgeIndex`]) for the kernels.
 
 use std::sync::Arc;
 
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
 use e2plan_worlds::Sample;
 use serde::{Deserialize, Serialize};
-
-use crate::fused::EdgeIndex;
 
 /// Graphs stacked into one disconnected graph.
 ///
@@ -50,13 +49,14 @@ pub struct GraphBatch {
     pub max_degree: usize,
     /// GCN edge weights.
     pub gcn_norm: Tensor<2>,
-    /// The edges as host arrays (for the fused kernels of [`crate::fused`]).
+    /// The edges as host arrays (for the kernels).
     pub edges: Arc<EdgeIndex>,
 }
 
-/// How messages arriving at a node are combined (SPEC §5.2).
+/// How messages arriving at a node are combined (the paper sums; `docs/planners.md`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Aggregation {
     /// `Σ_j m_ij` (the paper's choice).
     #[default]
@@ -189,5 +189,50 @@ impl GraphBatch {
     /// Total edges.
     pub fn num_edges(&self) -> usize {
         self.src.dims()[0]
+    }
+}
+
+/// The edges of a batch as host arrays, sorted by destination, with each node's incoming
+/// edges as one run `offsets[i]..offsets[i + 1]`.
+#[derive(Debug)]
+pub struct EdgeIndex {
+    pub(crate) src: Vec<u32>,
+    pub(crate) dst: Vec<u32>,
+    pub(crate) offsets: Vec<usize>,
+}
+
+impl EdgeIndex {
+    /// The index of the edges `src[e] → dst[e]` of a batch of `num_nodes` nodes.
+    ///
+    /// # Panics
+    /// If `dst` is not sorted or an index is out of range (a [`GraphBatch`] builds its edges
+    /// node by node, so this is an internal invariant).
+    pub fn new(num_nodes: usize, src: &[i64], dst: &[i64]) -> Self {
+        assert!(
+            dst.windows(2).all(|w| w[0] <= w[1]),
+            "edges sorted by destination"
+        );
+        let in_range = |&i: &i64| (0..num_nodes as i64).contains(&i);
+        assert!(src.iter().all(in_range) && dst.iter().all(in_range));
+        let mut offsets = vec![0usize; num_nodes + 1];
+        for &d in dst {
+            offsets[d as usize + 1] += 1;
+        }
+        for i in 0..num_nodes {
+            offsets[i + 1] += offsets[i];
+        }
+        Self {
+            src: src.iter().map(|&j| j as u32).collect(),
+            dst: dst.iter().map(|&i| i as u32).collect(),
+            offsets,
+        }
+    }
+
+    pub(crate) fn num_nodes(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    pub(crate) fn num_edges(&self) -> usize {
+        self.dst.len()
     }
 }

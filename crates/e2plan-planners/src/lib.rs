@@ -1,63 +1,101 @@
-//! Differentiable value-iteration planners on graphs, on burn 0.22: MP-VIN (fast exact
-//! message passing, with a per-edge reference kept for the tests), GCN-VIN, GAT-VIN and VIN,
-//! all on one value-iteration loop; imitation training with the paper's recipe; run
-//! directories with checkpoints, metrics and resumption.
+//! Differentiable value-iteration planners on graphs, on burn 0.22: MP-VIN and its
+//! equivariant form Sym-MP-VIN (the paper's method), the baselines GCN-VIN, GAT-VIN, VIN and
+//! SymVIN, imitation training with the paper's recipe, run directories, inference, and the
+//! equivariance checker.
+//!
+//! The crate is layered; each layer uses only the ones below it:
+//!
+//! | layer | what it holds |
+//! |---|---|
+//! | [`check_equivariance`] | the checker: every group element applied to a graph, compared with the transformed output |
+//! | training | [`Trainer`], [`Preset`]s, [`Run`] directories (checkpoints, metrics, resumption) |
+//! | inference | [`plan`] one graph, [`predict`] action fields, [`score`] with the paper's metric |
+//! | planners | [`PlannerConfig`] → [`Planner`]: [`MpVin`], [`SymMpVin`], [`GnnVin`], [`Vin`], [`SymVin`] on [`value_iteration`] |
+//! | layers | [`MessagePassing`], [`GcnConv`] / [`GatConv`], [`EquivariantLinear`], [`EquivariantConv2d`], [`Lift`], [`FieldBatchNorm`] |
+//! | kernels (private) | fused normalise-and-activate, copy-free products, GCN/GAT propagation on burn-flex |
+//! | batch | [`GraphBatch`]: graphs stacked into one, with the edge index the kernels read |
+//!
+//! Train a small MP-VIN R² on generated graphs and plan on one of them:
+//!
+//! ```
+//! use e2plan_planners::burn::tensor::Device;
+//! use e2plan_planners::{
+//!     Model, ModelChoice, OptimizerSettings, PolicyHead, Preset, Trainer, plan, score,
+//! };
+//! use e2plan_worlds::{GraphWorldConfig, SplitSizes, generate};
+//!
+//! let world = GraphWorldConfig { nodes: 24, k: 5, extent: 6.0, ..Default::default() };
+//! let sizes = SplitSizes { train: 16, val: 0, test: 4 };
+//! let data = generate::graph_world(&world, sizes, 0, &|_| {})?;
+//!
+//! let mut config = Preset::Cpu.planner(&ModelChoice::new(Model::MpVin, PolicyHead::Continuous))?;
+//! config.set_k(4);
+//! let device = Device::flex().autodiff();
+//! device.seed(0);
+//! let settings = OptimizerSettings { batch_size: 8, ..Preset::Cpu.optimizer() };
+//! let mut trainer = Trainer::new(config.init(&device)?, settings, config.head());
+//! let loss = trainer.epoch(&data.train, 0, 1, &device);
+//! assert!(loss.is_finite());
+//!
+//! let report = score(&config, &trainer.model, &data.test, 0, &Device::flex())?;
+//! assert_eq!(report.graphs, 4);
+//! let answer = plan(&config, &trainer.model, &data.test[0], &Device::flex())?;
+//! assert_eq!(answer.values.len(), 24);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+#![warn(missing_docs)]
 
-/// The pinned deep-learning framework (burn 0.22.1), re-exported for the CLI.
+/// The pinned deep-learning framework (burn 0.22.1), re-exported for the CLI and for
+/// programs that embed a planner.
 pub use burn;
 
-pub mod backend;
-pub mod batch;
-pub mod equivariance;
-pub mod equivariant;
-pub mod fused;
-pub mod gnn;
-pub mod message_passing;
-pub mod mp_vin;
-pub mod planner;
-pub mod preset;
-pub mod product;
-pub mod propagate;
-pub mod run;
-pub mod sym_mp_vin;
-pub mod sym_vin;
-pub mod train;
-pub mod value_iteration;
-pub mod vin;
+mod backend;
+mod batch;
+mod check;
+mod error;
+mod inference;
+mod kernels;
+mod nn;
+mod planners;
+mod train;
 
 pub use backend::Backend;
-pub use batch::{Aggregation, GraphBatch};
-pub use gnn::{GnnKind, GnnVin, GnnVinConfig};
-pub use message_passing::{EdgeMlp, MessagePassing, MessagePassingConfig, PositionMode};
-pub use mp_vin::{MpVin, MpVinConfig, PolicyHead};
-pub use planner::{Planner, PlannerConfig};
-pub use sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
-pub use sym_vin::{SymVin, SymVinConfig};
-pub use value_iteration::{PlannerOutput, Stage, value_iteration, value_iteration_pooled};
-pub use vin::{Vin, VinConfig};
+pub use batch::{Aggregation, EdgeIndex, GraphBatch};
+pub use check::{
+    Check, CheckOptions, EquivarianceReport, Mode, Transform, calibrate_batch_norm,
+    check_equivariance,
+};
+pub use error::{Error, Result};
+pub use inference::{Plan, action_fields, plan, predict, score};
+pub use nn::{
+    Affine, AffineLayer, BatchNormed, DenseMlp, EdgeMlp, EluMlp, EquivariantBias,
+    EquivariantConv2d, EquivariantLinear, FieldBatchNorm, GatConv, GcnConv, GraphConv, Lift,
+    MessagePassing, MessagePassingConfig, Mlp, PositionMode, SymMlp, apply_affine,
+    calibration_batches, copy_batch_norm_statistics, max_over_copies, recalibrate_batch_norm,
+    regular_fields, sym_message_passing,
+};
+pub use planners::gnn_vin::{GnnKind, GnnVin, GnnVinConfig};
+pub use planners::mp_vin::{MpVin, MpVinConfig};
+pub use planners::sym_mp_vin::{
+    DenseSymMpVin, PolicyKind, PolicyLayer, SymMpVin, SymMpVinConfig, SymTypes,
+};
+pub use planners::sym_vin::{SymVin, SymVinConfig};
+pub use planners::value_iteration::{
+    PlannerOutput, Stage, value_iteration, value_iteration_pooled,
+};
+pub use planners::vin::{Vin, VinConfig};
+pub use planners::{Model, Planner, PlannerConfig, PolicyHead};
+pub use train::preset::{ModelChoice, Preset, Variant};
+pub use train::run::{
+    EpochMetrics, MetricsRow, Run, RunConfig, RunState, burn_version, load_weights, save_weights,
+};
+pub use train::{OptimizerSettings, StepTimes, Trainer, clip_global_norm, imitation_loss};
 
-/// Errors of training, checkpoints and runs: one line naming the file and what went wrong.
-#[derive(Debug, thiserror::Error)]
-pub enum Error {
-    /// A run directory, checkpoint or metrics file problem.
-    #[error("{0}")]
-    Run(String),
-    /// Data the planner cannot read.
-    #[error("{0}")]
-    Input(String),
-    /// Training produced a non-finite loss.
-    #[error(
-        "training diverged at epoch {epoch}, batch {batch}: the loss is {loss}; the last good checkpoint is kept"
-    )]
-    Diverged {
-        /// 1-based epoch.
-        epoch: u64,
-        /// 0-based batch.
-        batch: usize,
-        /// The loss value.
-        loss: f32,
-    },
+/// burn's random numbers come from one generator per device, shared by the unit tests of this
+/// crate, which run in parallel: each test that seeds it holds this lock from seeding to its
+/// end, so its random draws do not depend on how the others interleave.
+#[cfg(test)]
+pub(crate) fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
-
-/// Results of this crate.
-pub type Result<T, E = Error> = std::result::Result<T, E>;

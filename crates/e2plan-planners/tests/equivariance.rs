@@ -8,13 +8,10 @@ mod common;
 use burn::module::Module;
 use burn::tensor::activation::elu;
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
-use e2plan_planners::equivariance::{CheckOptions, Mode, Transform, check_equivariance};
-use e2plan_planners::equivariant::{EquivariantLinear, FieldBatchNorm, max_over_copies};
-use e2plan_planners::sym_mp_vin::{regular_fields, sym_message_passing};
-use e2plan_planners::train::{OptimizerSettings, Trainer};
 use e2plan_planners::{
-    Aggregation, GraphBatch, MpVinConfig, Planner, PlannerConfig, PolicyHead, PositionMode,
-    SymMpVinConfig,
+    Aggregation, CheckOptions, EquivariantLinear, FieldBatchNorm, GraphBatch, Mode, MpVinConfig,
+    OptimizerSettings, Planner, PlannerConfig, PolicyHead, PositionMode, SymMpVinConfig, Trainer,
+    Transform, check_equivariance, max_over_copies, regular_fields, sym_message_passing,
 };
 use e2plan_symmetry::{Element, Embedding, FieldType, Group, Representation};
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitSizes, generate};
@@ -498,7 +495,7 @@ fn paper_widths_follow_the_square_root_rule() {
     assert_eq!(
         [256, 150, 40].map(|w| regular_fields(w, d8)),
         [65, 38, 11],
-        "SPEC §5.3"
+        "int(w / √|G|) + 1 regular fields"
     );
     let config = SymMpVinConfig::new(d8, PositionMode::Relative, PolicyHead::Continuous);
     let t = config.types().unwrap();
@@ -514,7 +511,7 @@ fn paper_widths_follow_the_square_root_rule() {
 
 #[test]
 fn the_lift_is_exact_for_the_camera_rotations_only_and_needs_a_subgroup() {
-    use e2plan_planners::equivariant::Lift;
+    use e2plan_planners::Lift;
     use e2plan_symmetry::Embedding;
     let device = Device::flex();
     let _serial = common::serial();

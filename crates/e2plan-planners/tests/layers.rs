@@ -3,7 +3,7 @@
 mod common;
 
 use burn::tensor::{Device, Distribution, Tensor};
-use e2plan_planners::{Aggregation, GraphBatch};
+use e2plan_planners::{Aggregation, GraphBatch, Model};
 use e2plan_worlds::{Graph, GraphWorldConfig, Sample, SplitName, generate};
 
 fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -112,7 +112,7 @@ fn dot_rows(x: &[f32], w: &[Vec<f32>], col: usize) -> f32 {
 
 #[test]
 fn gcn_and_gat_layers_match_their_formulas() {
-    use e2plan_planners::gnn::{GatConv, GcnConv};
+    use e2plan_planners::{GatConv, GcnConv};
     let device = Device::flex();
     let _serial = common::serial();
     device.seed(4);
@@ -182,24 +182,16 @@ fn gcn_and_gat_layers_match_their_formulas() {
 }
 
 /// The paper preset's configuration of a graph planner (R² variant, continuous actions).
-fn paper_config(model: &str) -> e2plan_planners::PlannerConfig {
-    use e2plan_planners::PolicyHead;
-    use e2plan_planners::preset::{ModelChoice, preset};
-    let choice = ModelChoice {
-        model: model.into(),
-        variant: "r2".into(),
-        head: PolicyHead::Continuous,
-        aggregation: None,
-        grid: None,
-        group: None,
-    };
-    preset("paper", &choice).unwrap().0
+fn paper_config(model: Model) -> e2plan_planners::PlannerConfig {
+    use e2plan_planners::{ModelChoice, PolicyHead, Preset};
+    let choice = ModelChoice::new(model, PolicyHead::Continuous);
+    Preset::Paper.planner(&choice).unwrap()
 }
 
 #[test]
 fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
     let device = Device::flex();
-    for (model, want) in [("gcn-vin", 1189), ("gat-vin", 1571)] {
+    for (model, want) in [(Model::GcnVin, 1189), (Model::GatVin, 1571)] {
         let cfg = paper_config(model);
         assert_eq!(cfg.init(&device).unwrap().num_parameters(), want, "{model}");
     }
@@ -212,7 +204,7 @@ fn baselines_have_the_authors_parameter_counts_at_the_paper_preset() {
 fn parameter_counts_leave_running_statistics_out_and_do_not_grow_with_k() {
     use e2plan_planners::PlannerConfig;
     let device = Device::flex();
-    let PlannerConfig::MpVin(mp) = paper_config("mp-vin") else {
+    let PlannerConfig::MpVin(mp) = paper_config(Model::MpVin) else {
         panic!("mp-vin preset")
     };
     let counts: Vec<usize> = [1, 5, 20]
@@ -244,31 +236,31 @@ fn parameter_counts_leave_running_statistics_out_and_do_not_grow_with_k() {
 
 #[test]
 fn the_cpu_preset_averages_messages_the_paper_preset_sums_and_a_choice_wins() {
-    use e2plan_planners::preset::{ModelChoice, preset};
-    use e2plan_planners::{PlannerConfig, PolicyHead};
-    for model in ["mp-vin", "sym-mp-vin"] {
+    use e2plan_planners::{ModelChoice, PlannerConfig, PolicyHead, Preset};
+    for model in [Model::MpVin, Model::SymMpVin] {
         let choice = |aggregation| ModelChoice {
-            model: model.into(),
-            variant: "r2".into(),
-            head: PolicyHead::Continuous,
             aggregation,
-            grid: None,
-            group: (model == "sym-mp-vin").then(|| "d4".parse().unwrap()),
+            group: (model == Model::SymMpVin).then(|| "d4".parse().unwrap()),
+            ..ModelChoice::new(model, PolicyHead::Continuous)
         };
-        let aggregation = |name: &str, a| match preset(name, &choice(a)).unwrap().0 {
+        let aggregation = |preset: Preset, a| match preset.planner(&choice(a)).unwrap() {
             PlannerConfig::MpVin(c) => c.aggregation,
             PlannerConfig::SymMpVin(c) => c.aggregation,
             other => panic!("{model}: unexpected {other:?}"),
         };
-        assert_eq!(aggregation("paper", None), Aggregation::Sum, "{model}");
-        assert_eq!(aggregation("cpu", None), Aggregation::Mean, "{model}");
         assert_eq!(
-            aggregation("cpu", Some(Aggregation::Sum)),
+            aggregation(Preset::Paper, None),
+            Aggregation::Sum,
+            "{model}"
+        );
+        assert_eq!(aggregation(Preset::Cpu, None), Aggregation::Mean, "{model}");
+        assert_eq!(
+            aggregation(Preset::Cpu, Some(Aggregation::Sum)),
             Aggregation::Sum,
             "{model}"
         );
         assert_eq!(
-            aggregation("paper", Some(Aggregation::Max)),
+            aggregation(Preset::Paper, Some(Aggregation::Max)),
             Aggregation::Max,
             "{model}"
         );

@@ -7,8 +7,8 @@ use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use e2plan_planners::GraphBatch;
-use e2plan_planners::train::{OptimizerSettings, Trainer, clip_global_norm, predict};
 use e2plan_planners::{MpVinConfig, Planner, PolicyHead, PositionMode};
+use e2plan_planners::{OptimizerSettings, Trainer, clip_global_norm, predict};
 use e2plan_worlds::metric::{Budget, evaluate};
 use e2plan_worlds::{GraphWorldConfig, SplitSizes, generate};
 
@@ -263,7 +263,7 @@ fn every_baseline_and_sym_mp_vin_learn_on_small_graphs() {
             config.name()
         );
         let report =
-            e2plan_planners::run::score(&config, &trainer.model, &data.test, 0, &Device::flex())
+            e2plan_planners::score(&config, &trainer.model, &data.test, 0, &Device::flex())
                 .unwrap();
         assert_eq!(report.graphs, 16, "{}", config.name());
     }
@@ -271,7 +271,7 @@ fn every_baseline_and_sym_mp_vin_learn_on_small_graphs() {
 
 #[test]
 fn precise_batch_norm_fits_the_current_weights_and_changes_nothing_else() {
-    use e2plan_planners::train::{calibration_batches, recalibrate_batch_norm};
+    use e2plan_planners::{calibration_batches, recalibrate_batch_norm};
     let device = Device::flex().autodiff();
     let _serial = common::serial();
     device.seed(3);
@@ -338,7 +338,7 @@ fn precise_batch_norm_fits_the_current_weights_and_changes_nothing_else() {
 
 #[test]
 fn precise_batch_norm_between_epochs_leaves_training_unchanged() {
-    use e2plan_planners::train::{
+    use e2plan_planners::{
         calibration_batches, copy_batch_norm_statistics, recalibrate_batch_norm,
     };
     let device = Device::flex().autodiff();

@@ -102,6 +102,23 @@ impl FieldType {
         Representation::direct_sum(&self.fields)
     }
 
+    /// The fields grouped into runs of consecutive copies of one representation, in channel
+    /// order (`[trivial, trivial, standard]` is `2×trivial, 1×standard`): the blocks by which
+    /// equivariant layers assemble their weights.
+    pub fn runs(&self) -> Vec<FieldRun> {
+        let mut out: Vec<FieldRun> = Vec::new();
+        for f in &self.fields {
+            match out.last_mut() {
+                Some(r) if &r.rep == f => r.count += 1,
+                _ => out.push(FieldRun {
+                    rep: f.clone(),
+                    count: 1,
+                }),
+            }
+        }
+        out
+    }
+
     /// `ρ(g)` for the whole type, block-diagonal.
     pub fn matrix(&self, g: crate::Element) -> DMatrix<f64> {
         let d = self.dim();
@@ -113,6 +130,34 @@ impl FieldType {
             o += f.dim();
         }
         m
+    }
+}
+
+/// `[2×trivial + 1×standard] of D8`: the runs of a field type and its group.
+impl std::fmt::Display for FieldType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let parts: Vec<String> = self
+            .runs()
+            .iter()
+            .map(|r| format!("{}×{}", r.count, r.rep.name()))
+            .collect();
+        write!(f, "[{}] of {}", parts.join(" + "), self.group)
+    }
+}
+
+/// Consecutive fields of one representation within a [`FieldType`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FieldRun {
+    /// The representation of each field.
+    pub rep: Representation,
+    /// How many consecutive copies.
+    pub count: usize,
+}
+
+impl FieldRun {
+    /// Channels of the run: `count · dim ρ`.
+    pub fn channels(&self) -> usize {
+        self.count * self.rep.dim()
     }
 }
 
@@ -336,7 +381,7 @@ pub fn regular_convolution_indices(group: Group) -> Vec<usize> {
 ///
 /// An element that maps the grid onto itself — every element of a group of rotation order 1,
 /// 2 or 4, and for rotation order 8 the even rotations and their reflections — moves `x` as it
-/// moves the plane (SPEC §2.1), exactly. A 45° rotation has no image on the grid; for rotation
+/// moves the plane (`docs/conventions.md`), exactly. A 45° rotation has no image on the grid; for rotation
 /// order 8 the rotation `r` moves `x` one eighth of the way round its square ring (the `8ρ`
 /// offsets with `max(|Δrow|, |Δcol|) = ρ`, shifted by `ρ` cells counter-clockwise), the ring
 /// permutation behind approximately 45°-equivariant grid kernels. Either way this is an action
@@ -394,7 +439,7 @@ fn square_ring(rho: i64) -> Vec<[i64; 2]> {
 
 /// The basis of `size × size` steerable convolution kernels from `ρ_in` to `ρ_out` on the
 /// pixel grid: `K(g·x) = ρ_out(g) K(x) ρ_in(g)⁻¹` for every offset `x = (Δrow, Δcol)` and every
-/// `g`, with `g` acting on offsets by [`grid_offset`]: as on positions (SPEC §2.1) for the
+/// `g`, with `g` acting on offsets by [`grid_offset`]: as on positions (`docs/conventions.md`) for the
 /// groups whose rotations map the grid onto itself (rotation order 1, 2 or 4), where the
 /// convolution is exactly equivariant; for rotation order 8 (C8, D8) the 45° rotation turns
 /// each square ring of offsets by an eighth, so the convolution is exactly equivariant under
@@ -790,5 +835,27 @@ mod tests {
             "{err}"
         );
         assert!(conv_basis(&t8, &t8, 4).is_err());
+    }
+
+    #[test]
+    fn runs_group_consecutive_copies_and_name_the_type() {
+        let d8 = g("d8");
+        let (t, s) = (Representation::trivial(d8), Representation::standard(d8));
+        let ty = FieldType::new(d8, vec![t.clone(), t.clone(), s.clone(), t.clone()]).unwrap();
+        let runs = ty.runs();
+        let counts: Vec<(String, usize, usize)> = runs
+            .iter()
+            .map(|r| (r.rep.name().to_owned(), r.count, r.channels()))
+            .collect();
+        assert_eq!(
+            counts,
+            [
+                ("trivial".to_owned(), 2, 2),
+                ("standard".to_owned(), 1, 2),
+                ("trivial".to_owned(), 1, 1)
+            ]
+        );
+        assert_eq!(ty.to_string(), "[2×trivial + 1×standard + 1×trivial] of D8");
+        assert!(FieldType::new(d8, vec![]).unwrap().runs().is_empty());
     }
 }

@@ -524,7 +524,7 @@ mod tests {
 
     #[test]
     fn quarter_turn_maps_north_to_west() {
-        // SPEC §2.1: [[0,-1],[1,0]] on (row, col); N = (-1, 0) goes to W = (0, -1).
+        // docs/conventions.md: [[0,-1],[1,0]] on (row, col); N = (-1, 0) goes to W = (0, -1).
         let c4 = Group::cyclic(4).unwrap();
         assert_eq!(c4.matrix(c4.rotation(1)), [[0.0, -1.0], [1.0, 0.0]]);
         assert_eq!(c4.act(c4.rotation(1), [-1.0, 0.0]), [0.0, -1.0]);

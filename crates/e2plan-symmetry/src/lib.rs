@@ -18,7 +18,7 @@ mod group;
 mod representation;
 
 pub use equivariant::{
-    Basis, BasisBlock, FieldBasis, FieldType, conv_basis, grid_offset, hom_basis,
+    Basis, BasisBlock, FieldBasis, FieldRun, FieldType, conv_basis, grid_offset, hom_basis,
     regular_convolution_indices, solve_hom,
 };
 pub use group::{Element, Embedding, Group, Subgroup};

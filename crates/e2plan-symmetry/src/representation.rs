@@ -177,8 +177,8 @@ impl Representation {
         })
     }
 
-    /// How the group acts on the 4 grid actions in the 4abs-cc order (`N, W, S, E`, SPEC
-    /// §2.1): the quotient by `⟨r^4⟩` (index 4) for `C_N` and by `⟨r^4, f⟩` for `D_N`, so the
+    /// How the group acts on the 4 grid actions in the 4abs-cc order (`N, W, S, E`,
+    /// `docs/conventions.md`): the quotient by `⟨r^4⟩` (index 4) for `C_N` and by `⟨r^4, f⟩` for `D_N`, so the
     /// rotation `r` shifts action `a` to `a + 1 mod 4`, and `f` (which flips the column
     /// coordinate) swaps W and E. For C4 this is the regular representation and for D4 the
     /// geometric action on the four moves; for C8 and D8 the 45° rotation acts as a quarter
@@ -498,7 +498,7 @@ mod tests {
 
     #[test]
     fn grid_actions_turn_with_the_rotation_and_flip_with_the_reflection() {
-        // The moves of SPEC §2.1 in (Δrow, Δcol).
+        // The moves of docs/conventions.md in (Δrow, Δcol).
         let moves = [[-1.0, 0.0], [0.0, -1.0], [1.0, 0.0], [0.0, 1.0]];
         for name in ["c4", "d4", "c8", "d8", "c12", "d16"] {
             let g: Group = name.parse().unwrap();

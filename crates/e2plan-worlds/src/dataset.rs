@@ -1,4 +1,4 @@
-//! Dataset files (SPEC §3.6): versioned, self-describing `.npz` archives that plain numpy
+//! Dataset files (`docs/file-formats.md`): versioned, self-describing `.npz` archives that plain numpy
 //! opens with `np.load`.
 //!
 //! Layout, format version 1 (`S` is `train`, `val` or `test`):

@@ -1,4 +1,4 @@
-//! Grid baselines on graphs (SPEC §4.2): a graph is discretised onto an `m×m` grid, a grid
+//! Grid baselines on graphs (`docs/worlds.md`): a graph is discretised onto an `m×m` grid, a grid
 //! planner is trained on the grid expert, and its grid policy is read back on the graph.
 //!
 //! - Cell of a node: `(floor(p₀), floor(p₁))`, clamped into the grid (positions lie in

@@ -7,7 +7,7 @@
 //!
 //! Obstacles, unreachable nodes and the goal have no `next`. Under
 //! [`ObstacleRule::Symmetric`] (the default) an edge is passable iff both ends are free.
-//! [`ObstacleRule::PaperAsymmetric`] reproduces the reference release's defect (SPEC §3.3): an
+//! [`ObstacleRule::PaperAsymmetric`] reproduces the reference release's defect (`docs/worlds.md`): an
 //! edge is blocked only when its lower-indexed end is an obstacle, so expert paths may cross
 //! obstacles that the rollout forbids.
 

@@ -1,4 +1,4 @@
-//! Importer for the legacy GPPN maze files (SPEC §3.6).
+//! Importer for the legacy GPPN maze files (`docs/file-formats.md`).
 //!
 //! Two layouts, detected by array count, all arrays float64 in the originals:
 //!

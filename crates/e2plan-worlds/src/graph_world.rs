@@ -1,4 +1,4 @@
-//! Graph World (SPEC §3.3): `N` uniform random nodes in `[0, S)²`, an undirected
+//! Graph World (`docs/worlds.md`): `N` uniform random nodes in `[0, S)²`, an undirected
 //! k-nearest-neighbour graph with self-loops, `N // 10` obstacles and one free goal.
 
 use std::num::NonZero;

@@ -1,4 +1,4 @@
-//! Grid World (SPEC §3.1–3.2): random mazes faithful to the reference generator, the four
+//! Grid World (`docs/worlds.md`): random mazes faithful to the reference generator, the four
 //! discrete actions, and the conversion of a maze into a graph.
 //!
 //! Cells are indexed `[row, col]`, row 0 at the top; cell `(r, c)` is graph node `r·m + c`
@@ -149,7 +149,7 @@ impl Maze {
         self.goal
     }
 
-    /// The maze as a graph (SPEC §3.2): every cell a node (walls flagged as obstacles),
+    /// The maze as a graph (`docs/worlds.md`): every cell a node (walls flagged as obstacles),
     /// 4-neighbour edges between in-bounds cells in both directions, a self-loop per node.
     pub fn to_graph(&self) -> Graph {
         grid_graph(self.size, self.walls.clone(), self.goal)
@@ -184,7 +184,7 @@ pub(crate) fn grid_graph(m: usize, obstacles: Vec<bool>, goal: (usize, usize)) -
         .expect("a grid graph is valid by construction")
 }
 
-/// Draws one maze (SPEC §3.1 steps 1–4): decimation probability `d ~ U(0,1)`, randomised
+/// Draws one maze (`docs/worlds.md`, steps 1–4): decimation probability `d ~ U(0,1)`, randomised
 /// depth-first carving from (1,1), each interior cell freed with probability `d`, and a
 /// uniform interior goal other than (1,1), forced free.
 pub fn generate_maze(size: usize, rng: &mut impl Rng) -> Maze {

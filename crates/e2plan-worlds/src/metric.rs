@@ -1,4 +1,4 @@
-//! The paper's metric (SPEC §4.1): roll the policy out and count arrivals at the goal.
+//! The paper's metric (`docs/worlds.md`): roll the policy out and count arrivals at the goal.
 //!
 //! At node `i` the agent turns its action into a vector `a` (a discrete action's unit
 //! vector, or the predicted displacement) and moves to the successor `j ≠ i` minimising

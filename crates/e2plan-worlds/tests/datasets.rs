@@ -133,8 +133,8 @@ fn expert_labels_reach_the_goal_everywhere_under_the_symmetric_rule() {
 fn paper_asymmetric_rule_caps_the_expert_below_full_success() {
     let g = graphs(4, 128, ObstacleRule::PaperAsymmetric, 200);
     let r = expert_report(&g.test, false);
-    // The SPEC quotes ≈84.5 % for 128 nodes; a perfect imitator of this expert fails exactly
-    // where the expert's path enters an obstacle.
+    // The authors' release is reported at ≈84.5 % for 128 nodes; a perfect imitator of this
+    // expert fails exactly where the expert's path enters an obstacle.
     assert!(
         r.success_rate_all_starts > 0.6 && r.success_rate_all_starts < 0.97,
         "{r:?}"

@@ -1,0 +1,50 @@
+//! The program's allocator: jemalloc, tuned for training's large short-lived activations.
+
+#[cfg(not(target_env = "msvc"))]
+#[global_allocator]
+static ALLOCATOR: ReusingAllocator = ReusingAllocator;
+
+/// jemalloc, except that zeroed allocations are zeroed by `memset`. jemalloc zeroes a recycled
+/// large block by handing its pages back to the OS (`MADV_DONTNEED`), so every `zeros` tensor
+/// of a training step page-faults through fresh memory; a `memset` of the already-mapped pages
+/// is several times cheaper.
+#[cfg(not(target_env = "msvc"))]
+struct ReusingAllocator;
+
+#[cfg(not(target_env = "msvc"))]
+unsafe impl std::alloc::GlobalAlloc for ReusingAllocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: forwarded unchanged; the caller upholds `GlobalAlloc::alloc`'s contract.
+        unsafe { tikv_jemallocator::Jemalloc.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: as `alloc`; a non-null result points to `layout.size()` writable bytes.
+        unsafe {
+            let p = tikv_jemallocator::Jemalloc.alloc(layout);
+            if !p.is_null() {
+                std::ptr::write_bytes(p, 0, layout.size());
+            }
+            p
+        }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: `ptr` came from this allocator, i.e. from jemalloc, with this layout.
+        unsafe { tikv_jemallocator::Jemalloc.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, size: usize) -> *mut u8 {
+        // SAFETY: as `dealloc`; the caller upholds `GlobalAlloc::realloc`'s contract.
+        unsafe { tikv_jemallocator::Jemalloc.realloc(ptr, layout, size) }
+    }
+}
+
+/// jemalloc's options: serve the large (≈ 50 MB) training activations from the normal arenas
+/// and keep freed pages mapped for the next step. jemalloc's defaults hand allocations over
+/// 8 MB to an arena that returns them to the OS at once, so every step page-faults through
+/// gigabytes of fresh memory (measured: 3–4× slower element-wise ops).
+#[cfg(not(target_env = "msvc"))]
+#[allow(non_upper_case_globals)]
+#[unsafe(export_name = "_rjem_malloc_conf")]
+pub static malloc_conf: &[u8; 57] = b"oversize_threshold:0,dirty_decay_ms:-1,muzzy_decay_ms:-1\0";

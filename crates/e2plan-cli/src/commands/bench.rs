@@ -1,0 +1,302 @@
+//! `e2plan bench`: median wall times of training steps and inference per model, at a preset,
+//! on Graph World batches — and, for MP-VIN, the fast message passing against the per-edge
+//! reference in the same run.
+
+use std::time::Instant;
+
+use clap::Args;
+use e2plan_planners::burn::module::Module;
+use e2plan_planners::{
+    Backend, GraphBatch, Model, ModelChoice, Planner, PlannerConfig, PolicyHead, PolicyKind,
+    Preset, StepTimes, Trainer, imitation_loss,
+};
+use e2plan_symmetry::Group;
+use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
+
+use crate::CliResult;
+
+/// `e2plan bench`.
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Models to time (comma-separated).
+    #[arg(
+        long,
+        value_enum,
+        default_value = "mp-vin,gcn-vin,gat-vin,vin",
+        value_delimiter = ','
+    )]
+    pub models: Vec<Model>,
+    /// Graph sizes for the batch-32 training step and one-graph inference.
+    #[arg(long, default_value = "128,256", value_delimiter = ',')]
+    pub nodes: Vec<usize>,
+    /// Nodes of the single large graph timed for inference (0 = skip).
+    #[arg(long, default_value_t = 10_000)]
+    pub large: usize,
+    /// The preset whose widths are timed.
+    #[arg(long, value_enum, default_value_t = Preset::Paper)]
+    pub preset: Preset,
+    /// Timed repetitions per measurement (after one warm-up); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    pub reps: usize,
+    /// Also time the per-edge reference implementation of MP-VIN and Sym-MP-VIN (forward +
+    /// backward).
+    #[arg(long)]
+    pub reference: bool,
+    /// Also split the training step into forward, backward, and clipping with the RMSprop
+    /// update (medians of each part alone).
+    #[arg(long)]
+    pub breakdown: bool,
+    /// Also time the three matrix products of ψ's hidden layer at the paper preset's shapes
+    /// (52 346 edge rows × 256 × 256: forward, and the two of the backward) and print the
+    /// rate in GFLOP/s: the floor of MP-VIN's training step on this machine.
+    #[arg(long)]
+    pub matmul: bool,
+    /// Sym-MP-VIN's policy layer: equivariant (default) or plain (not equivariant).
+    #[arg(long, value_enum)]
+    pub policy: Option<PolicyKind>,
+    /// Print JSON lines instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// The group of sym-mp-vin (c4, d4, c8, d8, …; default d8) and sym-vin (c4, d4, c8 or d8;
+    /// default d4).
+    #[arg(long)]
+    pub group: Option<Group>,
+    /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`).
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub device: Backend,
+}
+
+/// Median seconds of `reps` runs of `f` after one warm-up run.
+fn median_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    median(
+        (0..reps.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+/// The median of `values` (not empty).
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+/// `bench --matmul`: the rate of ψ's hidden-layer products, `[E, 256] × [256, 256]` (forward),
+/// `[E, 256] × [256, 256]ᵀ` (gradient of the input) and `[E, 256]ᵀ × [E, 256]` (gradient of
+/// the weight), E = 52 346 (a batch of 32 Graph World 128 graphs).
+fn matmul_rates(reps: usize, threads: usize, json: bool) {
+    use e2plan_planners::burn::tensor::{Device, Distribution, Tensor};
+    let device = Device::flex();
+    let (e, h): (usize, usize) = (52_346, 256);
+    let random = |rows, cols| -> Tensor<2> {
+        Tensor::random([rows, cols], Distribution::Normal(0.0, 1.0), &device)
+    };
+    let (x, w, g) = (random(e, h), random(h, h), random(e, h));
+    let flop = 2.0 * (e * h * h) as f64;
+    for name in ["x w", "g wᵀ", "xᵀ g"] {
+        let product = || match name {
+            "x w" => x.clone().matmul(w.clone()),
+            "g wᵀ" => g.clone().matmul(w.clone().transpose()),
+            _ => x.clone().transpose().matmul(g.clone()),
+        };
+        let s = median_seconds(reps, || sync(product()));
+        let rate = flop / s / 1e9;
+        if json {
+            say!(
+                "{}",
+                serde_json::json!({"matmul": name, "rows": e, "width": h, "s": s, "gflops": rate, "threads": threads})
+            );
+        } else {
+            say!(
+                "matmul {name:<5} [{e} × {h}] · [{h} × {h}]: {:.1} ms, {rate:.0} GFLOP/s ({threads} threads)",
+                1e3 * s
+            );
+        }
+    }
+}
+
+fn graphs(nodes: usize, count: usize) -> CliResult<Vec<Sample>> {
+    // Keep the node density of the 128-node world (S = 15) for larger graphs.
+    let cfg = GraphWorldConfig {
+        nodes,
+        extent: 15.0 * (nodes as f32 / 128.0).sqrt().max(1.0),
+        ..Default::default()
+    };
+    (0..count)
+        .map(|i| Ok(generate::graph_world_sample(&cfg, 0, SplitName::Test, i)?))
+        .collect()
+}
+
+fn config(args: &BenchArgs, model: Model, extent: f32) -> CliResult<PlannerConfig> {
+    let choice = ModelChoice {
+        grid: model.on_grid().then_some((extent.ceil() as usize, true)),
+        group: match model {
+            Model::SymMpVin => Some(args.group.unwrap_or(Group::dihedral(8)?)),
+            Model::SymVin => Some(args.group.unwrap_or(Group::dihedral(4)?)),
+            _ => None,
+        },
+        ..ModelChoice::new(model, PolicyHead::Continuous)
+    };
+    let mut config = args.preset.planner(&choice)?;
+    if let (Some(policy), Model::SymMpVin) = (args.policy, model) {
+        config.set_policy(policy)?;
+    }
+    Ok(config)
+}
+
+/// Forces a lazily computed tensor.
+fn sync(t: e2plan_planners::burn::tensor::Tensor<2>) {
+    let _ = t.into_data();
+}
+
+/// `e2plan bench`.
+pub fn run(args: &BenchArgs) -> CliResult {
+    let train_device = args.device.training_device()?;
+    train_device.seed(0);
+    let device = args.device.device()?;
+    let threads = rayon::current_num_threads(); // the pool burn-flex and the kernels use
+    if args.matmul {
+        matmul_rates(args.reps, threads, args.json);
+    }
+    if !args.json {
+        say!(
+            "e2plan bench: preset {}, device {}, Graph World batches of 32 graphs, median of {} runs, {} threads",
+            args.preset,
+            args.device,
+            args.reps,
+            threads
+        );
+        say!(
+            "{:<8} {:>6} {:>10} {:>10} {:>14} {:>14} {:>14}",
+            "model",
+            "nodes",
+            "params",
+            "edges",
+            "train step",
+            "infer 1 graph",
+            "infer batch"
+        );
+    }
+    let mut sizes = args.nodes.clone();
+    if args.large > 0 {
+        sizes.push(args.large);
+    }
+    for &model in &args.models {
+        for &nodes in &sizes {
+            let large = args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes);
+            let extent = 15.0 * (nodes as f32 / 128.0).sqrt().max(1.0);
+            let cfg = config(args, model, extent)?;
+            let count = if large { 1 } else { 32 };
+            let samples = graphs(nodes, count)?;
+            let inputs = cfg.prepare(&samples, 0)?;
+            let refs: Vec<&Sample> = inputs.iter().collect();
+            let planner = cfg.init(&train_device)?;
+            let params = planner.num_parameters();
+            let train_batch = GraphBatch::new(&refs, &train_device);
+            let edges: usize = samples.iter().map(|s| s.graph().num_edges()).sum();
+            let head = cfg.head();
+            let mut parts = Vec::new();
+            let step = (!large).then(|| {
+                let mut trainer = Trainer::new(planner.clone(), args.preset.optimizer(), head);
+                median_seconds(args.reps, || parts.push(trainer.step_timed(&train_batch).1))
+            });
+            let inference: Planner = planner.valid();
+            let one = GraphBatch::new(&refs[..1], &device);
+            let infer_one = median_seconds(args.reps, || sync(inference.forward(&one).actions));
+            let infer_batch = (!large).then(|| {
+                let batch = GraphBatch::new(&refs, &device);
+                median_seconds(args.reps, || sync(inference.forward(&batch).actions))
+            });
+            let fmt = |s: Option<f64>| s.map_or("-".to_string(), |s| format!("{:.1} ms", 1e3 * s));
+            if args.json {
+                say!(
+                    "{}",
+                    serde_json::json!({
+                        "model": model, "nodes": nodes, "graphs": count, "params": params,
+                        "edges": edges, "preset": args.preset, "threads": threads,
+                        "train_step_s": step, "infer_one_graph_s": infer_one,
+                        "infer_batch_s": infer_batch,
+                    })
+                );
+            } else {
+                say!(
+                    "{:<8} {:>6} {:>10} {:>10} {:>14} {:>14} {:>14}",
+                    model,
+                    if large {
+                        format!("{nodes}×1")
+                    } else {
+                        nodes.to_string()
+                    },
+                    params,
+                    edges,
+                    fmt(step),
+                    fmt(Some(infer_one)),
+                    fmt(infer_batch)
+                );
+            }
+            if args.breakdown && step.is_some() {
+                // The same timed steps (the warm-up left out), each part's median.
+                let part = |f: fn(&StepTimes) -> f64| median(parts[1..].iter().map(f).collect());
+                let forward = part(|t| t.forward);
+                let backward = part(|t| t.backward);
+                let update = part(|t| t.update);
+                if args.json {
+                    say!(
+                        "{}",
+                        serde_json::json!({
+                            "model": model, "nodes": nodes, "graphs": count,
+                            "forward_s": forward, "backward_s": backward, "clip_update_s": update,
+                        })
+                    );
+                } else {
+                    say!(
+                        "  training step: forward {:.1} ms, backward {:.1} ms, clipping + RMSprop {:.1} ms (medians)",
+                        1e3 * forward,
+                        1e3 * backward,
+                        1e3 * update
+                    );
+                }
+            }
+            if args.reference && matches!(model, Model::MpVin | Model::SymMpVin) && !large {
+                let backward = |reference: bool| {
+                    median_seconds(args.reps, || {
+                        let out = if reference {
+                            planner.forward_reference(&train_batch)
+                        } else {
+                            planner.forward(&train_batch)
+                        };
+                        let _ = imitation_loss(&out, &train_batch, head).backward();
+                    })
+                };
+                let (fast, slow) = (backward(false), backward(true));
+                if args.json {
+                    say!(
+                        "{}",
+                        serde_json::json!({
+                            "model": model, "nodes": nodes, "graphs": count,
+                            "forward_backward_fast_s": fast, "forward_backward_reference_s": slow,
+                        })
+                    );
+                } else {
+                    say!(
+                        "  forward+backward: fast {:.1} ms, per-edge reference {:.1} ms ({:.2}× slower)",
+                        1e3 * fast,
+                        1e3 * slow,
+                        slow / fast
+                    );
+                }
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,152 @@
+//! `e2plan generate grid-world|graph-world`: a dataset with expert labels.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use clap::{Args, Subcommand};
+use e2plan_worlds::{
+    Dataset, GraphWorldConfig, GridWorldConfig, ObstacleRule, SplitSizes, generate,
+};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::files::check_out;
+use crate::{CliError, CliResult};
+
+/// Graphs per split and the seed.
+#[derive(Args, Clone)]
+pub struct Common {
+    /// Training graphs.
+    #[arg(long)]
+    pub train: Option<usize>,
+    /// Validation graphs.
+    #[arg(long)]
+    pub val: Option<usize>,
+    /// Test graphs.
+    #[arg(long)]
+    pub test: Option<usize>,
+    /// Seed of every random choice (same seed, same file, byte for byte).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output dataset file (.npz), written atomically.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The world to generate.
+#[derive(Subcommand)]
+pub enum World {
+    /// Random mazes (`docs/worlds.md`), labelled by the Dijkstra expert; default 10000/2000/2000.
+    GridWorld {
+        /// Maze side m (odd, ≥ 5).
+        #[arg(long, default_value_t = 15)]
+        size: usize,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Random kNN graphs (`docs/worlds.md`), labelled by the Dijkstra expert; default 1000/200/200.
+    GraphWorld {
+        /// Nodes per graph.
+        #[arg(long, default_value_t = 128)]
+        nodes: usize,
+        /// Nearest neighbours per node (the graph is then made undirected).
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        /// Side S of the square [0, S)² the nodes are drawn from.
+        #[arg(long, default_value_t = 15.0, allow_negative_numbers = true)]
+        extent: f32,
+        /// symmetric (correct) or paper-asymmetric (the reference release's defect).
+        #[arg(long, default_value = "symmetric")]
+        obstacle_cost: String,
+        #[command(flatten)]
+        common: Common,
+    },
+}
+
+fn progress(total: usize, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({elapsed}, eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_owned());
+    bar
+}
+
+/// Generates the requested world and writes it; returns the dataset.
+pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError> {
+    let started = Instant::now();
+    let common = match world {
+        World::GridWorld { common, .. } | World::GraphWorld { common, .. } => common,
+    };
+    check_out(&common.out)?;
+    let dataset = match world {
+        World::GridWorld { size, .. } => {
+            let sizes = sizes(common, (10_000, 2_000, 2_000));
+            let cfg = GridWorldConfig { size: *size };
+            let bar = progress(sizes.train + sizes.val + sizes.test, "mazes");
+            let d = generate::grid_world(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
+            bar.finish_and_clear();
+            d?
+        }
+        World::GraphWorld {
+            nodes,
+            k,
+            extent,
+            obstacle_cost,
+            ..
+        } => {
+            let sizes = sizes(common, (1_000, 200, 200));
+            let cfg = GraphWorldConfig {
+                nodes: *nodes,
+                k: *k,
+                extent: *extent,
+                obstacle_rule: obstacle_cost.parse::<ObstacleRule>()?,
+            };
+            let bar = progress(sizes.train + sizes.val + sizes.test, "graphs");
+            let d = generate::graph_world(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
+            bar.finish_and_clear();
+            d?
+        }
+    };
+    dataset.write(&common.out)?;
+    Ok((dataset, common.out.clone(), started.elapsed().as_secs_f64()))
+}
+
+fn sizes(c: &Common, default: (usize, usize, usize)) -> SplitSizes {
+    SplitSizes {
+        train: c.train.unwrap_or(default.0),
+        val: c.val.unwrap_or(default.1),
+        test: c.test.unwrap_or(default.2),
+    }
+}
+
+/// `e2plan generate …`.
+pub fn run(world: &World) -> CliResult {
+    let json = match world {
+        World::GridWorld { common, .. } | World::GraphWorld { common, .. } => common.json,
+    };
+    let (d, out, secs) = generate_world(world)?;
+    summary(&d, &out, secs, json)
+}
+
+pub(crate) fn summary(d: &Dataset, out: &Path, secs: f64, json: bool) -> CliResult {
+    if json {
+        let v = serde_json::json!({ "out": out, "seconds": secs, "metadata": d.meta });
+        say!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let s = d.meta.splits;
+        say!(
+            "wrote {} ({}, {} train / {} val / {} test) in {secs:.2} s",
+            out.display(),
+            d.meta.world.name(),
+            s.train,
+            s.val,
+            s.test
+        );
+    }
+    Ok(())
+}

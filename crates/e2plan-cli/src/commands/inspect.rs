@@ -1,0 +1,187 @@
+//! `e2plan inspect`: counts, shapes, metadata, reachability and the label ceiling of a
+//! dataset or a JSON graph.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use e2plan_worlds::metric::{Budget, evaluate};
+use e2plan_worlds::npz::NpzReader;
+use e2plan_worlds::{ActionField, Dataset, EvalReport, Sample, SplitName, WorldKind};
+use serde::Serialize;
+
+use crate::files::{Pick, is_json, pick};
+use crate::{CliError, CliResult};
+
+/// `e2plan inspect`.
+#[derive(Args)]
+pub struct InspectArgs {
+    /// The dataset file.
+    pub file: PathBuf,
+    /// Seed of the rollout's random starts.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The expert's own labels as the action field the metric scores.
+pub fn expert_field(world: WorldKind, s: &Sample) -> ActionField {
+    match world {
+        WorldKind::GridWorld => ActionField::expert_discrete(s),
+        WorldKind::GraphWorld => ActionField::expert_continuous(s),
+    }
+}
+
+#[derive(Serialize)]
+struct SplitSummary {
+    split: &'static str,
+    graphs: usize,
+    nodes_per_graph: f64,
+    edges_per_graph: f64,
+    obstacles_per_graph: f64,
+    reachable_fraction: f64,
+    label_ceiling: EvalReport,
+}
+
+fn summarise(
+    world: WorldKind,
+    name: SplitName,
+    samples: &[Sample],
+    seed: u64,
+) -> Result<SplitSummary, CliError> {
+    let n = samples.len().max(1) as f64;
+    let fields: Vec<ActionField> = samples.iter().map(|s| expert_field(world, s)).collect();
+    Ok(SplitSummary {
+        split: name.name(),
+        graphs: samples.len(),
+        nodes_per_graph: samples.iter().map(|s| s.graph().num_nodes()).sum::<usize>() as f64 / n,
+        edges_per_graph: samples.iter().map(|s| s.graph().num_edges()).sum::<usize>() as f64 / n,
+        obstacles_per_graph: samples
+            .iter()
+            .map(|s| s.graph().num_obstacles())
+            .sum::<usize>() as f64
+            / n,
+        reachable_fraction: samples.iter().map(Sample::reachable_fraction).sum::<f64>() / n,
+        label_ceiling: evaluate(samples, &fields, seed, Budget::TwiceNodes)?,
+    })
+}
+
+/// `e2plan inspect`.
+pub fn run(args: &InspectArgs) -> CliResult {
+    if is_json(&args.file) {
+        return inspect_graph(args);
+    }
+    let dataset = Dataset::read(&args.file)?;
+    let arrays = NpzReader::open(&args.file)?.infos()?;
+    let world = dataset.meta.world;
+    let splits: Vec<SplitSummary> = SplitName::ALL
+        .iter()
+        .map(|&s| summarise(world, s, dataset.split(s), args.seed))
+        .collect::<Result<_, _>>()?;
+    if args.json {
+        let v = serde_json::json!({
+            "file": args.file, "metadata": dataset.meta, "splits": splits, "arrays": arrays,
+        });
+        say!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let m = &dataset.meta;
+    say!("file            {}", args.file.display());
+    say!(
+        "format          {} v{} (written by e2plan {})",
+        m.format,
+        m.format_version,
+        m.e2plan_version
+    );
+    say!(
+        "world           {}{}",
+        world.name(),
+        m.grid_size.map(|s| format!(" {s}×{s}")).unwrap_or_default()
+    );
+    say!(
+        "seed            {}",
+        m.seed.map_or("none (imported)".into(), |s| s.to_string())
+    );
+    say!("action order    {}", m.action_order);
+    say!("obstacle rule   {}", m.obstacle_rule.name());
+    say!("generator       {}", serde_json::to_string(&m.generator)?);
+    say!();
+    say!(
+        "{:<6} {:>7} {:>7} {:>8} {:>6} {:>10}   {:>22} {:>11} {:>7}",
+        "split",
+        "graphs",
+        "nodes",
+        "edges",
+        "obst",
+        "reachable",
+        "expert success (rand)",
+        "(all start)",
+        "SPL"
+    );
+    for s in &splits {
+        let c = &s.label_ceiling;
+        say!(
+            "{:<6} {:>7} {:>7.1} {:>8.1} {:>6.1} {:>9.2}%   {:>21.2}% {:>10.2}% {:>7.4}",
+            s.split,
+            s.graphs,
+            s.nodes_per_graph,
+            s.edges_per_graph,
+            s.obstacles_per_graph,
+            100.0 * s.reachable_fraction,
+            100.0 * c.success_rate,
+            100.0 * c.success_rate_all_starts,
+            c.spl
+        );
+    }
+    say!();
+    say!(
+        "expert success = the label ceiling: the rollout of the expert's own labels (docs/worlds.md)."
+    );
+    say!();
+    say!("{:<22} {:<6} shape", "array", "dtype");
+    for a in arrays {
+        say!("{:<22} {:<6} {:?}", a.name, a.dtype, a.shape);
+    }
+    Ok(())
+}
+
+/// `e2plan inspect G.json`: one user graph, scored with its labels (or the expert's).
+fn inspect_graph(args: &InspectArgs) -> CliResult {
+    let picked = pick(&Pick {
+        file: args.file.clone(),
+        split: "test".into(),
+        index: 0,
+    })?;
+    let summary = summarise(
+        WorldKind::GraphWorld,
+        SplitName::Test,
+        std::slice::from_ref(&picked.sample),
+        args.seed,
+    )?;
+    if args.json {
+        say!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "file": args.file, "graph": summary })
+            )?
+        );
+    } else {
+        let c = &summary.label_ceiling;
+        say!("file            {}", args.file.display());
+        say!("nodes           {}", summary.nodes_per_graph);
+        say!("edges           {}", summary.edges_per_graph);
+        say!("obstacles       {}", summary.obstacles_per_graph);
+        say!(
+            "reachable       {:.2}% of free nodes",
+            100.0 * summary.reachable_fraction
+        );
+        say!(
+            "label rollout   {:.2}% of {} valid starts reach the goal, action agreement {:.2}%",
+            100.0 * c.success_rate_all_starts,
+            c.starts,
+            100.0 * c.action_agreement
+        );
+    }
+    Ok(())
+}

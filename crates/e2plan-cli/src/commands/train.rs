@@ -1,0 +1,278 @@
+//! `e2plan train`: a planner trained by imitation of the expert into a run directory.
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use e2plan_planners::{
+    Aggregation, Backend, EpochMetrics, Model, ModelChoice, PolicyHead, PolicyKind, Preset, Run,
+    RunConfig, Variant,
+};
+use e2plan_symmetry::Group;
+use e2plan_worlds::dataset::Generator;
+use e2plan_worlds::{Dataset, EvalReport, WorldKind};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::plot::{draw_curves, write_picture};
+use crate::{CliError, CliResult};
+
+/// `e2plan train`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// The planner.
+    #[arg(long, value_enum, default_value_t = Model::MpVin)]
+    pub model: Model,
+    /// MP-VIN: no-sym (absolute positions in the messages) or r2 (relative positions only);
+    /// Sym-MP-VIN: r2 (R²⋊G, relative positions) or g (absolute positions).
+    #[arg(long, value_enum, default_value_t = Variant::R2)]
+    pub variant: Variant,
+    /// Sym-MP-VIN: the symmetry group (c4, d4, c8, d8, …; default d8). SymVIN: c4, d4, c8 or
+    /// d8 (default d4).
+    #[arg(long)]
+    pub group: Option<Group>,
+    /// MP-VIN and Sym-MP-VIN: how messages are combined at a node (default: the preset's —
+    /// sum at paper, mean at cpu).
+    #[arg(long, value_enum)]
+    pub aggregation: Option<Aggregation>,
+    /// The dataset file (default with --resume: the run's own).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// The new run directory.
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue an interrupted run from its last finished epoch.
+    #[arg(long, conflicts_with = "out")]
+    pub resume: Option<PathBuf>,
+    /// Epochs (default: the preset's).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Every hyperparameter at once: the paper's, or smaller for a CPU.
+    #[arg(long, value_enum, default_value_t = Preset::Cpu)]
+    pub preset: Preset,
+    /// Action head (default: continuous on Graph World, discrete on Grid World).
+    #[arg(long, value_enum)]
+    pub head: Option<PolicyHead>,
+    /// Seed of initialisation, batching and rollout starts.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// cpu (burn-flex) or wgpu (a GPU; needs a build with `--features wgpu`). A resumed run
+    /// keeps the device it was started on.
+    #[arg(long, value_enum, default_value_t = Backend::Cpu, conflicts_with = "resume")]
+    pub device: Backend,
+    /// Precise batch norm: before each validation, re-estimate the batch-norm statistics with
+    /// the current weights from this many training-mode passes over training batches (no
+    /// weight change; 0 = off, the running averages kept during training).
+    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
+    pub precise_bn: usize,
+    /// Sym-MP-VIN's policy layer: equivariant (the default), or plain — a non-equivariant
+    /// message passing on Q's channels, as the authors' release offers.
+    #[arg(long, value_enum)]
+    pub policy: Option<PolicyKind>,
+}
+
+impl TrainArgs {
+    /// The arguments of `e2plan train --data DATA --out OUT --model MODEL` with every other
+    /// flag at its default.
+    pub fn new(model: Model, data: PathBuf, out: PathBuf) -> Self {
+        Self {
+            model,
+            variant: Variant::R2,
+            group: None,
+            aggregation: None,
+            data: Some(data),
+            out: Some(out),
+            resume: None,
+            epochs: None,
+            preset: Preset::Cpu,
+            head: None,
+            seed: 0,
+            device: Backend::Cpu,
+            precise_bn: 0,
+            policy: None,
+        }
+    }
+
+    /// The group the planner is built over: the flag's, or the paper's default (D8 for
+    /// Sym-MP-VIN, D4 for SymVIN, whose D8 has no exact grid convolution); none for the
+    /// planners without one.
+    pub fn group(&self) -> Option<Group> {
+        let default = match self.model {
+            Model::SymMpVin => 8,
+            Model::SymVin => 4,
+            _ => return None,
+        };
+        Some(
+            self.group
+                .unwrap_or_else(|| Group::dihedral(default).expect("D4 and D8 exist")),
+        )
+    }
+}
+
+/// The grid of VIN and SymVIN for a dataset: Grid World's own mazes, or Graph World
+/// discretised onto `⌈S⌉ × ⌈S⌉` cells (`docs/worlds.md`).
+fn vin_grid(model: Model, data: &Dataset, path: &Path) -> CliResult<(usize, bool)> {
+    match (&data.meta.world, &data.meta.generator, data.meta.grid_size) {
+        (WorldKind::GridWorld, _, Some(m)) => Ok((m, false)),
+        (WorldKind::GraphWorld, Generator::GraphWorld(c), _) => {
+            Ok((c.extent.ceil() as usize, true))
+        }
+        _ => Err(CliError(format!(
+            "{}: --model {model} expected a grid-world dataset or a generated graph-world dataset, found {} without a grid size or extent",
+            path.display(),
+            data.meta.world.name()
+        ))),
+    }
+}
+
+/// `e2plan train`.
+pub fn run(args: &TrainArgs) -> CliResult {
+    train(args).map(|_| ())
+}
+
+/// Trains as `e2plan train` does and returns the best checkpoint's test metrics.
+pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
+    // Refuse a device this build lacks before anything is written.
+    args.device.device()?;
+    let (run, data) = if let Some(dir) = &args.resume {
+        let mut run = Run::open(dir)?;
+        if let Some(e) = args.epochs {
+            run.config.epochs = e;
+        }
+        let data = Dataset::read(args.data.as_deref().unwrap_or(&run.config.data))?;
+        (run, data)
+    } else {
+        let data_path = args
+            .data
+            .clone()
+            .ok_or_else(|| CliError("--data expected a dataset file, found none".into()))?;
+        let data = Dataset::read(&data_path)?;
+        let head = args.head.unwrap_or(match data.meta.world {
+            WorldKind::GridWorld => PolicyHead::Discrete,
+            WorldKind::GraphWorld => PolicyHead::Continuous,
+        });
+        if head == PolicyHead::Discrete && data.meta.world != WorldKind::GridWorld {
+            return Err(CliError(format!(
+                "{}: --head discrete expected a grid-world dataset, found {}",
+                data_path.display(),
+                data.meta.world.name()
+            )));
+        }
+        let choice = ModelChoice {
+            model: args.model,
+            variant: args.variant,
+            head,
+            aggregation: args.aggregation,
+            grid: if args.model.on_grid() {
+                Some(vin_grid(args.model, &data, &data_path)?)
+            } else {
+                None
+            },
+            group: args.group(),
+        };
+        let mut planner = args.preset.planner(&choice)?;
+        if let Some(policy) = args.policy {
+            planner.set_policy(policy)?;
+        }
+        let config = RunConfig {
+            preset: args.preset,
+            planner,
+            optimizer: args.preset.optimizer(),
+            epochs: args.epochs.unwrap_or(args.preset.epochs()),
+            seed: args.seed,
+            data: std::path::absolute(&data_path).unwrap_or(data_path),
+            backend: args.device,
+            precise_bn: args.precise_bn,
+        };
+        let out = args
+            .out
+            .as_ref()
+            .expect("clap requires --out without --resume");
+        let run = Run::create(out, config)?;
+        (run, data)
+    };
+    if data.train.is_empty() || data.val.is_empty() {
+        return Err(CliError(format!(
+            "{}: expected train and val splits with graphs, found {} and {}",
+            run.config.data.display(),
+            data.train.len(),
+            data.val.len()
+        )));
+    }
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "epoch {prefix} [{bar:30}] {pos}/{len} loss {msg} ({elapsed})",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
+    let epochs = run.config.epochs;
+    let mut history: Vec<(f32, f64)> = run
+        .metrics()
+        .iter()
+        .map(|m| (m.train_loss, m.val_success))
+        .collect();
+    let title = curves_title(&run);
+    let mut on_epoch = |m: &EpochMetrics| {
+        bar.suspend(|| {
+            say!(
+                "epoch {}/{}  loss {:.4}  val success {:.2}% (all starts {:.2}%, SPL {:.3})  {:.1} s",
+                m.epoch,
+                epochs,
+                m.train_loss,
+                100.0 * m.val.success_rate,
+                100.0 * m.val.success_rate_all_starts,
+                m.val.spl,
+                m.seconds
+            )
+        });
+        history.push((m.train_loss, m.val.success_rate));
+        if !history.is_empty() {
+            let _ = write_picture(&run.dir().join("curves.png"), |tmp| {
+                draw_curves(&history, &title, tmp)
+            });
+        }
+        bar.set_prefix(format!("{}/{}", m.epoch + 1, epochs));
+        bar.set_position(0);
+    };
+    bar.set_prefix(format!(
+        "{}/{}",
+        run.state()?.map_or(1, |s| s.epochs_done + 1),
+        epochs
+    ));
+    let on_step = |b: usize, n: usize, loss: f32| {
+        bar.set_length(n as u64);
+        bar.set_position(b as u64 + 1);
+        bar.set_message(format!("{loss:.4}"));
+    };
+    let test = run.train(&data, &mut on_epoch, &on_step)?;
+    bar.finish_and_clear();
+    say!(
+        "test (best checkpoint): success {:.2}% (all starts {:.2}%), SPL {:.3}, action agreement {:.2}%  → {}",
+        100.0 * test.success_rate,
+        100.0 * test.success_rate_all_starts,
+        test.spl,
+        100.0 * test.action_agreement,
+        run.dir().display()
+    );
+    Ok((test, run.dir().to_owned()))
+}
+
+/// "sym-mp-vin r2-D8, cpu preset, seed 0: g128-r2d8-s0" (the variant left out where it is "-").
+fn curves_title(run: &Run) -> String {
+    let c = &run.config;
+    let variant = match c.planner.variant_label() {
+        label if label == "-" => String::new(),
+        label => format!(" {label}"),
+    };
+    let name = run
+        .dir()
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!(
+        "{}{variant}, {} preset, seed {}: {name}",
+        c.planner.name(),
+        c.preset,
+        c.seed
+    )
+}

@@ -1,0 +1,265 @@
+//! The matrix product of plain MP-VIN's per-edge hidden layer, on burn-flex without the
+//! output copy.
+//!
+//! burn-flex 0.22 allocates every matmul output as zeroed bytes (`FlexTensor::empty`), and
+//! because those bytes are declared with alignment 1 they are then copied into an aligned
+//! allocation: two extra serial passes over the output, and twice the fresh pages, for every
+//! product and for the input gradient of its backward. On the `[edges × 256]` hidden layer
+//! of the paper preset that is a measurable share of a training step. [`matmul`] computes
+//! `x · w` with the same gemm kernels (same crate, same parallelism rule) straight into the
+//! buffer that becomes the tensor's storage, and registers its own backward:
+//!
+//! ```text
+//! y = x w,   dx = dy wᵀ,   dw = xᵀ dy
+//! ```
+//!
+//! with the transposes read by strides, never materialised. The numbers are gemm's, so the
+//! result equals burn's matmul up to the order of its accumulation; on backends other than
+//! burn-flex the function is burn's matmul. The per-edge reference implementation of message
+//! passing never uses it, so the tests comparing the fast form with the reference check this
+//! product and its gradients too.
+
+use burn::backend::Flex;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops};
+use burn::backend::flex::FlexTensor;
+use burn::tensor::Tensor;
+
+use super::dispatch::{AdTensor, contiguous, dispatch2, flex_tensor, record, values};
+
+/// `x · w` for `x: [m, k]`, `w: [k, n]`.
+pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
+    let [m, k] = x.dims();
+    let [k_w, n] = w.dims();
+    assert_eq!(k, k_w, "matmul: [{m}, {k}] · [{k_w}, {n}]");
+    dispatch2(
+        x,
+        w,
+        |a, b| tracked(a, b, [m, k, n]),
+        |a, b| flex_tensor(product([m, k, n], a, Read::Plain, b, Read::Plain), [m, n]),
+        |x, w| x.matmul(w),
+    )
+}
+
+/// How a row-major operand is read.
+#[derive(Clone, Copy)]
+enum Read {
+    /// As stored.
+    Plain,
+    /// As its transpose.
+    Transposed,
+}
+
+/// `[m, n] = lhs [m, k] · rhs [k, n]`, each operand row-major as stored (`[m, k]`, `[k, n]`)
+/// or read transposed from its stored transpose (`[k, m]`, `[n, k]`).
+fn product(
+    [m, k, n]: [usize; 3],
+    lhs: &[f32],
+    lhs_read: Read,
+    rhs: &[f32],
+    rhs_read: Read,
+) -> Vec<f32> {
+    assert_eq!(lhs.len(), m * k, "left operand");
+    assert_eq!(rhs.len(), k * n, "right operand");
+    // (row stride, column stride) of the operand as the product reads it.
+    let (lhs_rs, lhs_cs) = match lhs_read {
+        Read::Plain => (k, 1),
+        Read::Transposed => (1, m),
+    };
+    let (rhs_rs, rhs_cs) = match rhs_read {
+        Read::Plain => (n, 1),
+        Read::Transposed => (1, k),
+    };
+    let mut out = Vec::<f32>::with_capacity(m * n);
+    // burn-flex's rule: parallel (rayon, every thread) from 192³ multiply-adds on.
+    let parallelism = if m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the operands hold m·k and k·n elements (asserted) and the strides address
+    // exactly those; the destination has capacity m·n and with `read_dst = false` gemm writes
+    // every one of its m·n elements (zeros when k = 0) without reading any, so the length may
+    // then be set.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+        out.set_len(m * n);
+    }
+    out
+}
+
+#[derive(Debug)]
+struct MatmulBackward;
+
+#[derive(Clone, Debug)]
+struct State {
+    x: FlexTensor,
+    w: FlexTensor,
+    /// `[m, k, n]`.
+    dims: [usize; 3],
+}
+
+impl Backward<Flex, 2> for MatmulBackward {
+    type State = State;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = contiguous(grads.consume::<Flex>(&ops.node));
+        let State { x, w, dims } = &ops.state;
+        let [m, k, n] = *dims;
+        let [px, pw] = ops.parents;
+        if let Some(node) = px {
+            // dx [m, k] = dy [m, n] · wᵀ (w stored [k, n]).
+            let dx = product(
+                [m, n, k],
+                values(&grad),
+                Read::Plain,
+                values(w),
+                Read::Transposed,
+            );
+            grads.register::<Flex>(node.id, flex_tensor(dx, [m, k]));
+        }
+        if let Some(node) = pw {
+            // dw [k, n] = xᵀ (x stored [m, k]) · dy [m, n].
+            let dw = product(
+                [k, m, n],
+                values(x),
+                Read::Transposed,
+                values(&grad),
+                Read::Plain,
+            );
+            grads.register::<Flex>(node.id, flex_tensor(dw, [k, n]));
+        }
+    }
+}
+
+fn tracked(x: AdTensor, w: AdTensor, dims: [usize; 3]) -> AdTensor {
+    let [m, _, n] = dims;
+    let x_host = contiguous(x.primitive().clone());
+    let w_host = contiguous(w.primitive().clone());
+    let y = flex_tensor(
+        product(
+            dims,
+            values(&x_host),
+            Read::Plain,
+            values(&w_host),
+            Read::Plain,
+        ),
+        [m, n],
+    );
+    let state = State {
+        x: x_host,
+        w: w_host,
+        dims,
+    };
+    record(MatmulBackward, [&x, &w], state, y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, Distribution};
+
+    fn vec(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        let scale = b.iter().fold(1f32, |s, v| s.max(v.abs()));
+        let worst = a.iter().zip(b).fold(0f32, |w, (x, y)| w.max((x - y).abs()));
+        assert!(
+            worst <= 1e-5 * scale,
+            "{what}: differs from burn's matmul by {worst}"
+        );
+    }
+
+    /// Values and both gradients equal burn's matmul, on shapes below and above the
+    /// parallel threshold, with and without autodiff, and on operands that are views (a
+    /// transpose and a slice).
+    #[test]
+    fn equals_burns_matmul_in_value_and_gradients() {
+        let ad = Device::flex().autodiff();
+        let plain = Device::flex();
+        let random = |shape: [usize; 2], device: &Device| {
+            Tensor::<2>::random(shape, Distribution::Normal(0.0, 1.0), device)
+        };
+        for [m, k, n] in [[7, 5, 3], [1, 1, 1], [300, 200, 190]] {
+            let x = random([m, k], &ad).require_grad();
+            let w = random([k, n], &ad).require_grad();
+            let g = random([m, n], &ad);
+            let grads_of = |y: Tensor<2>| {
+                let grads = (y.clone() * g.clone()).sum().backward();
+                let gx = vec(x.grad(&grads).expect("dx"));
+                let gw = vec(w.grad(&grads).expect("dw"));
+                (vec(y), gx, gw)
+            };
+            let (y0, gx0, gw0) = grads_of(x.clone().matmul(w.clone()));
+            let (y1, gx1, gw1) = grads_of(matmul(x.clone(), w.clone()));
+            close(&y1, &y0, &format!("value {m}×{k}×{n}"));
+            close(&gx1, &gx0, &format!("dx {m}×{k}×{n}"));
+            close(&gw1, &gw0, &format!("dw {m}×{k}×{n}"));
+
+            let (xp, wp) = (random([m, k], &plain), random([k, n], &plain));
+            let (mine, burns) = (matmul(xp.clone(), wp.clone()), xp.matmul(wp));
+            close(&vec(mine), &vec(burns), "without autodiff");
+        }
+        let x = random([6, 9], &ad);
+        let w = random([8, 5], &ad);
+        let (xt, ws) = (x.transpose(), w.slice([2..8, 0..5]));
+        close(
+            &vec(matmul(xt.clone(), ws.clone())),
+            &vec(xt.matmul(ws)),
+            "views",
+        );
+    }
+
+    /// Every transposition of the operands, and an empty inner dimension (all zeros).
+    #[test]
+    fn product_reads_transposed_operands_by_strides() {
+        let (m, k, n) = (3, 4, 2);
+        let a: Vec<f32> = (0..m * k).map(|i| i as f32 - 5.0).collect(); // [m, k]
+        let b: Vec<f32> = (0..k * n).map(|i| 0.5 * i as f32 + 1.0).collect(); // [k, n]
+        let transpose = |x: &[f32], rows: usize, cols: usize| -> Vec<f32> {
+            (0..cols * rows)
+                .map(|i| x[(i % rows) * cols + i / rows])
+                .collect()
+        };
+        let expected: Vec<f32> = (0..m * n)
+            .map(|i| (0..k).map(|l| a[(i / n) * k + l] * b[l * n + i % n]).sum())
+            .collect();
+        let (at, bt) = (transpose(&a, m, k), transpose(&b, k, n));
+        for (lhs, lr, rhs, rr) in [
+            (&a, Read::Plain, &b, Read::Plain),
+            (&at, Read::Transposed, &b, Read::Plain),
+            (&a, Read::Plain, &bt, Read::Transposed),
+            (&at, Read::Transposed, &bt, Read::Transposed),
+        ] {
+            assert_eq!(product([m, k, n], lhs, lr, rhs, rr), expected);
+        }
+        assert_eq!(
+            product([2, 0, 3], &[], Read::Plain, &[], Read::Plain),
+            vec![0.0; 6]
+        );
+    }
+}

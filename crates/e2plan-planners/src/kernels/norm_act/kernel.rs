@@ -1,0 +1,449 @@
+//! The kernel itself on host buffers: the normalisation statistics, the forward pass and the
+//! hand-written backward, each over the fixed chunks of [`crate::kernels::parallel`].
+
+use std::sync::Arc;
+
+use burn::backend::flex::FlexTensor;
+use burn::tensor::{Tensor, TensorData};
+use rayon::prelude::*;
+
+use super::pointwise::{EluFn, Pointwise, ReluFn};
+use super::{Activation, NormInput, NormParams};
+use crate::batch::{EdgeIndex, GraphBatch};
+use crate::kernels::dispatch::flex_tensor;
+use crate::kernels::parallel::{Chunk, add_into, edge_chunks, par_rows, row_chunks};
+
+/// What a kernel call computes, independent of the tensors.
+#[derive(Clone, Debug)]
+pub(super) struct Spec {
+    /// Rows of the normalisation.
+    pub(super) rows: usize,
+    pub(super) channels: usize,
+    pub(super) field_dim: usize,
+    pub(super) epsilon: f64,
+    pub(super) act: Activation,
+    /// `Some` when the rows are edges gathered from node tensors.
+    pub(super) gather: Option<Arc<EdgeIndex>>,
+    /// `Some` when the output is summed into the destination nodes.
+    pub(super) sum: Option<Arc<EdgeIndex>>,
+    /// Whether the dense input has a bias.
+    pub(super) bias: bool,
+    pub(super) gamma: Vec<f32>,
+    pub(super) beta: Vec<f32>,
+    pub(super) running: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl Spec {
+    fn edges(&self) -> Option<&EdgeIndex> {
+        self.gather.as_deref().or(self.sum.as_deref())
+    }
+
+    fn out_rows(&self) -> usize {
+        self.sum.as_ref().map_or(self.rows, |e| e.num_nodes())
+    }
+}
+
+/// The kernel's inputs from a [`NormInput`] on a flex device (plain or autodiff): the main
+/// tensor (`x`, or `u`), the second (the bias, or `v`) and the spec.
+pub(super) fn flex_inputs<T>(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    sum_into: Option<&GraphBatch>,
+    primitive: impl Fn(Tensor<2>) -> T,
+) -> (T, Option<T>, Spec) {
+    let host_vec = |t: &Tensor<1>| {
+        let data = t.clone().into_data().convert::<f32>();
+        data.try_to_vec::<f32>().expect("f32 parameters")
+    };
+    let (a, b, rows, channels, gather, bias) = match input {
+        NormInput::Dense { x, bias } => {
+            let [rows, channels] = x.dims();
+            let b = bias.map(|b| primitive(b.unsqueeze_dim(0)));
+            let has = b.is_some();
+            (primitive(x), b, rows, channels, None, has)
+        }
+        NormInput::Edges { u, v, batch } => {
+            let channels = u.dims()[1];
+            let edges = Arc::clone(&batch.edges);
+            let rows = edges.num_edges();
+            (
+                primitive(u),
+                Some(primitive(v)),
+                rows,
+                channels,
+                Some(edges),
+                false,
+            )
+        }
+    };
+    let spec = Spec {
+        rows,
+        channels,
+        field_dim: params.field_dim,
+        epsilon: params.epsilon,
+        act,
+        gather,
+        sum: sum_into.map(|b| Arc::clone(&b.edges)),
+        bias,
+        gamma: host_vec(&params.gamma),
+        beta: host_vec(&params.beta),
+        running: params
+            .running
+            .as_ref()
+            .map(|(m, v)| (host_vec(m), host_vec(v))),
+    };
+    assert_eq!(spec.channels % spec.field_dim, 0, "whole fields");
+    if let Some(e) = &spec.sum {
+        assert_eq!(
+            e.num_edges(),
+            spec.rows,
+            "summed rows are the batch's edges"
+        );
+    }
+    (a, b, spec)
+}
+
+/// The normalisation actually applied, per channel: `z = x · scale + shift`.
+#[derive(Debug)]
+pub(super) struct Norm {
+    mean: Vec<f32>,
+    inv_std: Vec<f32>,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+    /// Per field, when computed from the batch.
+    batch: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+impl Norm {
+    pub(super) fn batch_stats(
+        &self,
+        device: &burn::tensor::Device,
+    ) -> Option<(Tensor<1>, Tensor<1>)> {
+        self.batch.as_ref().map(|(m, v)| {
+            let t = |x: &Vec<f32>| Tensor::from_data(TensorData::new(x.clone(), [x.len()]), device);
+            (t(m), t(v))
+        })
+    }
+}
+
+/// One row of the normalisation's input.
+#[derive(Clone, Copy)]
+enum Rows<'a> {
+    Dense {
+        x: &'a [f32],
+        bias: Option<&'a [f32]>,
+    },
+    Edges {
+        u: &'a [f32],
+        v: &'a [f32],
+        edges: &'a EdgeIndex,
+    },
+}
+
+impl Rows<'_> {
+    #[inline]
+    fn fill(&self, r: usize, out: &mut [f32]) {
+        let c = out.len();
+        match *self {
+            Rows::Dense { x, bias } => {
+                let row = &x[r * c..(r + 1) * c];
+                match bias {
+                    Some(b) => out
+                        .iter_mut()
+                        .zip(row.iter().zip(b))
+                        .for_each(|(o, (x, b))| *o = x + b),
+                    None => out.copy_from_slice(row),
+                }
+            }
+            Rows::Edges { u, v, edges } => {
+                let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
+                let (a, b) = (&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
+                out.iter_mut()
+                    .zip(a.iter().zip(b))
+                    .for_each(|(o, (a, b))| *o = a + b);
+            }
+        }
+    }
+}
+
+fn rows_of<'a>(spec: &'a Spec, a: &'a [f32], b: Option<&'a [f32]>) -> Rows<'a> {
+    match &spec.gather {
+        Some(edges) => Rows::Edges {
+            u: a,
+            v: b.expect("v"),
+            edges,
+        },
+        None => Rows::Dense { x: a, bias: b },
+    }
+}
+
+fn chunks(spec: &Spec) -> Vec<Chunk> {
+    match spec.edges() {
+        None => row_chunks(spec.rows),
+        Some(e) => edge_chunks(e),
+    }
+}
+
+/// Per-channel sums over all rows, in f64: `add(row, scratch, acc)` adds one row's terms.
+/// (Partial sums in f32 over blocks of rows were no faster; with them a fast-against-reference
+/// gradient test failed once, possibly from its random draws rather than the precision. A
+/// channel with nearly constant input has `1/σ` near `1/√ε`, which magnifies any error of the
+/// mean, so f64 it is.)
+fn channel_sums<S>(
+    chunks: &[Chunk],
+    width: usize,
+    scratch: impl Fn() -> S + Sync,
+    add: impl Fn(usize, &mut S, &mut [f64]) + Sync,
+) -> Vec<f64> {
+    chunks
+        .par_iter()
+        .map(|ch| {
+            let mut total = vec![0f64; width];
+            let mut s = scratch();
+            for r in ch.rows.clone() {
+                add(r, &mut s, &mut total);
+            }
+            total
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .reduce(add_into)
+        .unwrap_or_else(|| vec![0f64; width])
+}
+
+/// Per-channel sums → per-field means over `count` values each.
+fn field_means(sums: &[f64], field_dim: usize, count: f64) -> Vec<f64> {
+    sums.chunks(field_dim)
+        .map(|f| f.iter().sum::<f64>() / count)
+        .collect()
+}
+
+fn normalisation(spec: &Spec, rows: Rows<'_>, chunks: &[Chunk]) -> Norm {
+    let (c, d) = (spec.channels, spec.field_dim);
+    let per_channel =
+        |per_field: &[f64]| -> Vec<f32> { (0..c).map(|k| per_field[k / d] as f32).collect() };
+    let (mean_f, var_f, batch) = match &spec.running {
+        Some((m, v)) => (
+            m.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            v.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            false,
+        ),
+        None => {
+            let count = (spec.rows * d) as f64;
+            let buffer = || vec![0f32; c];
+            let sums = channel_sums(chunks, c, buffer, |r, buf, acc| {
+                rows.fill(r, buf);
+                acc.iter_mut()
+                    .zip(buf.iter())
+                    .for_each(|(a, &x)| *a += x as f64);
+            });
+            let mean_f = field_means(&sums, d, count);
+            let mean_c = per_channel(&mean_f);
+            let sq = channel_sums(chunks, c, buffer, |r, buf, acc| {
+                rows.fill(r, buf);
+                acc.iter_mut()
+                    .zip(buf.iter().zip(&mean_c))
+                    .for_each(|(a, (&x, &m))| *a += ((x - m) * (x - m)) as f64);
+            });
+            (mean_f, field_means(&sq, d, count), true)
+        }
+    };
+    let inv_f: Vec<f64> = var_f
+        .iter()
+        .map(|v| 1.0 / (v + spec.epsilon).sqrt())
+        .collect();
+    let scale_f: Vec<f64> = inv_f
+        .iter()
+        .zip(&spec.gamma)
+        .map(|(i, &g)| i * g as f64)
+        .collect();
+    let shift_f: Vec<f64> = (0..mean_f.len())
+        .map(|k| spec.beta[k] as f64 - mean_f[k] * scale_f[k])
+        .collect();
+    let to_f32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
+    Norm {
+        mean: per_channel(&mean_f),
+        inv_std: per_channel(&inv_f),
+        scale: per_channel(&scale_f),
+        shift: per_channel(&shift_f),
+        batch: batch.then(|| (to_f32(&mean_f), to_f32(&var_f))),
+    }
+}
+
+/// The forward kernel: the output (`[rows, C]`, or `[nodes, C]` when summed) and the
+/// normalisation used.
+pub(super) fn forward(spec: &Spec, a: &[f32], b: Option<&[f32]>) -> (FlexTensor, Norm) {
+    match spec.act {
+        Activation::Relu => forward_with::<ReluFn>(spec, a, b),
+        Activation::Elu => forward_with::<EluFn>(spec, a, b),
+    }
+}
+
+fn forward_with<A: Pointwise>(spec: &Spec, a: &[f32], b: Option<&[f32]>) -> (FlexTensor, Norm) {
+    let rows = rows_of(spec, a, b);
+    let chunks = chunks(spec);
+    let norm = normalisation(spec, rows, &chunks);
+    let c = spec.channels;
+    let apply = |buf: &mut [f32]| {
+        buf.iter_mut()
+            .zip(norm.scale.iter().zip(&norm.shift))
+            .for_each(|(x, (&s, &t))| *x = A::apply(*x * s + t));
+    };
+    let (out, _) = match &spec.sum {
+        None => par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+            for (r, o) in chunks[p].rows.clone().zip(out) {
+                rows.fill(r, o);
+                apply(o);
+            }
+        }),
+        Some(edges) => par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
+            let mut buf = vec![0f32; c];
+            for (i, o) in chunks[p].nodes.clone().zip(out) {
+                for r in edges.offsets[i]..edges.offsets[i + 1] {
+                    rows.fill(r, &mut buf);
+                    apply(&mut buf);
+                    o.iter_mut().zip(&buf).for_each(|(o, y)| *o += y);
+                }
+            }
+        }),
+    };
+    (flex_tensor(out, [spec.out_rows(), c]), norm)
+}
+
+/// The gradients of the kernel's inputs: of `a` (x or u), of `b` (bias or v), γ and β.
+pub(super) struct Grads {
+    pub(super) a: Vec<f32>,
+    pub(super) b: Option<Vec<f32>>,
+    pub(super) gamma: Vec<f32>,
+    pub(super) beta: Vec<f32>,
+}
+
+pub(super) fn backward(
+    spec: &Spec,
+    a: &[f32],
+    b: Option<&[f32]>,
+    norm: &Norm,
+    grad: &[f32],
+) -> Grads {
+    match spec.act {
+        Activation::Relu => backward_with::<ReluFn>(spec, a, b, norm, grad),
+        Activation::Elu => backward_with::<EluFn>(spec, a, b, norm, grad),
+    }
+}
+
+fn backward_with<A: Pointwise>(
+    spec: &Spec,
+    a: &[f32],
+    b: Option<&[f32]>,
+    norm: &Norm,
+    grad: &[f32],
+) -> Grads {
+    let rows = rows_of(spec, a, b);
+    let chunks = chunks(spec);
+    let (c, d) = (spec.channels, spec.field_dim);
+    // The upstream gradient of row r: its own row, or its destination node's when summed.
+    let grad_row = |r: usize| -> &[f32] {
+        let i = spec.sum.as_ref().map_or(r, |e| e.dst[r] as usize);
+        &grad[i * c..(i + 1) * c]
+    };
+    // dz and x̂ of row r into the buffers (x in `dz` on entry is overwritten).
+    let (mean, inv_std) = (&norm.mean[..c], &norm.inv_std[..c]);
+    let (scale, shift) = (&norm.scale[..c], &norm.shift[..c]);
+    let local = |r: usize, dz: &mut [f32], xhat: &mut [f32]| {
+        rows.fill(r, dz);
+        let (g, dz, xhat) = (&grad_row(r)[..c], &mut dz[..c], &mut xhat[..c]);
+        for k in 0..c {
+            let x = dz[k];
+            xhat[k] = (x - mean[k]) * inv_std[k];
+            dz[k] = g[k] * A::derivative(x * scale[k] + shift[k]);
+        }
+    };
+    let buffers = || (vec![0f32; c], vec![0f32; c]);
+    let sums = channel_sums(&chunks, 2 * c, buffers, |r, (dz, xhat), acc| {
+        local(r, dz, xhat);
+        let (s1, s2) = acc.split_at_mut(c);
+        let (s1, s2, dz, xhat) = (&mut s1[..c], &mut s2[..c], &dz[..c], &xhat[..c]);
+        for k in 0..c {
+            s1[k] += dz[k] as f64;
+            s2[k] += (dz[k] * xhat[k]) as f64;
+        }
+    });
+    let d_beta = field_means(&sums[..c], d, 1.0);
+    let d_gamma = field_means(&sums[c..], d, 1.0);
+    let count = (spec.rows * d) as f32;
+    let batch = spec.running.is_none();
+    let (mean_dz, mean_dzx): (Vec<f32>, Vec<f32>) = (0..c)
+        .map(|k| {
+            if batch {
+                (
+                    (d_beta[k / d] as f32) / count,
+                    (d_gamma[k / d] as f32) / count,
+                )
+            } else {
+                (0.0, 0.0)
+            }
+        })
+        .unzip();
+    // dx of row r into `dz`.
+    let dx = |r: usize, dz: &mut [f32], xhat: &mut [f32]| {
+        local(r, dz, xhat);
+        let (dz, xhat) = (&mut dz[..c], &xhat[..c]);
+        let (mean_dz, mean_dzx) = (&mean_dz[..c], &mean_dzx[..c]);
+        for k in 0..c {
+            dz[k] = scale[k] * (dz[k] - mean_dz[k] - xhat[k] * mean_dzx[k]);
+        }
+    };
+    let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<_>>();
+    let (ga, gb) = match &spec.gather {
+        None => {
+            let (gx, bias_sums) = par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+                let mut xhat = vec![0f32; c];
+                let mut acc = vec![0f64; c];
+                for (r, o) in chunks[p].rows.clone().zip(out) {
+                    dx(r, o, &mut xhat);
+                    acc.iter_mut()
+                        .zip(o.iter())
+                        .for_each(|(a, &g)| *a += g as f64);
+                }
+                acc
+            });
+            let bias_sums = bias_sums
+                .into_iter()
+                .reduce(add_into)
+                .unwrap_or_else(|| vec![0f64; c]);
+            (gx, spec.bias.then(|| to_f32(bias_sums)))
+        }
+        Some(edges) => {
+            let n = edges.num_nodes();
+            let (gu, gv) = par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
+                // One buffer per chunk, summed in chunk order below.
+                let mut gv = vec![0f32; n * c];
+                let (mut buf, mut xhat) = (vec![0f32; c], vec![0f32; c]);
+                for (i, o) in chunks[p].nodes.clone().zip(out) {
+                    for r in edges.offsets[i]..edges.offsets[i + 1] {
+                        dx(r, &mut buf, &mut xhat);
+                        let j = edges.src[r] as usize;
+                        o.iter_mut().zip(&buf).for_each(|(o, g)| *o += g);
+                        gv[j * c..(j + 1) * c]
+                            .iter_mut()
+                            .zip(&buf)
+                            .for_each(|(o, g)| *o += g);
+                    }
+                }
+                gv
+            });
+            let gv = gv
+                .into_iter()
+                .reduce(add_into)
+                .unwrap_or_else(|| vec![0f32; n * c]);
+            (gu, Some(gv))
+        }
+    };
+    Grads {
+        a: ga,
+        b: gb,
+        gamma: to_f32(d_gamma),
+        beta: to_f32(d_beta),
+    }
+}

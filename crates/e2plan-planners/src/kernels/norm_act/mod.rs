@@ -1,0 +1,177 @@
+//! Fused batch normalisation and activation for the per-edge work of message passing.
+//!
+//! After the exact split of [`crate::nn::MessagePassing`], the per-edge part of a message MLP
+//! is `act(norm(u[dst] + v[src]))` — for the plain MLP followed by its hidden layer and a
+//! second `act(norm(h W + b))` — summed into the destination nodes. Composed from burn's
+//! tensor operations every step of that is a pass over an `[edges, channels]` tensor (two
+//! gathers, an add, mean, subtract, square, mean, scale, shift, activation, scatter) and the
+//! backward passes are about twice as many. [`norm_act`] computes the same function in three
+//! passes forward and two backward: rows of `u` and `v` are gathered on the fly, and when the
+//! result is summed into the nodes anyway the per-edge tensor is never materialised. Its
+//! backward is the batch-normalisation gradient written out by hand:
+//!
+//! ```text
+//! x̂ = (x − μ) / σ,   z = γ x̂ + β,   y = act(z),   dz = dy · act'(z)
+//! dβ = Σ dz,   dγ = Σ dz x̂,   dx = γ/σ · (dz − (dβ + x̂ dγ) / n)      (batch statistics)
+//! dx = γ/σ · dz                                                       (running statistics)
+//! ```
+//!
+//! with the sums and `n` over the rows and over the channels of one field (statistics are
+//! per field, as [`crate::nn::FieldBatchNorm`]; a plain batch norm has fields of
+//! one channel). The kernel runs on burn-flex, with or without autodiff; on any other
+//! backend the same function is composed from burn operations. The per-edge reference
+//! implementation never uses it, so the tests that compare the fast message passing with the
+//! reference also check this kernel and its gradients.
+
+mod autodiff;
+mod kernel;
+mod pointwise;
+
+use burn::backend::{Autodiff, Flex};
+use burn::tensor::Tensor;
+use burn::tensor::activation::{elu, relu};
+
+use super::dispatch::{contiguous, values};
+use crate::batch::GraphBatch;
+
+/// The pointwise nonlinearity after the normalisation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// `max(z, 0)`.
+    Relu,
+    /// `z` for `z > 0`, else `exp(z) − 1` (α = 1).
+    Elu,
+}
+
+impl Activation {
+    fn composed(self, z: Tensor<2>) -> Tensor<2> {
+        match self {
+            Self::Relu => relu(z),
+            Self::Elu => elu(z, 1.0),
+        }
+    }
+}
+
+/// What is normalised, row by row.
+pub enum NormInput<'a> {
+    /// `x + bias`, one row per row of `x`.
+    Dense {
+        /// `[rows, channels]`.
+        x: Tensor<2>,
+        /// `[channels]`, added before the normalisation.
+        bias: Option<Tensor<1>>,
+    },
+    /// `u[dst] + v[src]`, one row per edge of `batch`.
+    Edges {
+        /// `[num_nodes, channels]`, gathered at the destinations.
+        u: Tensor<2>,
+        /// `[num_nodes, channels]`, gathered at the sources.
+        v: Tensor<2>,
+        /// The edges.
+        batch: &'a GraphBatch,
+    },
+}
+
+impl NormInput<'_> {
+    /// The device of the rows.
+    pub(crate) fn device(&self) -> burn::tensor::Device {
+        match self {
+            NormInput::Dense { x, .. } => x.device(),
+            NormInput::Edges { u, .. } => u.device(),
+        }
+    }
+}
+
+/// The parameters of the normalisation: one scale and shift per field.
+pub struct NormParams {
+    /// `[fields]`.
+    pub gamma: Tensor<1>,
+    /// `[fields]`.
+    pub beta: Tensor<1>,
+    /// Channels per field (1 for a plain batch norm).
+    pub field_dim: usize,
+    /// Added to the variance.
+    pub epsilon: f64,
+    /// `Some((mean, var))` per field to normalise with running statistics (evaluation);
+    /// `None` for the batch statistics (training).
+    pub running: Option<(Tensor<1>, Tensor<1>)>,
+}
+
+/// `act(norm(input))`, per row, or summed into the destination nodes of `sum_into`'s edges
+/// (the rows must then be those edges). Returns the output and, with batch statistics, the
+/// batch mean and (biased) variance per field for the running statistics.
+pub fn norm_act(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    sum_into: Option<&GraphBatch>,
+) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
+    let mut tensors = match &input {
+        NormInput::Dense { x, bias } => {
+            let bias = bias.iter().map(|b| b.clone().unsqueeze_dim(0));
+            std::iter::once(x.clone())
+                .chain(bias)
+                .collect::<Vec<Tensor<2>>>()
+        }
+        NormInput::Edges { u, v, .. } => vec![u.clone(), v.clone()],
+    };
+    tensors.push(params.gamma.clone().unsqueeze_dim(0));
+    tensors.push(params.beta.clone().unsqueeze_dim(0));
+    let device = input.device();
+    // The kernel needs every tensor on one backend: all autodiff (training) or all plain
+    // flex. Anything else (another backend, or a model in evaluation mode fed tracked
+    // inputs) takes the composed operations.
+    let all = |on: fn(Tensor<2>) -> bool| tensors.iter().all(|t| on(t.clone()));
+    if all(|t| t.try_into_primitive::<Autodiff<Flex>>().is_ok()) {
+        return autodiff::norm_act(input, params, act, sum_into);
+    }
+    if all(|t| t.try_into_primitive::<Flex>().is_ok()) {
+        let (a, b, spec) = kernel::flex_inputs(input, params, act, sum_into, |t| {
+            contiguous(t.try_into_primitive::<Flex>().expect("a flex tensor"))
+        });
+        let (out, norm) = kernel::forward(&spec, values(&a), b.as_ref().map(values));
+        let stats = norm.batch_stats(&device);
+        return (Tensor::from_primitive::<Flex>(out), stats);
+    }
+    composed(input, params, act, sum_into)
+}
+
+/// [`norm_act`] composed from burn operations: what runs on backends other than burn-flex,
+/// and the oracle the kernel is tested against.
+pub fn composed(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    sum_into: Option<&GraphBatch>,
+) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
+    let x = match input {
+        NormInput::Dense { x, bias: None } => x,
+        NormInput::Dense { x, bias: Some(b) } => x + b.unsqueeze_dim(0),
+        NormInput::Edges { u, v, batch } => {
+            u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone())
+        }
+    };
+    let [rows, c] = x.dims();
+    let d = params.field_dim;
+    let n = c / d;
+    let x = x.reshape([rows, n, d]);
+    let per_field = |t: Tensor<1>| t.reshape([1, n, 1]);
+    let (centred, var, stats) = match &params.running {
+        Some((mean, var)) => (x - per_field(mean.clone()), per_field(var.clone()), None),
+        None => {
+            let mean = x.clone().mean_dim(2).mean_dim(0);
+            let centred = x - mean.clone();
+            let var = centred.clone().square().mean_dim(2).mean_dim(0);
+            let stats = (mean.reshape([n]), var.clone().reshape([n]));
+            (centred, var, Some(stats))
+        }
+    };
+    let scale = (var + params.epsilon).sqrt().recip() * per_field(params.gamma.clone());
+    let z = centred * scale + per_field(params.beta.clone());
+    let y = act.composed(z.reshape([rows, c]));
+    let y = match sum_into {
+        Some(batch) => batch.scatter_sum(y),
+        None => y,
+    };
+    (y, stats.map(|(m, v)| (m.detach(), v.detach())))
+}

@@ -1,0 +1,291 @@
+//! The fused normalise-and-activate kernel against the same function composed from burn
+//! operations: outputs, batch statistics and the gradient of every input, for dense and
+//! gathered rows, per-row and summed outputs, batch and running statistics, ReLU and ELU,
+//! plain (one channel per field) and field-wise statistics; with and without autodiff.
+
+use burn::tensor::{Device, Distribution, Tensor};
+
+use super::norm_act::{Activation, NormInput, NormParams, composed, norm_act};
+use crate::batch::GraphBatch;
+use crate::serial;
+use e2plan_worlds::{GraphWorldConfig, ObstacleRule, Sample, SplitName, generate};
+
+fn samples() -> Vec<Sample> {
+    let cfg = GraphWorldConfig {
+        nodes: 30,
+        obstacle_rule: ObstacleRule::Symmetric,
+        ..Default::default()
+    };
+    (0..2)
+        .map(|i| generate::graph_world_sample(&cfg, 5, SplitName::Train, i).unwrap())
+        .collect()
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+/// `max |a − b| / max |b|`.
+fn rel(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+    a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Rows {
+    Dense,
+    DenseBias,
+    Edges,
+}
+
+#[test]
+fn fused_kernel_equals_composed_operations_with_gradients() {
+    let device = Device::flex().autodiff();
+    let _serial = serial();
+    device.seed(11);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let (n, e) = (batch.num_nodes(), batch.num_edges());
+    let random = |shape: [usize; 2], mean: f64| {
+        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
+    };
+    let mut cases = 0;
+    for act in [Activation::Relu, Activation::Elu] {
+        for field_dim in [1, 4] {
+            let c = 3 * field_dim;
+            let fields = c / field_dim;
+            for running in [false, true] {
+                for rows in [Rows::Dense, Rows::DenseBias, Rows::Edges] {
+                    for summed in [false, true] {
+                        let what = format!(
+                            "{act:?} d={field_dim} running={running} {rows:?} summed={summed}"
+                        );
+                        let r = if matches!(rows, Rows::Edges) || summed {
+                            e
+                        } else {
+                            n
+                        };
+                        let (a, b) = match rows {
+                            Rows::Edges => (random([n, c], 0.5), Some(random([n, c], -0.3))),
+                            Rows::Dense => (random([r, c], 2.0), None),
+                            Rows::DenseBias => (random([r, c], 2.0), Some(random([1, c], 1.0))),
+                        };
+                        let gamma = random([1, fields], 1.0);
+                        let beta = random([1, fields], 0.0);
+                        let stats = running.then(|| {
+                            let m = Tensor::<1>::random(
+                                [fields],
+                                Distribution::Normal(0.5, 1.0),
+                                &device,
+                            );
+                            let v = Tensor::<1>::random(
+                                [fields],
+                                Distribution::Uniform(0.5, 2.0),
+                                &device,
+                            );
+                            (m, v)
+                        });
+                        // Fresh reshapes per call: burn consumes a graph in one backward pass.
+                        let params = || NormParams {
+                            gamma: gamma.clone().reshape([fields]),
+                            beta: beta.clone().reshape([fields]),
+                            field_dim,
+                            epsilon: 1e-5,
+                            running: stats.clone(),
+                        };
+                        let input = || match rows {
+                            Rows::Edges => NormInput::Edges {
+                                u: a.clone(),
+                                v: b.clone().unwrap(),
+                                batch: &batch,
+                            },
+                            Rows::Dense => NormInput::Dense {
+                                x: a.clone(),
+                                bias: None,
+                            },
+                            Rows::DenseBias => NormInput::Dense {
+                                x: a.clone(),
+                                bias: Some(b.clone().unwrap().reshape([c])),
+                            },
+                        };
+                        let sum_into = summed.then_some(&batch);
+                        let (fast, fast_stats) = norm_act(input(), &params(), act, sum_into);
+                        let (slow, slow_stats) = composed(input(), &params(), act, sum_into);
+                        assert_eq!(fast.dims(), slow.dims(), "{what}");
+                        let err = rel(&values(fast.clone()), &values(slow.clone()));
+                        assert!(err < 1e-5, "{what}: outputs differ by {err}");
+                        assert_eq!(fast_stats.is_some(), !running, "{what}");
+                        if let (Some((m1, v1)), Some((m2, v2))) = (fast_stats, slow_stats) {
+                            assert!(rel(&values(m1), &values(m2)) < 1e-5, "{what}: mean");
+                            assert!(rel(&values(v1), &values(v2)) < 1e-5, "{what}: variance");
+                        }
+                        let probe = Tensor::<2>::random(
+                            fast.dims(),
+                            Distribution::Normal(0.0, 1.0),
+                            &device,
+                        );
+                        let g_fast = (fast * probe.clone()).sum().backward();
+                        let g_slow = (slow * probe).sum().backward();
+                        let mut inputs = vec![("a", &a), ("gamma", &gamma), ("beta", &beta)];
+                        if let Some(b) = &b {
+                            inputs.push(("b", b));
+                        }
+                        let largest = |t: &Tensor<2>, g: &burn::tensor::Gradients| {
+                            values(t.grad(g).expect("a gradient"))
+                                .iter()
+                                .fold(0f32, |m, x| m.max(x.abs()))
+                        };
+                        for (name, t) in inputs {
+                            let gf = values(t.grad(&g_fast).expect("a gradient"));
+                            let gs = values(t.grad(&g_slow).expect("a gradient"));
+                            if name == "b"
+                                && !running
+                                && field_dim == 1
+                                && !matches!(rows, Rows::Edges)
+                            {
+                                // A per-channel bias before per-channel batch statistics has an analytic
+                                // gradient of zero: both sides must be round-off, small
+                                // against the gradients of the norm's own parameters.
+                                let tiny =
+                                    1e-4 * (largest(&gamma, &g_slow) + largest(&beta, &g_slow));
+                                let worst = gf.iter().chain(&gs).fold(0f32, |m, x| m.max(x.abs()));
+                                assert!(
+                                    worst <= tiny,
+                                    "{what}: bias gradient {worst} is not round-off"
+                                );
+                                continue;
+                            }
+                            let diff = gf
+                                .iter()
+                                .zip(&gs)
+                                .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                            let scale = gs.iter().fold(0f32, |m, x| m.max(x.abs()));
+                            assert!(
+                                diff <= 1e-4 * scale,
+                                "{what}: gradient of {name} differs by {diff} (scale {scale})"
+                            );
+                        }
+                        cases += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(cases, 48);
+}
+
+#[test]
+fn fused_kernel_without_autodiff_equals_composed_operations() {
+    let device = Device::flex();
+    let _serial = serial();
+    device.seed(3);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let n = batch.num_nodes();
+    let u = Tensor::<2>::random([n, 8], Distribution::Normal(0.0, 1.0), &device);
+    let v = Tensor::<2>::random([n, 8], Distribution::Normal(1.0, 1.0), &device);
+    let params = NormParams {
+        gamma: Tensor::random([2], Distribution::Normal(1.0, 0.3), &device),
+        beta: Tensor::random([2], Distribution::Normal(0.0, 0.3), &device),
+        field_dim: 4,
+        epsilon: 1e-5,
+        running: None,
+    };
+    for summed in [false, true] {
+        let input = || NormInput::Edges {
+            u: u.clone(),
+            v: v.clone(),
+            batch: &batch,
+        };
+        let sum_into = summed.then_some(&batch);
+        let (fast, _) = norm_act(input(), &params, Activation::Elu, sum_into);
+        let (slow, _) = composed(input(), &params, Activation::Elu, sum_into);
+        let err = rel(&values(fast), &values(slow));
+        assert!(err < 1e-5, "summed={summed}: {err}");
+    }
+}
+
+/// GCN's and GAT's propagation kernel against its composition from burn operations: the
+/// output and the gradients of both inputs, with autodiff, and the output without.
+#[test]
+fn weighted_neighbour_sum_equals_composed_operations_with_gradients() {
+    use super::propagate::{composed, weighted_sum};
+    let device = Device::flex().autodiff();
+    let _serial = serial();
+    device.seed(5);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let (n, e) = (batch.num_nodes(), batch.num_edges());
+    for c in [1, 4, 9] {
+        let x = Tensor::<2>::random([n, c], Distribution::Normal(0.3, 1.0), &device).require_grad();
+        let w = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let g = Tensor::<2>::random([n, c], Distribution::Normal(0.0, 1.0), &device);
+        let run = |f: &dyn Fn() -> Tensor<2>| {
+            let y = f();
+            let grads = (y.clone() * g.clone()).sum().backward();
+            let gx = values(x.grad(&grads).expect("dx"));
+            let gw = values(w.grad(&grads).expect("dw"));
+            (values(y), gx, gw)
+        };
+        let fast = run(&|| weighted_sum(&batch, x.clone(), w.clone()));
+        let slow = run(&|| composed(&batch, x.clone(), w.clone()));
+        assert!(rel(&fast.0, &slow.0) < 1e-6, "output, {c} channels");
+        assert!(rel(&fast.1, &slow.1) < 1e-6, "dx, {c} channels");
+        assert!(rel(&fast.2, &slow.2) < 1e-6, "dw, {c} channels");
+    }
+    let plain = Device::flex();
+    let batch = GraphBatch::new(&refs, &plain);
+    let x = Tensor::<2>::random([n, 3], Distribution::Normal(0.0, 1.0), &plain);
+    let w = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &plain);
+    let (fast, slow) = (
+        values(weighted_sum(&batch, x.clone(), w.clone())),
+        values(composed(&batch, x, w)),
+    );
+    assert!(rel(&fast, &slow) < 1e-6, "without autodiff");
+}
+
+/// GAT's attention weights against their composition from burn operations: the weights and
+/// the gradients of both logits, with autodiff, and the weights without.
+#[test]
+fn attention_weights_equal_composed_operations_with_gradients() {
+    use super::propagate::{attention, attention_composed};
+    let device = Device::flex().autodiff();
+    let _serial = serial();
+    device.seed(6);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let (n, e) = (batch.num_nodes(), batch.num_edges());
+    // (Not slope 1: a_dst is then a constant shift of each node's softmax, and its exact
+    // gradient 0 leaves only round-off to compare.)
+    for slope in [0.2, 0.5] {
+        let s = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &device).require_grad();
+        let d = Tensor::<2>::random([n, 1], Distribution::Normal(0.5, 2.0), &device).require_grad();
+        let g = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &device);
+        let run = |f: &dyn Fn() -> Tensor<2>| {
+            let y = f();
+            let grads = (y.clone() * g.clone()).sum().backward();
+            let gs = values(s.grad(&grads).expect("d a_src"));
+            let gd = values(d.grad(&grads).expect("d a_dst"));
+            (values(y), gs, gd)
+        };
+        let fast = run(&|| attention(&batch, s.clone(), d.clone(), slope));
+        let slow = run(&|| attention_composed(&batch, s.clone(), d.clone(), slope));
+        assert!(rel(&fast.0, &slow.0) < 1e-5, "weights, slope {slope}");
+        assert!(rel(&fast.1, &slow.1) < 1e-4, "d a_src, slope {slope}");
+        assert!(rel(&fast.2, &slow.2) < 1e-4, "d a_dst, slope {slope}");
+    }
+    let plain = Device::flex();
+    let batch = GraphBatch::new(&refs, &plain);
+    let s = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &plain);
+    let d = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &plain);
+    let (fast, slow) = (
+        values(attention(&batch, s.clone(), d.clone(), 0.2)),
+        values(attention_composed(&batch, s, d, 0.2)),
+    );
+    assert!(rel(&fast, &slow) < 1e-5, "without autodiff");
+}

@@ -1,0 +1,55 @@
+//! Initialisation shared by the layers (`docs/planners.md`, *Initialisation*): Xavier-uniform
+//! linear weights, Kaiming-normal convolutions, every bias 0.01.
+
+use burn::module::Param;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Initializer, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::{Device, Tensor};
+
+/// The initial value of every bias.
+pub(crate) const BIAS_INIT: f32 = 0.01;
+
+/// A linear layer `[d_in] → [d_out]`: Xavier-uniform weight, bias 0.01.
+pub(crate) fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+    let mut layer = LinearConfig::new(d_in, d_out)
+        .with_initializer(Initializer::XavierUniform { gain: 1.0 })
+        .init(device);
+    layer.bias = layer
+        .bias
+        .map(|b| b.map(|t| t.zeros_like().add_scalar(BIAS_INIT)));
+    layer
+}
+
+/// A Xavier-uniform weight of `shape` with the given fans (in, out).
+pub(crate) fn xavier(shape: [usize; 2], fan: (usize, usize), device: &Device) -> Param<Tensor<2>> {
+    Initializer::XavierUniform { gain: 1.0 }.init_with(shape, Some(fan.0), Some(fan.1), device)
+}
+
+/// A bias of `d` entries, all 0.01.
+pub(crate) fn bias(d: usize, device: &Device) -> Param<Tensor<1>> {
+    Param::from_tensor(Tensor::full([d], BIAS_INIT, device))
+}
+
+/// A `kernel × kernel` convolution `c_in → c_out` with zero "same" padding: Kaiming-normal
+/// kernel (gain √2), and a bias of 0.01 when it has one.
+pub(crate) fn conv2d(
+    c_in: usize,
+    c_out: usize,
+    kernel: usize,
+    bias: bool,
+    device: &Device,
+) -> Conv2d {
+    let pad = kernel / 2;
+    let mut conv = Conv2dConfig::new([c_in, c_out], [kernel, kernel])
+        .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+        .with_bias(bias)
+        .with_initializer(Initializer::KaimingNormal {
+            gain: std::f64::consts::SQRT_2,
+            fan_out_only: false,
+        })
+        .init(device);
+    conv.bias = conv
+        .bias
+        .map(|b| b.map(|t| t.zeros_like().add_scalar(BIAS_INIT)));
+    conv
+}

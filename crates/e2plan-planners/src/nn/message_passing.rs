@@ -1,0 +1,395 @@
+//! One message-passing layer (the paper's Sec. IV-A; `docs/planners.md`):
+//!
+//! ```text
+//! m_ij = ψ(p_j − p_i, f_i, f_j)        (absolute variant: ψ(p_i, p_j, f_i, f_j))
+//! f'_i = φ(f_i, Σ_j m_ij)
+//! ψ, φ = Linear → BatchNorm → ReLU → Linear → BatchNorm → ReLU → Linear
+//! ```
+//!
+//! The fast form computes exactly the same function with less per-edge work: ψ's first linear
+//! layer splits into per-node projections of `f_i` and `f_j` (gathered per edge) plus a small
+//! per-edge position term, and ψ's last linear layer commutes with the sum, so it is applied
+//! once per node after aggregating (`Σ_j (h_ij W + b) = (Σ_j h_ij) W + deg_i b`; the same
+//! for the mean; max aggregation keeps the last layer per edge, since max does not commute
+//! with it). φ's first linear layer is split the same way, so `[f_i, m_i]` is never
+//! concatenated. [`MessagePassing::forward_reference`] is the plain per-edge version, kept
+//! as the oracle.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::{Aggregation, GraphBatch};
+use crate::kernels::matmul::matmul;
+use crate::kernels::norm_act::{Activation, NormInput};
+use crate::nn::batch_norm::FieldBatchNorm;
+use crate::nn::init::linear;
+
+/// Which positions the messages see.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PositionMode {
+    /// Only `p_j − p_i`: translation invariant (the R² variants).
+    Relative,
+    /// `p_i` and `p_j` (the NoT / No-Sym variants).
+    Absolute,
+}
+
+/// Configuration of a [`MessagePassing`] layer.
+#[derive(Config, Debug)]
+pub struct MessagePassingConfig {
+    /// Input channels per node.
+    pub d_input: usize,
+    /// Output channels per node.
+    pub d_output: usize,
+    /// Hidden width of ψ and φ.
+    pub hidden: usize,
+    /// Relative or absolute positions.
+    pub positions: PositionMode,
+    /// How messages are combined at a node.
+    #[config(default = "Aggregation::Sum")]
+    pub aggregation: Aggregation,
+    /// How many times the layer is applied in one forward pass (the value-iteration layer:
+    /// `K`); each application keeps its own batch-norm running statistics.
+    #[config(default = 1)]
+    pub steps: usize,
+}
+
+/// Linear → BatchNorm → ReLU → Linear → BatchNorm → ReLU → Linear.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    l1: Linear,
+    n1: FieldBatchNorm,
+    l2: Linear,
+    n2: FieldBatchNorm,
+    l3: Linear,
+}
+
+/// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]` (fast form only,
+/// by the copy-free product of [`crate::kernels::matmul`]).
+fn rows_matmul(x: Tensor<2>, w: &Tensor<2>, rows: std::ops::Range<usize>) -> Tensor<2> {
+    let d_out = w.dims()[1];
+    matmul(x, w.clone().slice([rows, 0..d_out]))
+}
+
+impl Mlp {
+    fn new(d_in: usize, hidden: usize, d_out: usize, steps: usize, device: &Device) -> Self {
+        Self {
+            l1: linear(d_in, hidden, device),
+            n1: FieldBatchNorm::channels(hidden, steps, device),
+            l2: linear(hidden, hidden, device),
+            n2: FieldBatchNorm::channels(hidden, steps, device),
+            l3: linear(hidden, d_out, device),
+        }
+    }
+}
+
+/// A weight `[d_in, d_out]` and an optional bias `[d_out]`.
+pub type Affine = (Tensor<2>, Option<Tensor<1>>);
+
+/// A linear layer as the MLPs read it: its weight `[d_in, d_out]` and bias.
+pub trait AffineLayer: Module + burn::module::ModuleDisplay + core::fmt::Debug {
+    /// The weight and bias of `y = x W + b`.
+    fn affine(&self) -> Affine;
+}
+
+impl AffineLayer for Linear {
+    fn affine(&self) -> Affine {
+        (self.weight.val(), self.bias.as_ref().map(|b| b.val()))
+    }
+}
+
+/// `x W + b`.
+pub fn apply_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
+    add_bias(x.matmul(w.clone()), b)
+}
+
+/// `x W + b` by the copy-free product of [`crate::kernels::matmul`]: the fast form's products (the per-edge reference
+/// keeps burn's matmul, so the tests comparing the two also check the product).
+fn fast_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
+    add_bias(matmul(x, w.clone()), b)
+}
+
+fn add_bias(y: Tensor<2>, b: &Option<Tensor<1>>) -> Tensor<2> {
+    match b {
+        Some(b) => y + b.clone().unsqueeze_dim(0),
+        None => y,
+    }
+}
+
+/// The MLPs ψ and φ of a [`MessagePassing`] layer as the fast form needs them: a first
+/// affine layer, a nonlinear middle, and a last affine layer, `last(middle(first(x)))`.
+/// The plain [`Mlp`] and the equivariant [`crate::nn::SymMlp`] implement it, so both
+/// planners run the same fast message passing.
+pub trait EdgeMlp: Module + core::fmt::Debug {
+    /// The first layer's weight `[d_in, hidden]` and bias.
+    fn first(&self) -> Affine;
+    /// From the first layer's output to the input of the last layer, in the `step`-th
+    /// application of the layer in a forward pass (batch norms keep running statistics per
+    /// application).
+    fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2>;
+    /// The last layer's weight `[hidden, d_out]` and bias.
+    fn last(&self) -> Affine;
+    /// Its batch norms (for [`crate::nn::recalibrate_batch_norm`]).
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm>;
+
+    /// The MLP on rows, as the `step`-th application.
+    ///
+    /// # Shapes
+    /// - x: `[rows, d_in]`
+    /// - returns: `[rows, d_out]`
+    fn forward(&self, x: Tensor<2>, step: usize) -> Tensor<2> {
+        apply_affine(
+            self.middle(apply_affine(x, &self.first()), step),
+            &self.last(),
+        )
+    }
+
+    /// `middle(u_i + v_j)` for every edge `j → i` of the batch: `[num_edges, hidden]`.
+    /// The planners' MLPs override this with the fused kernel of [`crate::kernels::norm_act`].
+    fn middle_edges(
+        &self,
+        batch: &GraphBatch,
+        u: Tensor<2>,
+        v: Tensor<2>,
+        step: usize,
+    ) -> Tensor<2> {
+        let pre = u.select(0, batch.dst.clone()) + v.select(0, batch.src.clone());
+        self.middle(pre, step)
+    }
+
+    /// `Σ_{j → i} middle(u_i + v_j)` per node: `[num_nodes, hidden]`.
+    fn middle_summed(
+        &self,
+        batch: &GraphBatch,
+        u: Tensor<2>,
+        v: Tensor<2>,
+        step: usize,
+    ) -> Tensor<2> {
+        batch.scatter_sum(self.middle_edges(batch, u, v, step))
+    }
+}
+
+impl EdgeMlp for Mlp {
+    fn first(&self) -> Affine {
+        self.l1.affine()
+    }
+
+    fn middle(&self, pre: Tensor<2>, step: usize) -> Tensor<2> {
+        let h = relu(self.n1.forward(pre, step));
+        relu(self.n2.forward(self.l2.forward(h), step))
+    }
+
+    fn last(&self) -> Affine {
+        self.l3.affine()
+    }
+
+    fn middle_edges(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        self.fused_middle(b, u, v, step, false)
+    }
+
+    fn middle_summed(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
+        self.fused_middle(b, u, v, step, true)
+    }
+
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        vec![&mut self.n1, &mut self.n2]
+    }
+}
+
+impl Mlp {
+    /// [`EdgeMlp::middle`] on `u_i + v_j` per edge, optionally summed per node: two fused
+    /// normalise-and-ReLU kernels around the hidden layer's product (copy-free; its
+    /// bias goes into the second kernel's input).
+    fn fused_middle(
+        &self,
+        batch: &GraphBatch,
+        u: Tensor<2>,
+        v: Tensor<2>,
+        step: usize,
+        summed: bool,
+    ) -> Tensor<2> {
+        let relu = Activation::Relu;
+        let h = self
+            .n1
+            .norm_act(step, NormInput::Edges { u, v, batch }, relu, None);
+        let x = matmul(h, self.l2.weight.val());
+        let bias = self.l2.bias.as_ref().map(|b| b.val());
+        let sum_into = summed.then_some(batch);
+        self.n2
+            .norm_act(step, NormInput::Dense { x, bias }, relu, sum_into)
+    }
+}
+
+/// A message-passing layer with MLPs ψ (messages) and φ (update).
+#[derive(Module, Debug)]
+pub struct MessagePassing<M: EdgeMlp = Mlp> {
+    psi: M,
+    phi: M,
+    d_input: usize,
+    absolute: bool,
+    #[module(skip)]
+    aggregation: Aggregation,
+}
+
+impl MessagePassingConfig {
+    /// Builds the layer (Xavier-uniform weights, biases 0.01; `docs/planners.md`).
+    pub fn init(&self, device: &Device) -> MessagePassing {
+        let pos = 2 * self.positions.fields();
+        let steps = self.steps;
+        MessagePassing::from_mlps(
+            Mlp::new(
+                pos + 2 * self.d_input,
+                self.hidden,
+                self.d_input,
+                steps,
+                device,
+            ),
+            Mlp::new(2 * self.d_input, self.hidden, self.d_output, steps, device),
+            self.d_input,
+            self.positions,
+            self.aggregation,
+        )
+    }
+}
+
+impl PositionMode {
+    /// How many 2-d position vectors each message sees: `p_j − p_i`, or `p_i` and `p_j`.
+    pub fn fields(self) -> usize {
+        match self {
+            Self::Relative => 1,
+            Self::Absolute => 2,
+        }
+    }
+}
+
+impl<M: EdgeMlp> MessagePassing<M> {
+    /// The batch norms of ψ and φ.
+    pub fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        let mut all = self.psi.batch_norms_mut();
+        all.extend(self.phi.batch_norms_mut());
+        all
+    }
+
+    /// The batch norms of several layers (a planner's H, Rw, Qw and Π).
+    pub fn batch_norms_of<const L: usize>(layers: [&mut Self; L]) -> Vec<&mut FieldBatchNorm> {
+        layers.into_iter().flat_map(Self::batch_norms_mut).collect()
+    }
+
+    /// A layer from its MLPs: ψ on `[positions, f_i, f_j]` (positions first, as
+    /// [`PositionMode::fields`] says), φ on `[f_i, m_i]`; `d_input` is the width of `f`.
+    pub fn from_mlps(
+        psi: M,
+        phi: M,
+        d_input: usize,
+        positions: PositionMode,
+        aggregation: Aggregation,
+    ) -> Self {
+        Self {
+            psi,
+            phi,
+            d_input,
+            absolute: positions == PositionMode::Absolute,
+            aggregation,
+        }
+    }
+
+    /// The same layer with ψ and φ replaced by `f(ψ)` and `f(φ)` (e.g. exported to dense
+    /// weights).
+    pub fn map_mlps<N: EdgeMlp>(&self, f: impl Fn(&M) -> N) -> MessagePassing<N> {
+        MessagePassing {
+            psi: f(&self.psi),
+            phi: f(&self.phi),
+            d_input: self.d_input,
+            absolute: self.absolute,
+            aggregation: self.aggregation,
+        }
+    }
+
+    /// The fast exact form, as the layer's `step`-th application in a forward pass (which
+    /// running statistics its batch norms use and update; 0 for a layer applied once).
+    ///
+    /// # Shapes
+    /// - features: `[num_nodes, d_input]`
+    /// - returns: `[num_nodes, d_output]`
+    pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>, step: usize) -> Tensor<2> {
+        let (w, b1) = self.psi.first(); // rows: positions, f_i, f_j
+        let d = self.d_input;
+        let pos = w.dims()[0] - 2 * d;
+        // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
+        // (p_j − p_i, or p_i and p_j): everything folds into one projection per destination
+        // node (f_i, p_i, bias) and one per source node (f_j, p_j), gathered and added per edge.
+        let p = batch.positions.clone();
+        let (p_dst, p_src) = if self.absolute {
+            (rows_matmul(p.clone(), &w, 0..2), rows_matmul(p, &w, 2..4))
+        } else {
+            let q = rows_matmul(p, &w, 0..pos);
+            (q.clone().neg(), q)
+        };
+        let mut u = rows_matmul(features.clone(), &w, pos..pos + d) + p_dst;
+        if let Some(b) = b1 {
+            u = u + b.unsqueeze_dim(0);
+        }
+        let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
+        let (w_last, b_last) = self.psi.last();
+        let messages = match self.aggregation {
+            Aggregation::Max => {
+                let h = self.psi.middle_edges(batch, u, v, step); // [E, hidden]
+                batch.segment_max(fast_affine(h, &(w_last, b_last)))
+            }
+            Aggregation::Sum | Aggregation::Mean => {
+                let summed = self.psi.middle_summed(batch, u, v, step);
+                let mut m = matmul(summed, w_last);
+                if let Some(bias) = b_last {
+                    m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
+                }
+                if self.aggregation == Aggregation::Mean {
+                    m = m / batch.degree.clone();
+                }
+                m
+            }
+        };
+        // φ's first layer on [f_i, m_i] without the concatenation.
+        let (v, b1) = self.phi.first();
+        let rows = v.dims()[0];
+        let pre = rows_matmul(features, &v, 0..d) + rows_matmul(messages, &v, d..rows);
+        let pre = match b1 {
+            Some(b) => pre + b.unsqueeze_dim(0),
+            None => pre,
+        };
+        fast_affine(self.phi.middle(pre, step), &self.phi.last())
+    }
+
+    /// The plain per-edge form: the oracle for [`MessagePassing::forward`].
+    ///
+    /// # Shapes
+    /// As [`MessagePassing::forward`].
+    pub fn forward_reference(
+        &self,
+        batch: &GraphBatch,
+        features: Tensor<2>,
+        step: usize,
+    ) -> Tensor<2> {
+        let f_i = features.clone().select(0, batch.dst.clone());
+        let f_j = features.clone().select(0, batch.src.clone());
+        let input = Tensor::cat(vec![self.edge_positions(batch), f_i, f_j], 1);
+        let m = self.psi.forward(input, step); // [E, d_input]
+        let aggregated = batch.aggregate(m, self.aggregation);
+        self.phi
+            .forward(Tensor::cat(vec![features, aggregated], 1), step)
+    }
+
+    /// `[p_j − p_i]` or `[p_i, p_j]` per edge (`i` = destination, `j` = source).
+    fn edge_positions(&self, batch: &GraphBatch) -> Tensor<2> {
+        let p_i = batch.positions.clone().select(0, batch.dst.clone());
+        let p_j = batch.positions.clone().select(0, batch.src.clone());
+        if self.absolute {
+            Tensor::cat(vec![p_i, p_j], 1)
+        } else {
+            p_j - p_i
+        }
+    }
+}

@@ -1,0 +1,438 @@
+//! Every planner behind one type: [`PlannerConfig`] (what a run's `config.json` holds)
+//! builds a [`Planner`] (what is trained and saved as safetensors). One file per planner;
+//! all of them run the skeleton of [`value_iteration`].
+
+pub(crate) mod gnn_vin;
+pub(crate) mod mp_vin;
+pub(crate) mod sym_mp_vin;
+pub(crate) mod sym_vin;
+pub(crate) mod value_iteration;
+pub(crate) mod vin;
+
+use std::borrow::Cow;
+use std::fmt;
+use std::str::FromStr;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use e2plan_worlds::discretise::{discretise, grid_policy_on_graph};
+use e2plan_worlds::seed::{Purpose, stream};
+use e2plan_worlds::{ActionField, Sample};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::GraphBatch;
+use crate::nn::{BatchNormed, FieldBatchNorm, PositionMode};
+use crate::{Error, Result};
+use gnn_vin::{GnnKind, GnnVin, GnnVinConfig};
+use mp_vin::{MpVin, MpVinConfig};
+use sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
+use sym_vin::{SymVin, SymVinConfig};
+use value_iteration::PlannerOutput;
+use vin::{Vin, VinConfig};
+
+/// The planners, as the command line (`--model`) and the paper name them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Model {
+    /// MP-VIN: value iteration by message passing (No-Sym or R²).
+    MpVin,
+    /// GCN-VIN: a graph convolution per layer (baseline).
+    GcnVin,
+    /// GAT-VIN: graph attention per layer (baseline).
+    GatVin,
+    /// VIN: convolutions on a grid (baseline; graphs are discretised).
+    Vin,
+    /// Sym-MP-VIN: equivariant message passing (R²⋊G or G), the paper's method.
+    SymMpVin,
+    /// SymVIN: steerable convolutions on a grid (baseline).
+    SymVin,
+}
+
+impl Model {
+    /// Every planner, in the order of the command line's help.
+    pub const ALL: [Model; 6] = [
+        Self::MpVin,
+        Self::GcnVin,
+        Self::GatVin,
+        Self::Vin,
+        Self::SymMpVin,
+        Self::SymVin,
+    ];
+
+    /// The name on the command line and in `config.json` (`mp-vin`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::MpVin => "mp-vin",
+            Self::GcnVin => "gcn-vin",
+            Self::GatVin => "gat-vin",
+            Self::Vin => "vin",
+            Self::SymMpVin => "sym-mp-vin",
+            Self::SymVin => "sym-vin",
+        }
+    }
+
+    /// The name in the paper's tables (`MP-VIN`, …).
+    pub fn title(self) -> &'static str {
+        match self {
+            Self::MpVin => "MP-VIN",
+            Self::GcnVin => "GCN-VIN",
+            Self::GatVin => "GAT-VIN",
+            Self::Vin => "VIN",
+            Self::SymMpVin => "Sym-MP-VIN",
+            Self::SymVin => "SymVIN",
+        }
+    }
+
+    /// Whether the planner runs on an `m×m` grid (VIN, SymVIN) rather than on the graph.
+    pub fn on_grid(self) -> bool {
+        matches!(self, Self::Vin | Self::SymVin)
+    }
+}
+
+impl fmt::Display for Model {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.pad(self.name())
+    }
+}
+
+impl FromStr for Model {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
+                Error::setting("model", format!("one of {}", names.join(", ")), s)
+            })
+    }
+}
+
+/// The policy head's output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum PolicyHead {
+    /// A displacement per node (Graph World, the paper's setting).
+    Continuous,
+    /// 4 logits per node in the 4abs-cc order (grids).
+    Discrete,
+}
+
+impl PolicyHead {
+    /// Output channels.
+    pub fn width(self) -> usize {
+        match self {
+            Self::Continuous => 2,
+            Self::Discrete => 4,
+        }
+    }
+}
+
+/// A planner's full configuration.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "kebab-case")]
+pub enum PlannerConfig {
+    /// MP-VIN (No-Sym or R²).
+    MpVin(MpVinConfig),
+    /// GCN-VIN or GAT-VIN.
+    GnnVin(GnnVinConfig),
+    /// VIN on grids.
+    Vin(VinConfig),
+    /// Sym-MP-VIN (R²⋊G or G).
+    SymMpVin(SymMpVinConfig),
+    /// SymVIN on grids.
+    SymVin(SymVinConfig),
+}
+
+/// A planner.
+// Built once per run and passed by reference: the size of MP-VIN's variant does not matter.
+#[allow(clippy::large_enum_variant)]
+#[derive(Module, Debug)]
+pub enum Planner {
+    /// MP-VIN.
+    MpVin(MpVin),
+    /// GCN-VIN / GAT-VIN.
+    GnnVin(GnnVin),
+    /// VIN.
+    Vin(Vin),
+    /// Sym-MP-VIN.
+    SymMpVin(SymMpVin),
+    /// SymVIN.
+    SymVin(SymVin),
+}
+
+impl PlannerConfig {
+    /// Builds the planner with fresh weights.
+    ///
+    /// # Errors
+    /// [`Error::Symmetry`] when an equivariant configuration has no valid field types (a
+    /// discrete head on a group whose rotation order is not a multiple of 4).
+    pub fn init(&self, device: &Device) -> Result<Planner> {
+        let symmetry = |model, group| {
+            move |source| Error::Symmetry {
+                model,
+                group,
+                source,
+            }
+        };
+        Ok(match self {
+            Self::MpVin(c) => Planner::MpVin(c.init(device)),
+            Self::GnnVin(c) => Planner::GnnVin(c.init(device)),
+            Self::Vin(c) => Planner::Vin(c.init(device)),
+            Self::SymMpVin(c) => {
+                Planner::SymMpVin(c.init(device).map_err(symmetry(Model::SymMpVin, c.group))?)
+            }
+            Self::SymVin(c) => {
+                Planner::SymVin(c.init(device).map_err(symmetry(Model::SymVin, c.group))?)
+            }
+        })
+    }
+
+    /// The planner.
+    pub fn model(&self) -> Model {
+        match self {
+            Self::MpVin(_) => Model::MpVin,
+            Self::GnnVin(c) if c.kind == GnnKind::Gcn => Model::GcnVin,
+            Self::GnnVin(_) => Model::GatVin,
+            Self::Vin(_) => Model::Vin,
+            Self::SymMpVin(_) => Model::SymMpVin,
+            Self::SymVin(_) => Model::SymVin,
+        }
+    }
+
+    /// The model's name on the command line.
+    pub fn name(&self) -> &'static str {
+        self.model().name()
+    }
+
+    /// The variant as the tables name it: `no-sym` / `r2` for MP-VIN, `r2-D8` / `g-D8` (with
+    /// `-plain-policy` for a plain policy layer) for Sym-MP-VIN, the group for SymVIN, `-` for
+    /// the others.
+    pub fn variant_label(&self) -> String {
+        let positions = |p: PositionMode, relative: &str, absolute: &str| match p {
+            PositionMode::Relative => relative.to_owned(),
+            PositionMode::Absolute => absolute.to_owned(),
+        };
+        match self {
+            Self::MpVin(c) => positions(c.positions, "r2", "no-sym"),
+            Self::SymMpVin(c) => {
+                let plain = match c.policy_kind() {
+                    PolicyKind::Plain => "-plain-policy",
+                    PolicyKind::Equivariant => "",
+                };
+                format!("{}-{}{plain}", positions(c.positions, "r2", "g"), c.group)
+            }
+            Self::SymVin(c) => c.group.to_string(),
+            Self::GnnVin(_) | Self::Vin(_) => "-".into(),
+        }
+    }
+
+    /// The policy head.
+    pub fn head(&self) -> PolicyHead {
+        match self {
+            Self::MpVin(c) => c.head,
+            Self::GnnVin(c) => c.head,
+            Self::Vin(_) | Self::SymVin(_) => PolicyHead::Discrete,
+            Self::SymMpVin(c) => c.head,
+        }
+    }
+
+    /// Value-iteration steps K.
+    pub fn k(&self) -> usize {
+        match self {
+            Self::MpVin(c) => c.k,
+            Self::GnnVin(c) => c.k,
+            Self::Vin(c) => c.k,
+            Self::SymMpVin(c) => c.k,
+            Self::SymVin(c) => c.k,
+        }
+    }
+
+    /// Sets the value-iteration steps K.
+    pub fn set_k(&mut self, k: usize) {
+        match self {
+            Self::MpVin(c) => c.k = k,
+            Self::GnnVin(c) => c.k = k,
+            Self::Vin(c) => c.k = k,
+            Self::SymMpVin(c) => c.k = k,
+            Self::SymVin(c) => c.k = k,
+        }
+    }
+
+    /// Sets Sym-MP-VIN's policy layer (equivariant or plain).
+    ///
+    /// # Errors
+    /// [`Error::Setting`] for any other planner, which has no such choice.
+    pub fn set_policy(&mut self, kind: PolicyKind) -> Result<()> {
+        match self {
+            Self::SymMpVin(c) => {
+                c.policy = Some(kind);
+                Ok(())
+            }
+            other => Err(Error::setting(
+                "policy",
+                "--model sym-mp-vin, the one planner with a choice of policy layer",
+                other.name(),
+            )),
+        }
+    }
+
+    /// The samples the planner reads for `samples`: the samples themselves, or for VIN on
+    /// graphs their discretisations (`docs/worlds.md`; grid-expert ties seeded by `seed` and
+    /// the sample's index).
+    ///
+    /// # Errors
+    /// [`Error::Data`] when VIN or SymVIN is given something other than its `m×m` grids.
+    pub fn prepare<'a>(&self, samples: &'a [Sample], seed: u64) -> Result<Cow<'a, [Sample]>> {
+        let Some((m, onto_grid)) = self.grid() else {
+            return Ok(Cow::Borrowed(samples));
+        };
+        if onto_grid {
+            return Ok(Cow::Owned(
+                samples
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| {
+                        discretise(s, m, &mut stream(seed, Purpose::Discretise, i as u64, 0))
+                    })
+                    .collect(),
+            ));
+        }
+        for (i, s) in samples.iter().enumerate() {
+            let g = s.graph();
+            let is_grid = g.num_nodes() == m * m
+                && g.positions()
+                    .iter()
+                    .enumerate()
+                    .all(|(k, p)| *p == [(k / m) as f32, (k % m) as f32]);
+            if !is_grid {
+                return Err(Error::Data {
+                    model: self.model(),
+                    expected: format!("{m}×{m} Grid World mazes (node r·{m}+c at (r, c))"),
+                    graph: i,
+                    found: format!(
+                        "has {} nodes that are not laid out so (train on Graph World data with its discretisation instead)",
+                        g.num_nodes()
+                    ),
+                });
+            }
+        }
+        Ok(Cow::Borrowed(samples))
+    }
+
+    /// Turns the planner's action fields on the prepared samples back into fields on the
+    /// original samples (for VIN on graphs: each node takes its cell's action).
+    pub fn fields_on(&self, samples: &[Sample], fields: Vec<ActionField>) -> Vec<ActionField> {
+        match self.grid() {
+            Some((m, true)) => samples
+                .iter()
+                .zip(&fields)
+                .map(|(s, f)| grid_policy_on_graph(s, m, f))
+                .collect(),
+            _ => fields,
+        }
+    }
+
+    /// For the grid planners (VIN, SymVIN): the grid side and whether the data are graphs
+    /// to discretise.
+    pub fn grid(&self) -> Option<(usize, bool)> {
+        match self {
+            Self::Vin(c) => Some((c.grid_size, c.discretise)),
+            Self::SymVin(c) => Some((c.grid_size, c.discretise)),
+            _ => None,
+        }
+    }
+}
+
+impl BatchNormed for Planner {
+    /// Every batch norm of the planner (none for VIN, SymVIN, GCN-VIN and GAT-VIN).
+    fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
+        match self {
+            Self::MpVin(m) => m.batch_norms_mut(),
+            Self::SymMpVin(m) => m.batch_norms_mut(),
+            Self::GnnVin(_) | Self::Vin(_) | Self::SymVin(_) => Vec::new(),
+        }
+    }
+
+    fn calibration_pass(&self, batch: &GraphBatch) {
+        let _ = self.forward(batch).values.into_data();
+    }
+}
+
+impl Planner {
+    /// Plans on a batch (of prepared samples: [`PlannerConfig::prepare`]).
+    ///
+    /// # Shapes
+    /// Per node of the batch, channels as each planner documents: `reward` and `values`
+    /// `[num_nodes, 1]` (one regular field `[num_nodes, |G|]` for the equivariant planners),
+    /// `q` `[num_nodes, l_q]` (`[num_nodes, n_q · |G|]`), `actions` `[num_nodes, 2]`
+    /// (continuous) or `[num_nodes, 4]` (logits).
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        match self {
+            Self::MpVin(m) => m.forward(batch),
+            Self::GnnVin(m) => m.forward(batch),
+            Self::Vin(m) => m.forward(batch),
+            Self::SymMpVin(m) => m.forward(batch),
+            Self::SymVin(m) => m.forward(batch),
+        }
+    }
+
+    /// Plans with MP-VIN's (or Sym-MP-VIN's) per-edge reference message passing (the other
+    /// planners have a single form and run [`Planner::forward`]).
+    ///
+    /// # Shapes
+    /// As [`Planner::forward`].
+    pub fn forward_reference(&self, batch: &GraphBatch) -> PlannerOutput {
+        match self {
+            Self::MpVin(m) => m.forward_reference(batch),
+            Self::SymMpVin(m) => m.forward_reference(batch),
+            _ => self.forward(batch),
+        }
+    }
+
+    /// The number of learned scalars: burn's [`Module::num_params`] without the batch norms'
+    /// running statistics, which burn counts as parameters (PyTorch's count, the one the
+    /// paper's authors report, leaves buffers out; MP-VIN keeps one set per application of
+    /// its value-iteration layer, so burn's count would grow with `K`).
+    pub fn num_parameters(&self) -> usize {
+        learned_parameters(self)
+    }
+}
+
+/// The float parameters of `module` that are not running statistics of a
+/// [`FieldBatchNorm`].
+pub(crate) fn learned_parameters<M: Module>(module: &M) -> usize {
+    struct Count {
+        path: Vec<String>,
+        total: usize,
+    }
+    impl burn::module::ModuleVisitor for Count {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(
+            &mut self,
+            param: &burn::module::Param<burn::tensor::Tensor<D>>,
+        ) {
+            let running = matches!(
+                self.path.last().map(String::as_str),
+                Some("running_mean" | "running_var")
+            );
+            if !running {
+                self.total += param.lazy_shape().num_elements();
+            }
+        }
+    }
+    let mut count = Count {
+        path: Vec::new(),
+        total: 0,
+    };
+    module.visit(&mut count);
+    count.total
+}
