@@ -5,6 +5,7 @@
 //! cargo run --release -p e2plan-planners --example plan_json -- runs/tiny g.json
 //! ```
 
+use std::io::Write;
 use std::path::PathBuf;
 
 use e2plan_planners::burn::tensor::Device;
@@ -22,19 +23,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (json, _) = GraphJson::read(&graph_file)?;
     let sample = json.to_sample()?;
     let answer = plan(&run.config.planner, &model, &sample, &device)?;
-    println!(
+    let mut out = std::io::stdout().lock();
+    writeln!(
+        out,
         "{}: {} on a graph of {} nodes (goal {})",
         run_dir.display(),
         run.config.planner.name(),
         sample.graph().num_nodes(),
         sample.graph().goal()
-    );
+    )?;
     for (i, value) in answer.values.iter().enumerate() {
         match answer.actions.vector(i) {
-            Some([dx, dy]) => {
-                println!("node {i:>4}: value {value:>9.3}, move ({dx:+.3}, {dy:+.3})")
-            }
-            None => println!("node {i:>4}: value {value:>9.3}, no move"),
+            Some([dx, dy]) => writeln!(
+                out,
+                "node {i:>4}: value {value:>9.3}, move ({dx:+.3}, {dy:+.3})"
+            )?,
+            None => writeln!(out, "node {i:>4}: value {value:>9.3}, no move")?,
         }
     }
     Ok(())

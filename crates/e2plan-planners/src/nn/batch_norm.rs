@@ -134,7 +134,7 @@ impl FieldBatchNorm {
 
     /// `act(norm(input))` as the `step`-th application, optionally summed into the
     /// destination nodes of `sum_into`'s edges, by the fused kernel of
-    /// [`crate::kernels::norm_act`]: batch statistics (and an update of the running ones) when
+    /// `kernels::norm_act`: batch statistics (and an update of the running ones) when
     /// training on an autodiff device, else the running statistics — the same function and
     /// running-statistics update as [`FieldBatchNorm::forward`] followed by `act`.
     pub(crate) fn norm_act(

@@ -1,5 +1,5 @@
 //! Graph convolutions, as PyTorch Geometric defines them, on the kernels of
-//! [`crate::kernels::propagate`]:
+//! `kernels::propagate`:
 //!
 //! - GCN (Kipf & Welling, `GCNConv`): `x'_i = Σ_j x_j W / sqrt(d_i d_j) + b` over the incoming
 //!   edges, self-loops included, `d` the in-degree.

@@ -69,7 +69,7 @@ pub struct Mlp {
 }
 
 /// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]` (fast form only,
-/// by the copy-free product of [`crate::kernels::matmul`]).
+/// by the copy-free product of `kernels::matmul`).
 fn rows_matmul(x: Tensor<2>, w: &Tensor<2>, rows: std::ops::Range<usize>) -> Tensor<2> {
     let d_out = w.dims()[1];
     matmul(x, w.clone().slice([rows, 0..d_out]))
@@ -107,7 +107,7 @@ pub fn apply_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
     add_bias(x.matmul(w.clone()), b)
 }
 
-/// `x W + b` by the copy-free product of [`crate::kernels::matmul`]: the fast form's products (the per-edge reference
+/// `x W + b` by the copy-free product of `kernels::matmul`: the fast form's products (the per-edge reference
 /// keeps burn's matmul, so the tests comparing the two also check the product).
 fn fast_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
     add_bias(matmul(x, w.clone()), b)
@@ -149,7 +149,7 @@ pub trait EdgeMlp: Module + core::fmt::Debug {
     }
 
     /// `middle(u_i + v_j)` for every edge `j → i` of the batch: `[num_edges, hidden]`.
-    /// The planners' MLPs override this with the fused kernel of [`crate::kernels::norm_act`].
+    /// The planners' MLPs override this with the fused kernel of `kernels::norm_act`.
     fn middle_edges(
         &self,
         batch: &GraphBatch,

@@ -1,7 +1,7 @@
 //! The layers the planners are built from: message passing (plain and equivariant), graph
 //! convolutions, equivariant linear maps, convolutions and the lift, batch normalisation, and
 //! the initialisation they share. Each layer is a burn [`burn::module::Module`]; the heavy
-//! per-edge work runs on the kernels of [`crate::kernels`].
+//! per-edge work runs on the kernels of `kernels`.
 
 pub(crate) mod batch_norm;
 pub(crate) mod equivariant;

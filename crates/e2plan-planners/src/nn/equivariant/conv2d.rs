@@ -13,7 +13,7 @@ use super::{cat_or_single, no_map};
 /// `docs/planners.md`), exact for the 90° groups: every (output run, input run) block is a learned
 /// combination of the [`e2plan_symmetry::conv_basis`] kernels, assembled into one dense kernel
 /// per forward call; zero padding (equivariant for rotations of a square map about its
-/// centre). Fan-in normalised initialisation as [`EquivariantLinear`]; a bias on the invariant
+/// centre). Fan-in normalised initialisation as [`super::EquivariantLinear`]; a bias on the invariant
 /// directions when asked for.
 #[derive(Module, Debug)]
 pub struct EquivariantConv2d {
