@@ -101,3 +101,46 @@ pub fn check_out(out: &Path) -> CliResult {
     }
     Ok(())
 }
+
+/// Whether `a` and `b` name one existing file (through links, other spellings of the path,
+/// or hard links).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    let (Ok(ma), Ok(mb)) = (std::fs::metadata(a), std::fs::metadata(b)) else {
+        return false;
+    };
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        ma.dev() == mb.dev() && ma.ino() == mb.ino()
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = (ma, mb);
+        matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y)
+    }
+}
+
+/// The memory this machine can still give a process (Linux's `MemAvailable`), if known.
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb.saturating_mul(1024))
+}
+
+/// Refuses, before any work, what would take more memory than this machine has available:
+/// `need` bytes for `what` (a phrase naming the work and the flags that size it).
+pub fn ensure_fits(need: u64, what: impl std::fmt::Display) -> CliResult {
+    match available_memory() {
+        Some(have) if need > have => Err(CliError(format!(
+            "{what}: expected work that fits in memory, found an estimated {} for {} available; make it smaller",
+            gigabytes(need),
+            gigabytes(have)
+        ))),
+        _ => Ok(()),
+    }
+}
+
+fn gigabytes(bytes: u64) -> String {
+    format!("{:.1} GB", bytes as f64 / 1e9)
+}

@@ -110,9 +110,24 @@ fn main() -> ExitCode {
                     ExitCode::SUCCESS
                 };
             }
+            // One line: clap's first, and for a missing argument the names it lists below.
             let text = e.to_string();
-            let line = text.lines().next().unwrap_or("invalid arguments");
-            eprintln!("{} (see e2plan --help)", line.trim_end());
+            let mut line = text
+                .lines()
+                .next()
+                .unwrap_or("invalid arguments")
+                .trim_end()
+                .to_owned();
+            if e.kind() == MissingRequiredArgument {
+                let missing: Vec<&str> = text
+                    .lines()
+                    .skip(1)
+                    .map(str::trim)
+                    .take_while(|l| !l.is_empty())
+                    .collect();
+                line = format!("{line} {}", missing.join(", "));
+            }
+            eprintln!("{line} (see e2plan --help)");
             return ExitCode::from(2);
         }
     };

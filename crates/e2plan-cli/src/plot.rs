@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
+use e2plan_worlds::atomic::{replace, temporary_path};
 use e2plan_worlds::metric::step;
-use e2plan_worlds::npz::temporary_path;
 use e2plan_worlds::{ActionField, GridAction, Sample};
 use plotters::prelude::*;
 
@@ -141,10 +141,19 @@ pub fn draw_plan_to(
 
 /// Draws a picture into a temporary file beside `out` and renames it over `out`; on failure
 /// the temporary file is removed and an existing `out` is left as it was.
+///
+/// # Errors
+/// One line naming `out` when it does not end in `.png` or drawing fails.
 pub fn write_picture(out: &Path, draw: impl FnOnce(&Path) -> Result<(), String>) -> CliResult {
+    if out.extension().and_then(|e| e.to_str()) != Some("png") {
+        return Err(CliError(format!(
+            "{}: expected a .png output path",
+            out.display()
+        )));
+    }
     register_font();
     let tmp = temporary_path(out);
-    if let Err(e) = draw(&tmp).and_then(|_| std::fs::rename(&tmp, out).map_err(|e| e.to_string())) {
+    if let Err(e) = draw(&tmp).and_then(|_| replace(&tmp, out).map_err(|e| e.to_string())) {
         let _ = std::fs::remove_file(&tmp);
         return Err(CliError(format!(
             "{}: could not draw the picture: {e}",

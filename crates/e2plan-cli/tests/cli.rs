@@ -1,112 +1,11 @@
 //! The command-line program, as a user runs it: every command on good input, and bad input
 //! answered by one clear line, a non-zero exit, no panic, and no half-written file.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn e2plan(args: &[&str], dir: &Path) -> Output {
-    e2plan_with_env(args, dir, &[])
-}
+use std::process::Command;
 
-fn e2plan_with_env(args: &[&str], dir: &Path, env: &[(&str, &str)]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_e2plan"))
-        .args(args)
-        .envs(env.iter().copied())
-        .current_dir(dir)
-        .output()
-        .expect("e2plan runs")
-}
-
-fn ok(args: &[&str], dir: &Path) -> String {
-    ok_with_env(args, dir, &[])
-}
-
-fn ok_with_env(args: &[&str], dir: &Path, env: &[(&str, &str)]) -> String {
-    let out = e2plan_with_env(args, dir, env);
-    assert!(
-        out.status.success(),
-        "e2plan {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
-
-/// Runs a command that must fail with one line on stderr containing every needle.
-fn fails(args: &[&str], dir: &Path, needles: &[&str]) {
-    let out = e2plan(args, dir);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "e2plan {args:?} should fail");
-    assert!(!err.contains("panicked"), "e2plan {args:?} panicked: {err}");
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "e2plan {args:?}: expected one line, got:\n{err}"
-    );
-    for n in needles {
-        assert!(
-            err.contains(n),
-            "e2plan {args:?}: '{n}' missing from: {err}"
-        );
-    }
-}
-
-/// `e2plan generate graph-world` with 64 nodes and 4 / 2 / 6 graphs, plus `extra` flags.
-fn small_graph_world<'a>(extra: &[&'a str]) -> Vec<&'a str> {
-    let mut a = vec![
-        "generate",
-        "graph-world",
-        "--nodes",
-        "64",
-        "--train",
-        "4",
-        "--val",
-        "2",
-        "--test",
-        "6",
-    ];
-    a.extend_from_slice(extra);
-    a
-}
-
-struct Fixture {
-    dir: tempfile::TempDir,
-}
-
-impl Fixture {
-    fn new() -> Self {
-        let f = Self {
-            dir: tempfile::tempdir().unwrap(),
-        };
-        ok(&small_graph_world(&["--out", "g.npz"]), f.path());
-        ok(
-            &[
-                "generate",
-                "grid-world",
-                "--size",
-                "11",
-                "--train",
-                "8",
-                "--val",
-                "3",
-                "--test",
-                "3",
-                "--out",
-                "m.npz",
-            ],
-            f.path(),
-        );
-        f
-    }
-    fn path(&self) -> &Path {
-        self.dir.path()
-    }
-    fn file(&self, name: &str) -> PathBuf {
-        self.dir.path().join(name)
-    }
-    fn write(&self, name: &str, text: &str) {
-        std::fs::write(self.file(name), text).unwrap();
-    }
-}
+use common::{Fixture, fails, ok, ok_with_env, small_graph_world, tiny_training_data};
 
 #[test]
 fn generate_inspect_export_render() {
@@ -408,30 +307,6 @@ fn help_exists_for_every_command() {
 }
 
 /// A tiny Graph World for training tests.
-fn tiny_training_data(f: &Fixture) {
-    ok(
-        &[
-            "generate",
-            "graph-world",
-            "--nodes",
-            "24",
-            "--k",
-            "6",
-            "--extent",
-            "6",
-            "--train",
-            "16",
-            "--val",
-            "8",
-            "--test",
-            "8",
-            "--out",
-            "tiny.npz",
-        ],
-        f.path(),
-    );
-}
-
 #[test]
 fn train_eval_plan_end_to_end() {
     let f = Fixture::new();
@@ -460,13 +335,21 @@ fn train_eval_plan_end_to_end() {
         "config.json",
         "run.json",
         "metrics.csv",
-        "best.safetensors",
-        "last.safetensors",
         "state.json",
         "test.json",
         "curves.png",
     ] {
         assert!(f.file("run").join(file).is_file(), "{file}");
+    }
+    // The committed epochs: the last and the best, each with its weights and optimizer state.
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run/state.json")).unwrap()).unwrap();
+    for which in ["last", "best"] {
+        let epoch = state[which]["epoch"].as_u64().unwrap();
+        let dir = f.file("run").join(format!("epochs/{epoch:04}"));
+        for file in ["model.safetensors", "optimizer.bpk"] {
+            assert!(dir.join(file).is_file(), "{which}: {file}");
+        }
     }
     let metrics = std::fs::read_to_string(f.file("run/metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count(), 3, "{metrics}");
@@ -722,7 +605,7 @@ fn every_baseline_trains_evaluates_and_plans() {
         &["eval", "--run", "run3", "--data", "tiny.npz"],
         f.path(),
         &[
-            "best.safetensors",
+            "model.safetensors",
             "cannot load weights",
             &format!("running_mean is [{k}, "),
         ],

@@ -45,6 +45,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         epochs: 4,
         seed: 0,
         data: data_file,
+        data_fingerprint: Some(data.fingerprint()),
         backend: Backend::Cpu,
         precise_bn: 0,
     };

@@ -301,6 +301,7 @@ pub fn check_equivariance(
     mode: Mode,
     options: &CheckOptions,
 ) -> Result<EquivarianceReport> {
+    crate::planners::check_group_order(group)?;
     let (types, relative) = output_types(config, group)?;
     if samples.is_empty() {
         return Err(Error::setting(

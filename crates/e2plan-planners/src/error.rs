@@ -69,6 +69,39 @@ pub enum Error {
         /// The directory.
         dir: PathBuf,
     },
+    /// A directory holding a run's files but no `config.json`, given as a new run.
+    #[error(
+        "{}: expected a new run directory, found run files ({found}) but no config.json: a damaged run; remove the directory or choose another --out",
+        dir.display()
+    )]
+    RunDamaged {
+        /// The directory.
+        dir: PathBuf,
+        /// The first run file found.
+        found: String,
+    },
+    /// A run that another process is writing.
+    #[error(
+        "{}: another e2plan is training this run (it holds {}/.lock); wait for it to finish or choose another directory",
+        dir.display(), dir.display()
+    )]
+    Locked {
+        /// The run directory.
+        dir: PathBuf,
+    },
+    /// A run resumed on other data than it was trained on.
+    #[error(
+        "{}: expected the dataset this run was trained on (fingerprint {}…), found another ({}…); resume with its own data, or start a new run",
+        dir.display(), crate::train::checkpoint::prefix(expected), crate::train::checkpoint::prefix(found)
+    )]
+    DataMismatch {
+        /// The run directory.
+        dir: PathBuf,
+        /// The run's recorded fingerprint.
+        expected: String,
+        /// The given data's.
+        found: String,
+    },
     /// A checkpoint or optimizer state that cannot be saved or loaded.
     #[error("{}: {problem}", path.display())]
     Checkpoint {

@@ -84,10 +84,11 @@ pub use planners::value_iteration::{
     PlannerOutput, Stage, value_iteration, value_iteration_pooled,
 };
 pub use planners::vin::{Vin, VinConfig};
-pub use planners::{Model, Planner, PlannerConfig, PolicyHead};
+pub use planners::{MAX_GROUP_ORDER, Model, Planner, PlannerConfig, PolicyHead, check_group_order};
+pub use train::checkpoint::{load_weights, save_weights};
 pub use train::preset::{ModelChoice, Preset, Variant};
 pub use train::run::{
-    EpochMetrics, MetricsRow, Run, RunConfig, RunState, burn_version, load_weights, save_weights,
+    Checkpoint, EpochMetrics, MetricsRow, Run, RunConfig, RunState, burn_version,
 };
 pub use train::{OptimizerSettings, StepTimes, Trainer, clip_global_norm, imitation_loss};
 

@@ -375,3 +375,83 @@ fn precise_batch_norm_between_epochs_leaves_training_unchanged() {
         assert_ne!(a.1, b.1, "epoch {e}: the statistics were not replaced");
     }
 }
+
+/// Every learned parameter of every planner moves in one training step. (The biases of
+/// MP-VIN's linear layers and of VIN's first convolution did not, once: they were built so
+/// that they required no gradient, and stayed at their initial 0.01.)
+#[test]
+fn every_learned_parameter_of_every_planner_trains() {
+    use burn::module::ModuleVisitor;
+    use e2plan_planners::{Model, ModelChoice, PolicyKind, Preset};
+    struct Values {
+        path: Vec<String>,
+        out: Vec<(String, Vec<f32>)>,
+    }
+    impl ModuleVisitor for Values {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let path = self.path.join(".");
+            if !path.ends_with("running_mean") && !path.ends_with("running_var") {
+                let values = param.val().into_data().try_to_vec::<f32>().unwrap();
+                self.out.push((path, values));
+            }
+        }
+    }
+    let values = |m: &Planner| {
+        let mut v = Values {
+            path: Vec::new(),
+            out: Vec::new(),
+        };
+        m.visit(&mut v);
+        v.out
+    };
+    let device = Device::flex().autodiff();
+    let _serial = common::serial();
+    device.seed(4);
+    let data = small_world(16, 0, 5);
+    let planners = [
+        (Model::MpVin, None),
+        (Model::GcnVin, None),
+        (Model::GatVin, None),
+        (Model::Vin, None),
+        (Model::SymMpVin, None),
+        (Model::SymMpVin, Some(PolicyKind::Plain)),
+        (Model::SymVin, None),
+    ];
+    for (model, policy) in planners {
+        let choice = ModelChoice {
+            grid: Some((6, true)),
+            group: Some("d4".parse().unwrap()),
+            ..ModelChoice::new(model, PolicyHead::Continuous)
+        };
+        let mut config = Preset::Cpu.planner(&choice).unwrap();
+        config.set_k(3);
+        if let Some(p) = policy {
+            config.set_policy(p).unwrap();
+        }
+        let train = config.prepare(&data.train, 0).unwrap();
+        let mut trainer = Trainer::new(
+            config.init(&device).unwrap(),
+            OptimizerSettings::paper(),
+            config.head(),
+        );
+        let before = values(&trainer.model);
+        trainer.epoch(&train, 0, 1, &device);
+        let after = values(&trainer.model);
+        let frozen: Vec<&str> = before
+            .iter()
+            .zip(&after)
+            .filter(|(b, a)| b.1 == a.1)
+            .map(|(b, _)| b.0.as_str())
+            .collect();
+        assert!(
+            frozen.is_empty(),
+            "{model} {policy:?}: {frozen:?} did not train"
+        );
+    }
+}

@@ -26,12 +26,13 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::write_atomically;
 use crate::error::{Error, Result};
 use crate::expert::ObstacleRule;
 use crate::graph::Graph;
 use crate::graph_world::GraphWorldConfig;
 use crate::grid::{GridAction, GridWorldConfig, Maze};
-use crate::npz::{NpzReader, NpzWriter, write_atomically};
+use crate::npz::{NpzReader, NpzWriter};
 use crate::sample::Sample;
 
 /// The `format` field of every e2plan dataset.
@@ -87,6 +88,13 @@ pub struct SplitSizes {
     pub val: usize,
     /// Test graphs.
     pub test: usize,
+}
+
+impl SplitSizes {
+    /// Graphs in all three splits (`None` when the count overflows).
+    pub fn total(&self) -> Option<usize> {
+        self.train.checked_add(self.val)?.checked_add(self.test)
+    }
 }
 
 /// The metadata stored in every dataset file.
@@ -227,6 +235,42 @@ impl Dataset {
             SplitName::Val => &self.val,
             SplitName::Test => &self.test,
         }
+    }
+
+    /// A content fingerprint: the SHA-256 (hex) of the metadata (without the version of
+    /// e2plan that wrote it) and of every graph, its expert values and moves, in split order.
+    /// The same data give the same fingerprint whichever file or e2plan version they come
+    /// from; a run records it to refuse resuming on other data.
+    pub fn fingerprint(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        h.update(b"e2plan-dataset-fingerprint-v1");
+        let mut meta = self.meta.clone();
+        meta.e2plan_version.clear();
+        h.update(serde_json::to_vec(&meta).expect("metadata serialises"));
+        let mut buf = Vec::new();
+        for name in SplitName::ALL {
+            let samples = self.split(name);
+            h.update((samples.len() as u64).to_le_bytes());
+            for s in samples {
+                let g = s.graph();
+                buf.clear();
+                for n in [g.num_nodes(), g.num_edges(), g.goal()] {
+                    buf.extend((n as u64).to_le_bytes());
+                }
+                buf.extend(g.positions().iter().flatten().flat_map(|p| p.to_le_bytes()));
+                buf.extend(g.edges().iter().flatten().flat_map(|e| e.to_le_bytes()));
+                buf.extend(g.obstacles().iter().map(|&o| u8::from(o)));
+                buf.extend(s.values().iter().flat_map(|v| v.to_le_bytes()));
+                buf.extend(
+                    s.next()
+                        .iter()
+                        .flat_map(|n| n.map_or(-1i64, i64::from).to_le_bytes()),
+                );
+                h.update(&buf);
+            }
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
 
     /// Writes the dataset atomically to `path`.

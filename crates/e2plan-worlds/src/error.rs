@@ -9,8 +9,8 @@ pub enum GraphError {
     /// No nodes at all.
     #[error("field `positions`: expected at least one node, found an empty graph")]
     Empty,
-    /// A position coordinate is NaN or infinite.
-    #[error("field `positions[{node}]`: expected finite coordinates, found [{x}, {y}]")]
+    /// A position coordinate is NaN, infinite, or beyond [`crate::graph::MAX_COORDINATE`].
+    #[error("field `positions[{node}]`: expected finite coordinates within ±1e6, found [{x}, {y}]")]
     NonFinitePosition {
         /// Node index.
         node: usize,

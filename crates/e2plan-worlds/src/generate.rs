@@ -119,13 +119,15 @@ fn layout_key(walls: &[bool]) -> Vec<u64> {
 /// can reach.
 ///
 /// # Errors
-/// [`Error::Generation`] after 1000 failed attempts (e.g. absurdly sparse graphs).
+/// [`Error::Parameter`] for bad parameters; [`Error::Generation`] after 1000 failed attempts
+/// (e.g. absurdly sparse graphs).
 pub fn graph_world_sample(
     config: &GraphWorldConfig,
     seed: u64,
     split: SplitName,
     index: usize,
 ) -> Result<Sample> {
+    config.validate()?;
     for attempt in 0..1000 {
         let stream_id = (split_id(split) << 48) | index as u64;
         let mut rng = stream(seed, Purpose::GraphWorld, stream_id, attempt);

@@ -7,8 +7,9 @@
 //! * 12 arrays `arr_0..arr_11`: the same plus optimal values `(n, m, m)` per split.
 //!
 //! The policy's action order is `news` (N, E, W, S) or `4abs-cc` (N, W, S, E); with
-//! [`GppnActionOrder::Auto`] the importer picks the order under which every label is a
-//! shortest-path move. Walls become obstacles (polarity flipped); labels on walls and the goal
+//! [`GppnActionOrder::Auto`] the importer picks the order under which at least 99 % of the
+//! labels are shortest-path moves, far ahead of the other order (published files hold a few
+//! non-optimal labels). Walls become obstacles (polarity flipped); labels on walls and the goal
 //! are dropped; values are recomputed by e2plan's expert (−distance, walls −m²), the file's own
 //! values are checked for shape only.
 
@@ -21,6 +22,13 @@ use crate::grid::{GridAction, Maze};
 use crate::npz::NpzReader;
 use crate::sample::Sample;
 use crate::seed::{Purpose, stream};
+
+/// The least fraction of labels that must be shortest-path moves under an action order for
+/// the order to be detected.
+pub const MIN_EXPLAINED: f64 = 0.99;
+
+/// How far ahead (in fraction of labels) a detected order must be of the other.
+pub const MIN_MARGIN: f64 = 0.2;
 
 /// The action order of a GPPN file's policy arrays.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -273,20 +281,28 @@ pub fn import_gppn(path: &Path, order: GppnActionOrder) -> Result<GppnImport> {
         GppnActionOrder::Auto => {
             let news = try_order(GppnActionOrder::News);
             let cc = try_order(GppnActionOrder::FourAbsCc);
-            match (news.1 == 1.0, cc.1 == 1.0) {
-                (true, false) => (GppnActionOrder::News, news),
-                (false, true) => (GppnActionOrder::FourAbsCc, cc),
-                (true, true) => {
-                    return Err(Error::file(
-                        path,
-                        "the labels are shortest-path moves under both the news and the 4abs-cc action order; pass --action-order news or 4abs-cc",
-                    ));
-                }
-                (false, false) => {
+            // Real published files hold a handful of non-optimal labels: an order explains
+            // the file when at least 99 % of its labels are shortest-path moves under it and
+            // the other order is far behind.
+            let explains = |a: f64, b: f64| a >= MIN_EXPLAINED && b <= a - MIN_MARGIN;
+            match (explains(news.1, cc.1), explains(cc.1, news.1)) {
+                (true, _) => (GppnActionOrder::News, news),
+                (_, true) => (GppnActionOrder::FourAbsCc, cc),
+                _ if news.1 >= MIN_EXPLAINED && cc.1 >= MIN_EXPLAINED => {
                     return Err(Error::file(
                         path,
                         format!(
-                            "expected policy labels that are shortest-path moves, found {:.1} % under the news order and {:.1} % under 4abs-cc; pass --action-order to import anyway",
+                            "the labels are shortest-path moves under both action orders ({:.2} % news, {:.2} % 4abs-cc); pass --action-order news or 4abs-cc",
+                            100.0 * news.1,
+                            100.0 * cc.1
+                        ),
+                    ));
+                }
+                _ => {
+                    return Err(Error::file(
+                        path,
+                        format!(
+                            "expected policy labels that are shortest-path moves for at least 99 % of cells under one action order, found {:.1} % under the news order and {:.1} % under 4abs-cc; pass --action-order to import anyway",
                             100.0 * news.1,
                             100.0 * cc.1
                         ),

@@ -13,6 +13,12 @@
 
 use crate::error::GraphError;
 
+/// The largest coordinate a position may have. Planners compute differences, squares and
+/// sums of positions in float32; beyond this they overflow or lose every digit of a
+/// neighbour's offset, so such a graph is refused rather than planned as garbage (translate
+/// or scale it first: the relative-position planners do not depend on where the origin is).
+pub const MAX_COORDINATE: f32 = 1e6;
+
 /// A validated geometric graph. Edges are sorted by `(src, dst)` and unique.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Graph {
@@ -43,7 +49,8 @@ impl Graph {
             return Err(GraphError::TooManyNodes { found: n });
         }
         for (node, p) in positions.iter().enumerate() {
-            if !p[0].is_finite() || !p[1].is_finite() {
+            let within = |x: f32| x.is_finite() && x.abs() <= MAX_COORDINATE;
+            if !within(p[0]) || !within(p[1]) {
                 return Err(GraphError::NonFinitePosition {
                     node,
                     x: p[0] as f64,

@@ -11,7 +11,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::expert::ObstacleRule;
-use crate::graph::Graph;
+use crate::graph::{Graph, MAX_COORDINATE};
+
+/// The smallest side of the square the nodes are drawn from: below it, float32 positions of
+/// distinct nodes coincide often enough to give zero-length edges.
+pub const MIN_EXTENT: f32 = 1e-3;
 
 /// Parameters of the Graph World generator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -43,10 +47,21 @@ impl GraphWorldConfig {
         self.nodes / 10
     }
 
+    /// About how many bytes one generated graph takes in memory (positions, edges in both
+    /// directions and their index, expert values and moves), for refusing a dataset that
+    /// cannot fit before generating it.
+    pub fn bytes_per_graph(&self) -> u64 {
+        let n = self.nodes as u64;
+        let edges = n.saturating_mul(2 * self.k as u64 + 1);
+        n.saturating_mul(48)
+            .saturating_add(edges.saturating_mul(16))
+    }
+
     /// Checks the parameters.
     ///
     /// # Errors
-    /// [`Error::Parameter`] for fewer than 3 nodes, `k = 0`, `k ≥ N`, or a non-positive extent.
+    /// [`Error::Parameter`] for fewer than 3 nodes, `k = 0`, `k ≥ N`, or an extent outside
+    /// `[MIN_EXTENT, MAX_COORDINATE]`.
     pub fn validate(&self) -> Result<()> {
         if self.nodes < 3 || self.nodes > u32::MAX as usize / 2 {
             return Err(Error::parameter(
@@ -65,10 +80,11 @@ impl GraphWorldConfig {
                 self.k,
             ));
         }
-        if !(self.extent.is_finite() && self.extent > 0.0) {
+        if !(self.extent.is_finite() && (MIN_EXTENT..=MAX_COORDINATE).contains(&self.extent)) {
             return Err(Error::parameter(
                 "--extent",
-                "a positive finite side length",
+                "a side length between 0.001 and 1e6 (smaller squares put distinct nodes at \
+                 the same float32 position)",
                 self.extent,
             ));
         }

@@ -74,13 +74,24 @@ pub struct GridWorldConfig {
     pub size: usize,
 }
 
+/// The largest maze side.
+pub const MAX_SIZE: usize = 4095;
+
 impl GridWorldConfig {
+    /// About how many bytes one maze takes in memory as a graph (every cell a node with four
+    /// neighbours and a self-loop, values and moves), for refusing a dataset that cannot fit
+    /// before generating it.
+    pub fn bytes_per_maze(&self) -> u64 {
+        let cells = (self.size as u64).saturating_mul(self.size as u64);
+        cells.saturating_mul(48 + 5 * 16)
+    }
+
     /// Checks the parameters.
     ///
     /// # Errors
     /// [`Error::Parameter`] for an even size or one below 5.
     pub fn validate(&self) -> Result<()> {
-        if self.size < 5 || self.size.is_multiple_of(2) || self.size > 4095 {
+        if self.size < 5 || self.size.is_multiple_of(2) || self.size > MAX_SIZE {
             return Err(Error::parameter(
                 "--size",
                 "an odd maze side between 5 and 4095",

@@ -13,6 +13,7 @@
 //! assert_eq!(report.success_rate, 1.0); // the expert is perfect under the symmetric rule
 //! ```
 
+pub mod atomic;
 pub mod dataset;
 pub mod discretise;
 pub mod error;

@@ -1,8 +1,7 @@
-//! `.npz` archives (a zip of `.npy` arrays, what `np.savez` writes and `np.load` reads) and
-//! atomic file writes.
+//! `.npz` archives (a zip of `.npy` arrays, what `np.savez` writes and `np.load` reads).
 
-use std::fs::{self, File};
-use std::io::{self, BufReader, BufWriter, Read, Seek, Write};
+use std::fs::File;
+use std::io::{self, BufReader, Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
 use npyz::{AutoSerialize, Deserialize, NpyFile, WriterBuilder};
@@ -11,55 +10,36 @@ use zip::{CompressionMethod, DateTime, ZipArchive, ZipWriter};
 
 use crate::error::{Error, Result};
 
-/// Writes `path` atomically: the content goes to a temporary file beside it, which is
-/// flushed, synced and renamed over `path` only when `write` succeeds. On failure the
-/// temporary file is removed and an existing `path` is untouched.
-///
-/// # Errors
-/// [`Error::File`] naming `path` when creating, writing or renaming fails.
-pub fn write_atomically(
-    path: &Path,
-    write: impl FnOnce(&mut BufWriter<File>) -> io::Result<()>,
-) -> Result<()> {
-    let tmp = temporary_path(path);
-    let result = (|| {
-        let mut w = BufWriter::new(File::create(&tmp)?);
-        write(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        fs::rename(&tmp, path)
-    })();
-    result.map_err(|e| {
-        let _ = fs::remove_file(&tmp);
-        Error::file(path, format!("could not write the file: {e}"))
-    })
-}
-
-/// `dir/.name.<pid>.tmp.<ext>` beside `path` (the extension is kept for tools that need it).
-pub fn temporary_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let ext = path
-        .extension()
-        .map(|e| format!(".{}", e.to_string_lossy()))
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp{ext}", std::process::id()))
-}
-
 /// Writes named arrays into an `.npz` archive (deflate-compressed, fixed timestamps so the
 /// same arrays give the same bytes).
+///
+/// An archive abandoned before [`NpzWriter::finish`] (an error while writing, a full disk) is
+/// dropped silently: its file is a temporary that the atomic writer removes, and the zip
+/// writer's own attempt to finish it on drop would only print a second message.
 pub struct NpzWriter<W: Write + Seek> {
-    zip: ZipWriter<W>,
+    zip: Option<ZipWriter<W>>,
+}
+
+impl<W: Write + Seek> Drop for NpzWriter<W> {
+    fn drop(&mut self) {
+        if let Some(zip) = self.zip.take() {
+            std::mem::forget(zip);
+        }
+    }
 }
 
 impl<W: Write + Seek> NpzWriter<W> {
     /// Starts an archive on `w`.
     pub fn new(w: W) -> Self {
         Self {
-            zip: ZipWriter::new(w),
+            zip: Some(ZipWriter::new(w)),
         }
+    }
+
+    fn zip(&mut self) -> &mut ZipWriter<W> {
+        self.zip
+            .as_mut()
+            .expect("an archive is written until finish")
     }
 
     /// Adds array `name` with the given shape (C order).
@@ -79,7 +59,7 @@ impl<W: Write + Seek> NpzWriter<W> {
             .last_modified_time(DateTime::default())
             .compression_level(Some(1))
             .large_file(bytes >= u32::MAX as usize / 2);
-        self.zip
+        self.zip()
             .start_file(format!("{name}.npy"), options)
             .map_err(io::Error::other)?;
         let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
@@ -93,15 +73,16 @@ impl<W: Write + Seek> NpzWriter<W> {
             .begin_nd()?;
         w.extend(data.iter())?;
         w.finish()?;
-        self.zip.write_all(&buf)
+        self.zip().write_all(&buf)
     }
 
     /// Finishes the archive.
     ///
     /// # Errors
     /// An I/O error from the zip writer.
-    pub fn finish(self) -> io::Result<W> {
-        self.zip.finish().map_err(io::Error::other)
+    pub fn finish(mut self) -> io::Result<W> {
+        let zip = self.zip.take().expect("an archive is finished once");
+        zip.finish().map_err(io::Error::other)
     }
 }
 
@@ -164,17 +145,45 @@ impl NpzReader {
 
     fn npy(&mut self, name: &str) -> Result<NpyFile<impl Read + '_>> {
         let path = self.path.clone();
-        let file = self.zip.by_name(&format!("{name}.npy")).map_err(|e| {
+        let mut file = self.zip.by_name(&format!("{name}.npy")).map_err(|e| {
             Error::file(
                 &path,
                 format!("array `{name}`: expected it in the archive, {e}"),
             )
         })?;
-        NpyFile::new(file).map_err(|e| {
+        let stored = file.size();
+        let bad = |what: String| {
             Error::file(
                 &path,
-                format!("array `{name}`: not a valid .npy array ({e})"),
+                format!("array `{name}`: not a valid .npy array ({what})"),
             )
+        };
+        // The header is read and its shape checked here, before the npy parser sees it: a
+        // shape whose element count overflows, or whose data the archive cannot hold, is
+        // refused before anything is allocated for it (the parser multiplies unchecked).
+        let (header, start) = read_header(&mut file).map_err(bad)?;
+        let dict = String::from_utf8_lossy(&header[start..]);
+        if let Some(shape) = declared_shape(&dict) {
+            let item = declared_item_bytes(&dict).unwrap_or(1);
+            let bytes = shape.iter().try_fold(item, |n, &d| n.checked_mul(d));
+            if bytes.is_none_or(|b| b > stored) {
+                return Err(Error::file(
+                    &path,
+                    format!(
+                        "array `{name}`: the header declares shape {shape:?}, more data than the {stored} bytes stored"
+                    ),
+                ));
+            }
+        }
+        NpyFile::new(std::io::Cursor::new(header).chain(file)).map_err(|e| {
+            // The header parser's message can span many lines: its first says what is wrong.
+            let text = e.to_string();
+            bad(text
+                .lines()
+                .next()
+                .unwrap_or("unreadable header")
+                .trim()
+                .to_owned())
         })
     }
 
@@ -271,6 +280,59 @@ impl NpzReader {
     }
 }
 
+/// The magic string, version and header of an `.npy` stream (at most 64 KiB of header), and
+/// where its dictionary starts.
+fn read_header(r: &mut impl Read) -> std::result::Result<(Vec<u8>, usize), String> {
+    let mut header = vec![0u8; 10];
+    r.read_exact(&mut header)
+        .map_err(|e| format!("no .npy header: {e}"))?;
+    if &header[..6] != b"\x93NUMPY" {
+        return Err("no .npy magic string".into());
+    }
+    let (len, start) = match header[6] {
+        1 => (u16::from_le_bytes([header[8], header[9]]) as usize, 10),
+        2 | 3 => {
+            let mut more = [0u8; 2];
+            r.read_exact(&mut more)
+                .map_err(|e| format!("a truncated header: {e}"))?;
+            header.extend(more);
+            let len = u32::from_le_bytes([header[8], header[9], more[0], more[1]]) as usize;
+            (len, 12)
+        }
+        v => return Err(format!("an unknown .npy version {v}")),
+    };
+    if len > 1 << 16 {
+        return Err(format!("a header of {len} bytes"));
+    }
+    let mut dict = vec![0u8; len];
+    r.read_exact(&mut dict)
+        .map_err(|e| format!("a truncated header: {e}"))?;
+    header.extend(dict);
+    Ok((header, start))
+}
+
+/// The `'shape': (…)` of an `.npy` header dictionary, if it reads as a tuple of integers.
+fn declared_shape(dict: &str) -> Option<Vec<u64>> {
+    let after = &dict[dict.find("'shape'")? + "'shape'".len()..];
+    let tuple = &after[after.find('(')? + 1..];
+    let tuple = &tuple[..tuple.find(')')?];
+    tuple
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(|d| d.parse::<u64>().ok())
+        .collect()
+}
+
+/// The item size of the `'descr'` of an `.npy` header dictionary (`'<f4'`: 4), if it names
+/// one.
+fn declared_item_bytes(dict: &str) -> Option<u64> {
+    let after = &dict[dict.find("'descr'")? + "'descr'".len()..];
+    let descr = &after[after.find('\'')? + 1..];
+    let descr = &descr[..descr.find('\'')?];
+    descr.get(2..)?.parse().ok()
+}
+
 /// numpy's dtype string without Python quotes, e.g. `<f4`.
 fn dtype_name(d: &npyz::DType) -> String {
     d.descr().trim_matches('\'').to_owned()
@@ -303,6 +365,10 @@ fn check_shape(path: &Path, name: &str, expected: &[Option<u64>], actual: &[u64]
 mod tests {
     use super::*;
 
+    use std::fs;
+
+    use crate::atomic::write_atomically;
+
     #[test]
     fn round_trip_and_errors() {
         let dir = tempfile::tempdir().unwrap();
@@ -332,25 +398,6 @@ mod tests {
         let e = r.read::<f32>("missing", &[None]).unwrap_err().to_string();
         assert!(e.contains("array `missing`"), "{e}");
         assert_eq!(r.read_as_f64("s/y", &[Some(2)]).unwrap().0, [7.0, 8.0]);
-    }
-
-    #[test]
-    fn failed_writes_keep_the_old_file() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("keep.txt");
-        fs::write(&path, b"old").unwrap();
-        let err = write_atomically(&path, |w| {
-            w.write_all(b"partial")?;
-            Err(io::Error::other("boom"))
-        })
-        .unwrap_err();
-        assert!(err.to_string().contains("keep.txt"));
-        assert_eq!(fs::read(&path).unwrap(), b"old");
-        assert_eq!(
-            fs::read_dir(dir.path()).unwrap().count(),
-            1,
-            "no temporary left behind"
-        );
     }
 
     #[test]

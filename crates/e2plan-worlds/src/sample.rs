@@ -50,6 +50,15 @@ impl Sample {
                 next.len()
             )));
         }
+        if let Some(i) = values
+            .iter()
+            .position(|v| v.is_nan() || *v == f32::INFINITY)
+        {
+            return Err(Error::Mismatch(format!(
+                "expected values that are finite or −∞ (unreachable), found {} at node {i}",
+                values[i]
+            )));
+        }
         for (i, nx) in next.iter().enumerate() {
             if let Some(j) = *nx {
                 let j = j as usize;

@@ -3,9 +3,10 @@
 use std::collections::HashSet;
 use std::path::Path;
 
+use e2plan_worlds::atomic::write_atomically;
 use e2plan_worlds::gppn::{GppnActionOrder, import_gppn};
 use e2plan_worlds::metric::{Budget, evaluate};
-use e2plan_worlds::npz::{NpzWriter, write_atomically};
+use e2plan_worlds::npz::NpzWriter;
 use e2plan_worlds::{
     ActionField, Dataset, GraphWorldConfig, GridWorldConfig, ObstacleRule, Sample, SplitSizes,
     generate,
@@ -164,6 +165,20 @@ fn write_gppn(
     with_values: bool,
     policy_actions: usize,
 ) {
+    write_gppn_flipping(path, d, order, with_values, policy_actions, None);
+}
+
+/// [`write_gppn`], with every `flip_every`-th label turned around (a move away from the goal:
+/// never a shortest-path move), as published files hold a few non-optimal labels.
+fn write_gppn_flipping(
+    path: &Path,
+    d: &Dataset,
+    order: GppnActionOrder,
+    with_values: bool,
+    policy_actions: usize,
+    flip_every: Option<usize>,
+) {
+    let mut label = 0usize;
     let m = d.meta.grid_size.unwrap();
     let news_index = |a: usize| [0usize, 2, 3, 1][a]; // cc index → news index
     write_atomically(path, |w| {
@@ -181,9 +196,16 @@ fn write_gppn(
                 goal[s * m * m + g.goal()] = 1.0;
                 for c in 0..m * m {
                     if let Some(a) = sample.grid_action(c) {
+                        label += 1;
+                        let flip = flip_every.is_some_and(|n| label.is_multiple_of(n));
+                        let a = if flip {
+                            (a as usize + 2) % 4
+                        } else {
+                            a as usize
+                        };
                         let a = match order {
-                            GppnActionOrder::News => news_index(a as usize),
-                            _ => a as usize,
+                            GppnActionOrder::News => news_index(a),
+                            _ => a,
                         };
                         if a < policy_actions {
                             policy[(s * policy_actions + a) * m * m + c] = 1.0;
@@ -237,6 +259,34 @@ fn gppn_files_import_in_both_layouts_and_orders() {
         };
         assert!(import_gppn(&path, wrong).unwrap().optimal_fraction < 1.0);
     }
+}
+
+/// A file whose labels are shortest-path moves for all but a few cells under one order is
+/// detected as that order, with the fraction reported; when no order explains 99 % of the
+/// labels the import asks for an explicit order.
+#[test]
+fn gppn_detection_tolerates_a_few_non_optimal_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = grid(3);
+    let path = dir.path().join("noisy.npz");
+    write_gppn_flipping(&path, &d, GppnActionOrder::News, false, 4, Some(300));
+    let imp = import_gppn(&path, GppnActionOrder::Auto).unwrap();
+    assert_eq!(imp.action_order, GppnActionOrder::News);
+    assert!(
+        imp.optimal_fraction < 1.0 && imp.optimal_fraction >= 0.99,
+        "{}",
+        imp.optimal_fraction
+    );
+    let very = dir.path().join("very-noisy.npz");
+    write_gppn_flipping(&very, &d, GppnActionOrder::News, false, 4, Some(10));
+    let e = import_gppn(&very, GppnActionOrder::Auto)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("99 %") && e.contains("--action-order") && !e.contains('\n'),
+        "{e}"
+    );
+    assert!(import_gppn(&very, GppnActionOrder::News).is_ok());
 }
 
 #[test]
@@ -353,7 +403,9 @@ fn exported_json_graphs_round_trip_to_the_same_sample() {
 }
 
 /// Copies a Graph World dataset file, passing the positions of the test split through `edit`.
-fn rewrite_graph(src: &Path, dst: &Path, edit: impl Fn(&mut Vec<f32>)) {
+/// A copy of a Graph World file with the test split's f32 array `array` (`positions` or
+/// `values`) edited.
+fn rewrite_graph(src: &Path, dst: &Path, array: &str, edit: impl Fn(&mut Vec<f32>)) {
     let mut r = e2plan_worlds::npz::NpzReader::open(src).unwrap();
     let shape = |s: Vec<u64>| s.iter().map(|&x| x as usize).collect::<Vec<_>>();
     write_atomically(dst, |w| {
@@ -367,7 +419,7 @@ fn rewrite_graph(src: &Path, dst: &Path, edit: impl Fn(&mut Vec<f32>)) {
                 npz.add(&name(k), &shape(sa), &a)?;
             }
             let (mut a, sa) = r.read::<f32>(&name("positions"), &[None, None]).unwrap();
-            if split == "test" {
+            if split == "test" && array == "positions" {
                 edit(&mut a);
             }
             npz.add(&name("positions"), &shape(sa), &a)?;
@@ -379,7 +431,10 @@ fn rewrite_graph(src: &Path, dst: &Path, edit: impl Fn(&mut Vec<f32>)) {
             }
             let (a, sa) = r.read::<u8>(&name("obstacle"), &[None]).unwrap();
             npz.add(&name("obstacle"), &shape(sa), &a)?;
-            let (a, sa) = r.read::<f32>(&name("values"), &[None]).unwrap();
+            let (mut a, sa) = r.read::<f32>(&name("values"), &[None]).unwrap();
+            if split == "test" && array == "values" {
+                edit(&mut a);
+            }
             npz.add(&name("values"), &shape(sa), &a)?;
             let (a, sa) = r.read::<i32>(&name("next"), &[None]).unwrap();
             npz.add(&name("next"), &shape(sa), &a)?;
@@ -399,14 +454,84 @@ fn nan_positions_in_a_dataset_file_are_named() {
         .write(&path)
         .unwrap();
     let copy = dir.path().join("copy.npz");
-    rewrite_graph(&path, &copy, |_| {});
+    rewrite_graph(&path, &copy, "positions", |_| {});
     assert!(Dataset::read(&copy).is_ok(), "the copy itself is valid");
     let nan = dir.path().join("nan.npz");
     // Node 5 of test graph 1 (40 nodes per graph).
-    rewrite_graph(&path, &nan, |p| p[2 * (40 + 5)] = f32::NAN);
+    rewrite_graph(&path, &nan, "positions", |p| p[2 * (40 + 5)] = f32::NAN);
     let e = Dataset::read(&nan).unwrap_err().to_string();
     assert!(
         e.contains("nan.npz") && e.contains("graph 1") && e.contains("positions[5]"),
+        "{e}"
+    );
+    // Finite, but so large that the planners' float32 arithmetic would overflow.
+    let huge = dir.path().join("huge.npz");
+    rewrite_graph(&path, &huge, "positions", |p| p[2 * (40 + 5)] = 3e38);
+    let e = Dataset::read(&huge).unwrap_err().to_string();
+    assert!(e.contains("positions[5]") && e.contains("1e6"), "{e}");
+    // An expert value that is NaN: neither a path length nor the −∞ of an unreachable node.
+    let values = dir.path().join("nan-values.npz");
+    rewrite_graph(&path, &values, "values", |v| v[40 + 7] = f32::NAN);
+    let e = Dataset::read(&values).unwrap_err().to_string();
+    assert!(
+        e.contains("nan-values.npz") && e.contains("graph 1") && e.contains("node 7"),
+        "{e}"
+    );
+}
+
+/// A member whose `.npy` header declares more elements than the archive stores (here an
+/// element count that overflows 64 bits) is refused before anything is allocated for it.
+#[test]
+fn a_header_declaring_an_impossible_shape_is_refused_before_allocating() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("g.npz");
+    grid(2).write(&path).unwrap();
+    let mut r = e2plan_worlds::npz::NpzReader::open(&path).unwrap();
+    let (meta, _) = r.read::<u8>("metadata", &[None]).unwrap();
+    let liar = dir.path().join("liar.npz");
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(&liar).unwrap());
+    let stored =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    zip.start_file("metadata.npy", stored).unwrap();
+    let mut buf = Vec::new();
+    {
+        use npyz::WriterBuilder;
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&[meta.len() as u64])
+            .writer(&mut buf)
+            .begin_nd()
+            .unwrap();
+        w.extend(meta.iter()).unwrap();
+        w.finish().unwrap();
+    }
+    zip.write_all(&buf).unwrap();
+    for shape in [
+        "(4294967296, 4294967296, 4294967296)",
+        "(1099511627776, 9, 9)",
+    ] {
+        let name = if shape.starts_with("(4") {
+            "train/maze.npy"
+        } else {
+            "val/maze.npy"
+        };
+        zip.start_file(name, stored).unwrap();
+        let dict = format!("{{'descr': '|u1', 'fortran_order': False, 'shape': {shape}, }}");
+        let mut header = dict.into_bytes();
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(b' ');
+        }
+        header.push(b'\n');
+        zip.write_all(b"\x93NUMPY\x01\x00").unwrap();
+        zip.write_all(&(header.len() as u16).to_le_bytes()).unwrap();
+        zip.write_all(&header).unwrap();
+        zip.write_all(&[0u8; 81]).unwrap();
+    }
+    zip.finish().unwrap();
+    let e = Dataset::read(&liar).unwrap_err().to_string();
+    assert!(
+        e.contains("liar.npz") && e.contains("train/maze") && e.contains("more data than"),
         "{e}"
     );
 }

@@ -13,7 +13,8 @@ use e2plan_planners::{
 use e2plan_symmetry::Group;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
 
-use crate::CliResult;
+use crate::files::ensure_fits;
+use crate::{CliError, CliResult};
 
 /// `e2plan bench`.
 #[derive(Args)]
@@ -125,13 +126,24 @@ fn matmul_rates(reps: usize, threads: usize, json: bool) {
     }
 }
 
-fn graphs(nodes: usize, count: usize) -> CliResult<Vec<Sample>> {
-    // Keep the node density of the 128-node world (S = 15) for larger graphs.
-    let cfg = GraphWorldConfig {
+/// Graph World at the node density of the 128-node world (S = 15) for every size, with 10
+/// neighbours (fewer for graphs that have fewer other nodes).
+fn bench_world(nodes: usize) -> GraphWorldConfig {
+    GraphWorldConfig {
         nodes,
+        k: 10.min(nodes.saturating_sub(1)),
         extent: 15.0 * (nodes as f32 / 128.0).sqrt().max(1.0),
         ..Default::default()
-    };
+    }
+}
+
+fn graphs(nodes: usize, count: usize) -> CliResult<Vec<Sample>> {
+    // Keep the node density of the 128-node world (S = 15) for larger graphs.
+    let cfg = bench_world(nodes);
+    ensure_fits(
+        cfg.bytes_per_graph().saturating_mul(count as u64),
+        format!("{count} graph(s) of {nodes} nodes"),
+    )?;
     (0..count)
         .map(|i| Ok(generate::graph_world_sample(&cfg, 0, SplitName::Test, i)?))
         .collect()
@@ -161,6 +173,22 @@ fn sync(t: e2plan_planners::burn::tensor::Tensor<2>) {
 
 /// `e2plan bench`.
 pub fn run(args: &BenchArgs) -> CliResult {
+    if args.reps == 0 {
+        return Err(CliError(
+            "--reps: expected at least one timed run, found 0".into(),
+        ));
+    }
+    for &nodes in args
+        .nodes
+        .iter()
+        .chain(std::iter::once(&args.large).filter(|&&n| n > 0))
+    {
+        bench_world(nodes).validate().map_err(|_| {
+            CliError(format!(
+                "--nodes, --large: expected graphs of at least 3 nodes, found {nodes}"
+            ))
+        })?;
+    }
     let train_device = args.device.training_device()?;
     train_device.seed(0);
     let device = args.device.device()?;
@@ -194,12 +222,20 @@ pub fn run(args: &BenchArgs) -> CliResult {
     for &model in &args.models {
         for &nodes in &sizes {
             let large = args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes);
-            let extent = 15.0 * (nodes as f32 / 128.0).sqrt().max(1.0);
-            let cfg = config(args, model, extent)?;
+            let cfg = config(args, model, bench_world(nodes).extent)?;
             let count = if large { 1 } else { 32 };
             let samples = graphs(nodes, count)?;
             let inputs = cfg.prepare(&samples, 0)?;
             let refs: Vec<&Sample> = inputs.iter().collect();
+            let edges_total: u64 = samples.iter().map(|s| s.graph().num_edges() as u64).sum();
+            let nodes_total: u64 = samples.iter().map(|s| s.graph().num_nodes() as u64).sum();
+            ensure_fits(
+                cfg.step_bytes(count as u64, nodes_total, edges_total),
+                format!(
+                    "a {model} step on {count} graph(s) of {nodes} nodes at the {} preset",
+                    args.preset
+                ),
+            )?;
             let planner = cfg.init(&train_device)?;
             let params = planner.num_parameters();
             let train_batch = GraphBatch::new(&refs, &train_device);

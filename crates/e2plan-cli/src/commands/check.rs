@@ -14,6 +14,7 @@ use e2plan_worlds::{
     Dataset, GraphWorldConfig, GridWorldConfig, Sample, SplitName, SplitSizes, WorldKind, generate,
 };
 
+use crate::files::ensure_fits;
 use crate::{CliError, CliResult};
 
 /// Training-mode passes that set a fresh planner's running statistics (momentum 0.1: the
@@ -120,11 +121,11 @@ fn samples(args: &CheckArgs, head: PolicyHead) -> CliResult<Vec<Sample>> {
 pub fn run(args: &CheckArgs) -> CliResult {
     let device = Device::flex().autodiff();
     device.seed(args.seed);
-    let (config, model) = match &args.run {
+    // The planner's configuration first: what it would take is checked before it is built.
+    let (config, run) = match &args.run {
         Some(dir) => {
             let run = Run::open(dir)?;
-            let model = run.best_model(&device)?;
-            (run.config.planner, model)
+            (run.config.planner.clone(), Some(run))
         }
         None => {
             if args.model.on_grid() {
@@ -145,11 +146,25 @@ pub fn run(args: &CheckArgs) -> CliResult {
             if let Some(policy) = args.policy {
                 config.set_policy(policy)?;
             }
-            let model = config.init(&device)?;
-            (config, model)
+            (config, None)
         }
     };
     let graphs = samples(args, config.head())?;
+    let nodes: u64 = graphs.iter().map(|s| s.graph().num_nodes() as u64).sum();
+    let edges: u64 = graphs.iter().map(|s| s.graph().num_edges() as u64).sum();
+    ensure_fits(
+        config.step_bytes(graphs.len() as u64, nodes, edges),
+        format!(
+            "a forward pass of {} (K = {}) on {} graph(s)",
+            config.name(),
+            config.k(),
+            graphs.len()
+        ),
+    )?;
+    let model = match &run {
+        Some(run) => run.best_model(&device)?,
+        None => config.init(&device)?,
+    };
     let model = if args.run.is_none() {
         if !args.json {
             say!(

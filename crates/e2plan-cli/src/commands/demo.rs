@@ -101,19 +101,24 @@ pub fn run(args: &DemoArgs) -> CliResult {
     let mut trained = Vec::new();
     if args.epochs > 0 {
         let mut planners = vec![
-            (Model::MpVin, Variant::R2, "MP-VIN R²", "run-mp-vin-r2"),
             (
                 Model::MpVin,
-                Variant::NoSym,
+                Some(Variant::R2),
+                "MP-VIN R²",
+                "run-mp-vin-r2",
+            ),
+            (
+                Model::MpVin,
+                Some(Variant::NoSym),
                 "MP-VIN No-Sym",
                 "run-mp-vin-no-sym",
             ),
-            (Model::GcnVin, Variant::R2, "GCN-VIN", "run-gcn-vin"),
+            (Model::GcnVin, None, "GCN-VIN", "run-gcn-vin"),
         ];
         if args.equivariant {
             let sym = (
                 Model::SymMpVin,
-                Variant::R2,
+                Some(Variant::R2),
                 "MP-VIN R²⋊D8",
                 "run-sym-mp-vin-r2-d8",
             );
@@ -238,7 +243,7 @@ fn label_ceilings(dir: &Path, seed: u64) -> CliResult<(Vec<Ceiling>, Sample)> {
         if rule == ObstacleRule::Symmetric {
             let json = serde_json::to_string(&GraphJson::from_sample(&d.test[0]))?;
             let path = dir.join("graph-world-128-test-0.json");
-            e2plan_worlds::npz::write_atomically(&path, |w| {
+            e2plan_worlds::atomic::write_atomically(&path, |w| {
                 std::io::Write::write_all(w, json.as_bytes())
             })?;
         }

@@ -7,7 +7,7 @@ use e2plan_planners::burn::module::Module;
 use e2plan_planners::{Backend, Run, calibration_batches, recalibrate_batch_norm, score};
 use e2plan_worlds::{Dataset, EvalReport, SplitName};
 
-use crate::CliResult;
+use crate::{CliError, CliResult};
 
 /// `e2plan eval`.
 #[derive(Args)]
@@ -55,6 +55,13 @@ fn mean_std(xs: &[f64]) -> (f64, f64) {
 pub fn run(args: &EvalArgs) -> CliResult {
     let split: SplitName = args.split.parse()?;
     let data = Dataset::read(&args.data)?;
+    if data.split(split).is_empty() {
+        return Err(CliError(format!(
+            "{}: expected graphs in the {} split to score, found none",
+            args.data.display(),
+            split.name()
+        )));
+    }
     let device = args.device.device()?;
     let mut reports = Vec::new();
     for dir in &args.run {

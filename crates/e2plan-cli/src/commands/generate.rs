@@ -9,7 +9,7 @@ use e2plan_worlds::{
 };
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::files::check_out;
+use crate::files::{check_out, ensure_fits};
 use crate::{CliError, CliResult};
 
 /// Graphs per split and the seed.
@@ -85,9 +85,13 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
     check_out(&common.out)?;
     let dataset = match world {
         World::GridWorld { size, .. } => {
-            let sizes = sizes(common, (10_000, 2_000, 2_000));
+            let sizes = sizes(common, (10_000, 2_000, 2_000))?;
             let cfg = GridWorldConfig { size: *size };
-            let bar = progress(sizes.train + sizes.val + sizes.test, "mazes");
+            cfg.validate()?;
+            let need =
+                (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(cfg.bytes_per_maze());
+            ensure_fits(need, "--size, --train, --val, --test")?;
+            let bar = progress(sizes.total().unwrap_or(0), "mazes");
             let d = generate::grid_world(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
             bar.finish_and_clear();
             d?
@@ -99,14 +103,18 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
             obstacle_cost,
             ..
         } => {
-            let sizes = sizes(common, (1_000, 200, 200));
+            let sizes = sizes(common, (1_000, 200, 200))?;
             let cfg = GraphWorldConfig {
                 nodes: *nodes,
                 k: *k,
                 extent: *extent,
                 obstacle_rule: obstacle_cost.parse::<ObstacleRule>()?,
             };
-            let bar = progress(sizes.train + sizes.val + sizes.test, "graphs");
+            cfg.validate()?;
+            let need =
+                (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(cfg.bytes_per_graph());
+            ensure_fits(need, "--nodes, --k, --train, --val, --test")?;
+            let bar = progress(sizes.total().unwrap_or(0), "graphs");
             let d = generate::graph_world(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
             bar.finish_and_clear();
             d?
@@ -116,11 +124,18 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
     Ok((dataset, common.out.clone(), started.elapsed().as_secs_f64()))
 }
 
-fn sizes(c: &Common, default: (usize, usize, usize)) -> SplitSizes {
-    SplitSizes {
+fn sizes(c: &Common, default: (usize, usize, usize)) -> CliResult<SplitSizes> {
+    let sizes = SplitSizes {
         train: c.train.unwrap_or(default.0),
         val: c.val.unwrap_or(default.1),
         test: c.test.unwrap_or(default.2),
+    };
+    match sizes.total() {
+        Some(_) => Ok(sizes),
+        None => Err(CliError(
+            "--train, --val, --test: expected counts whose sum fits in memory, found an overflowing sum"
+                .into(),
+        )),
     }
 }
 

@@ -7,8 +7,8 @@ use clap::Args;
 use e2plan_worlds::gppn::GppnActionOrder;
 
 use super::generate::summary;
-use crate::CliResult;
-use crate::files::check_out;
+use crate::files::{check_out, same_file};
+use crate::{CliError, CliResult};
 
 /// `e2plan import gppn`.
 #[derive(Args)]
@@ -31,6 +31,12 @@ pub fn run(args: &GppnArgs) -> CliResult {
     let started = Instant::now();
     let order: GppnActionOrder = args.action_order.parse()?;
     check_out(&args.out)?;
+    if same_file(&args.file, &args.out) {
+        return Err(CliError(format!(
+            "{}: expected an output other than the input file, found the input itself",
+            args.out.display()
+        )));
+    }
     let imp = e2plan_worlds::gppn::import_gppn(&args.file, order)?;
     imp.dataset.write(&args.out)?;
     if args.json {

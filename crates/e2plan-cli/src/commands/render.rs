@@ -43,12 +43,6 @@ pub fn run(args: &RenderArgs) -> CliResult {
         .as_ref()
         .expect("clap requires --out without --ascii");
     check_out(out)?;
-    if out.extension().and_then(|e| e.to_str()) != Some("png") {
-        return Err(CliError(format!(
-            "{}: expected a .png output path",
-            out.display()
-        )));
-    }
     let labels: Vec<Option<[f32; 2]>> = (0..sample.graph().num_nodes())
         .map(|i| sample.label(i))
         .collect();

@@ -9,9 +9,11 @@ use e2plan_planners::{
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
+use e2plan_worlds::grid::MAX_SIZE;
 use e2plan_worlds::{Dataset, EvalReport, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::files::ensure_fits;
 use crate::plot::{draw_curves, write_picture};
 use crate::{CliError, CliResult};
 
@@ -22,9 +24,9 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value_t = Model::MpVin)]
     pub model: Model,
     /// MP-VIN: no-sym (absolute positions in the messages) or r2 (relative positions only);
-    /// Sym-MP-VIN: r2 (R²⋊G, relative positions) or g (absolute positions).
-    #[arg(long, value_enum, default_value_t = Variant::R2)]
-    pub variant: Variant,
+    /// Sym-MP-VIN: r2 (R²⋊G, relative positions) or g (absolute positions). Default r2.
+    #[arg(long, value_enum)]
+    pub variant: Option<Variant>,
     /// Sym-MP-VIN: the symmetry group (c4, d4, c8, d8, …; default d8). SymVIN: c4, d4, c8 or
     /// d8 (default d4).
     #[arg(long)]
@@ -75,7 +77,7 @@ impl TrainArgs {
     pub fn new(model: Model, data: PathBuf, out: PathBuf) -> Self {
         Self {
             model,
-            variant: Variant::R2,
+            variant: None,
             group: None,
             aggregation: None,
             data: Some(data),
@@ -113,13 +115,61 @@ fn vin_grid(model: Model, data: &Dataset, path: &Path) -> CliResult<(usize, bool
     match (&data.meta.world, &data.meta.generator, data.meta.grid_size) {
         (WorldKind::GridWorld, _, Some(m)) => Ok((m, false)),
         (WorldKind::GraphWorld, Generator::GraphWorld(c), _) => {
-            Ok((c.extent.ceil() as usize, true))
+            let side = c.extent.ceil();
+            if !(1.0..=MAX_SIZE as f32).contains(&side) {
+                return Err(CliError(format!(
+                    "{}: --model {model} expected a graph-world extent that discretises onto 1 to {MAX_SIZE} cells a side, found field `metadata.generator.extent` {}",
+                    path.display(),
+                    c.extent
+                )));
+            }
+            Ok((side as usize, true))
         }
         _ => Err(CliError(format!(
             "{}: --model {model} expected a grid-world dataset or a generated graph-world dataset, found {} without a grid size or extent",
             path.display(),
             data.meta.world.name()
         ))),
+    }
+}
+
+impl TrainArgs {
+    /// Refuses flags that the chosen planner has no use for, and zero epochs, before anything
+    /// is read or written.
+    fn check(&self) -> CliResult {
+        if self.epochs == Some(0) {
+            return Err(CliError(
+                "--epochs: expected at least one epoch, found 0".into(),
+            ));
+        }
+        if self.resume.is_some() {
+            return Ok(());
+        }
+        let message_passing = matches!(self.model, Model::MpVin | Model::SymMpVin);
+        let unused = [
+            (
+                self.variant.is_some() && !message_passing,
+                "--variant",
+                "mp-vin or sym-mp-vin",
+            ),
+            (
+                self.aggregation.is_some() && !message_passing,
+                "--aggregation",
+                "mp-vin or sym-mp-vin",
+            ),
+            (
+                self.group.is_some() && !matches!(self.model, Model::SymMpVin | Model::SymVin),
+                "--group",
+                "sym-mp-vin or sym-vin",
+            ),
+        ];
+        match unused.iter().find(|(given, ..)| *given) {
+            Some((_, flag, models)) => Err(CliError(format!(
+                "{flag}: expected --model {models}, the planners it applies to, found --model {}",
+                self.model
+            ))),
+            None => Ok(()),
+        }
     }
 }
 
@@ -130,8 +180,9 @@ pub fn run(args: &TrainArgs) -> CliResult {
 
 /// Trains as `e2plan train` does and returns the best checkpoint's test metrics.
 pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
-    // Refuse a device this build lacks before anything is written.
+    // Refuse a device this build lacks, and flags without use, before anything is written.
     args.device.device()?;
+    args.check()?;
     let (run, data) = if let Some(dir) = &args.resume {
         let mut run = Run::open(dir)?;
         if let Some(e) = args.epochs {
@@ -158,7 +209,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
         }
         let choice = ModelChoice {
             model: args.model,
-            variant: args.variant,
+            variant: args.variant.unwrap_or(Variant::R2),
             head,
             aggregation: args.aggregation,
             grid: if args.model.on_grid() {
@@ -179,9 +230,11 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
             epochs: args.epochs.unwrap_or(args.preset.epochs()),
             seed: args.seed,
             data: std::path::absolute(&data_path).unwrap_or(data_path),
+            data_fingerprint: Some(data.fingerprint()),
             backend: args.device,
             precise_bn: args.precise_bn,
         };
+        fits_one_step(&config, &data)?;
         let out = args
             .out
             .as_ref()
@@ -255,6 +308,31 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
         run.dir().display()
     );
     Ok((test, run.dir().to_owned()))
+}
+
+/// Refuses a planner whose training step on a batch of the dataset's largest training graphs
+/// would not fit in this machine's memory.
+pub fn fits_one_step(config: &RunConfig, data: &Dataset) -> CliResult {
+    let batch = config.optimizer.batch_size.max(1) as u64;
+    let largest = data
+        .train
+        .iter()
+        .map(|s| (s.graph().num_nodes() as u64, s.graph().num_edges() as u64))
+        .max()
+        .unwrap_or((0, 0));
+    let need = config.planner.step_bytes(
+        batch,
+        largest.0.saturating_mul(batch),
+        largest.1.saturating_mul(batch),
+    );
+    ensure_fits(
+        need,
+        format!(
+            "a training step of {} (its widths, K = {}, and batches of {batch} graphs)",
+            config.planner.name(),
+            config.planner.k()
+        ),
+    )
 }
 
 /// "sym-mp-vin r2-D8, cpu preset, seed 0: g128-r2d8-s0" (the variant left out where it is "-").

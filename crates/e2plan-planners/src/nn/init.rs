@@ -14,9 +14,10 @@ pub(crate) fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
     let mut layer = LinearConfig::new(d_in, d_out)
         .with_initializer(Initializer::XavierUniform { gain: 1.0 })
         .init(device);
-    layer.bias = layer
-        .bias
-        .map(|b| b.map(|t| t.zeros_like().add_scalar(BIAS_INIT)));
+    // A new parameter, not `Param::map` of the drawn one: a tensor built by `zeros_like`
+    // does not require a gradient, and a mapped parameter keeps it so — the bias would never
+    // train (as it did not in e2plan before 2026-12-17).
+    layer.bias = layer.bias.map(|_| bias(d_out, device));
     layer
 }
 
@@ -48,8 +49,6 @@ pub(crate) fn conv2d(
             fan_out_only: false,
         })
         .init(device);
-    conv.bias = conv
-        .bias
-        .map(|b| b.map(|t| t.zeros_like().add_scalar(BIAS_INIT)));
+    conv.bias = conv.bias.map(|_| self::bias(c_out, device));
     conv
 }

@@ -15,6 +15,7 @@ use std::str::FromStr;
 
 use burn::module::Module;
 use burn::tensor::Device;
+use e2plan_symmetry::Group;
 use e2plan_worlds::discretise::{discretise, grid_policy_on_graph};
 use e2plan_worlds::seed::{Purpose, stream};
 use e2plan_worlds::{ActionField, Sample};
@@ -29,6 +30,26 @@ use sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
 use sym_vin::{SymVin, SymVinConfig};
 use value_iteration::PlannerOutput;
 use vin::{Vin, VinConfig};
+
+/// The largest group order the equivariant layers are built for (D16, C32; the paper uses D8,
+/// of order 16). Their bases are solved as dense systems of `|G|²` unknowns per pair of
+/// regular fields, which grows out of reach beyond it.
+pub const MAX_GROUP_ORDER: usize = 32;
+
+/// Refuses a group larger than [`MAX_GROUP_ORDER`].
+///
+/// # Errors
+/// [`Error::Setting`] naming the group.
+pub fn check_group_order(group: Group) -> Result<()> {
+    if group.order() > MAX_GROUP_ORDER {
+        return Err(Error::setting(
+            "group",
+            format!("a group of order at most {MAX_GROUP_ORDER} (up to C32 and D16)"),
+            format!("{group} of order {}", group.order()),
+        ));
+    }
+    Ok(())
+}
 
 /// The planners, as the command line (`--model`) and the paper name them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -171,6 +192,11 @@ impl PlannerConfig {
     /// [`Error::Symmetry`] when an equivariant configuration has no valid field types (a
     /// discrete head on a group whose rotation order is not a multiple of 4).
     pub fn init(&self, device: &Device) -> Result<Planner> {
+        if let Self::SymMpVin(SymMpVinConfig { group, .. })
+        | Self::SymVin(SymVinConfig { group, .. }) = self
+        {
+            check_group_order(*group)?;
+        }
         let symmetry = |model, group| {
             move |source| Error::Symmetry {
                 model,
@@ -200,6 +226,60 @@ impl PlannerConfig {
             Self::Vin(_) => Model::Vin,
             Self::SymMpVin(_) => Model::SymMpVin,
             Self::SymVin(_) => Model::SymVin,
+        }
+    }
+
+    /// About how many bytes one training step takes on a batch of `graphs` graphs with
+    /// `nodes` nodes and `edges` message edges (self-loops included) in all: the activations
+    /// kept for the backward pass of every layer application, and the weights. An estimate
+    /// (measured peaks at the paper preset are within 10 % of it), for refusing a step that
+    /// cannot fit before it is tried.
+    pub fn step_bytes(&self, graphs: u64, nodes: u64, edges: u64) -> u64 {
+        let f32s = |x: u64| x.saturating_mul(4);
+        // Per application of a message-passing layer: three per-edge tensors of the hidden
+        // width (the normalised rows, the hidden product, their gradients) and a few per node.
+        let message_passing = |applications: usize, hidden: u64, node_width: u64| {
+            let per_edge = edges.saturating_mul(hidden).saturating_mul(3);
+            let per_node = nodes
+                .saturating_mul(node_width.max(hidden))
+                .saturating_mul(8);
+            f32s((applications as u64).saturating_mul(per_edge.saturating_add(per_node)))
+        };
+        match self {
+            Self::MpVin(c) => {
+                let hidden = c.mp_h.max(c.mp_q) as u64;
+                let weights = f32s(16 * hidden * hidden);
+                message_passing(c.k.saturating_add(3), hidden, c.l_h.max(c.l_q) as u64)
+                    .saturating_add(weights)
+            }
+            Self::SymMpVin(c) => {
+                let g = c.group.order() as u64;
+                let fields = |w: usize| crate::nn::regular_fields(w, c.group) as u64;
+                let hidden = fields(c.mp_h.max(c.mp_q)).saturating_mul(g);
+                // Every equivariant weight is assembled densely on each call.
+                let weights = f32s(hidden.saturating_mul(hidden).saturating_mul(16));
+                let width = fields(c.l_h.max(c.l_q)).saturating_mul(g);
+                message_passing(c.k.saturating_add(3), hidden, width).saturating_add(weights)
+            }
+            Self::GnnVin(c) => {
+                let width = (c.l_h.max(c.l_q) + 2) as u64;
+                let per = edges
+                    .saturating_mul(4)
+                    .saturating_add(nodes.saturating_mul(width * 4));
+                f32s((c.k.saturating_add(3) as u64).saturating_mul(per))
+            }
+            Self::Vin(c) => {
+                let cells = graphs.saturating_mul((c.grid_size as u64).saturating_pow(2));
+                let width = c.l_h.max(c.l_q) as u64;
+                f32s((c.k.saturating_add(3) as u64).saturating_mul(cells.saturating_mul(width * 4)))
+            }
+            Self::SymVin(c) => {
+                let cells = graphs.saturating_mul((c.grid_size as u64).saturating_pow(2));
+                let g = c.group.order() as u64;
+                let q = crate::nn::regular_fields(c.l_q, c.group) as u64;
+                let width = q.saturating_mul(g).max(c.l_h as u64);
+                f32s((c.k.saturating_add(3) as u64).saturating_mul(cells.saturating_mul(width * 4)))
+            }
         }
     }
 

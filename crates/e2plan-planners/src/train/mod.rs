@@ -2,6 +2,7 @@
 //! PyTorch semantics, global gradient-norm clipping, masked losses; the named presets
 //! ([`preset`]); and run directories with checkpoints, metrics and resumption ([`run`]).
 
+pub(crate) mod checkpoint;
 pub(crate) mod preset;
 pub(crate) mod run;
 
@@ -148,11 +149,13 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    /// A trainer for `model`.
+    /// A trainer for `model`. Its parameters are numbered in visiting order (see
+    /// `checkpoint::numbered`), so an optimizer state saved with a checkpoint applies to the
+    /// planner loaded from it.
     pub fn new(model: Planner, settings: OptimizerSettings, head: PolicyHead) -> Self {
         Self {
             optimizer: settings.optimizer(),
-            model,
+            model: checkpoint::numbered(model),
             settings,
             head,
         }
@@ -229,27 +232,29 @@ impl Trainer {
         Ok(total / batches.max(1) as f32)
     }
 
-    /// Saves the optimizer state (for `--resume`), atomically.
+    /// The optimizer's state as bytes (burn's record format), for a checkpoint.
     ///
     /// # Errors
-    /// [`Error::Checkpoint`] or [`Error::Io`] when the file cannot be written.
-    pub fn save_optimizer(&self, path: &std::path::Path) -> Result<()> {
-        let tmp = e2plan_worlds::npz::temporary_path(path);
-        self.optimizer.save(&tmp).map_err(|e| {
+    /// [`Error::Checkpoint`] naming `path` when burn cannot serialise it.
+    pub fn optimizer_bytes(&self, path: &std::path::Path) -> Result<Vec<u8>> {
+        let bytes = self.optimizer.into_bytes().map_err(|e| {
             Error::checkpoint(path, format!("cannot save the optimizer state: {e}"))
         })?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, "replace", e))
+        Ok(bytes.to_vec())
     }
 
-    /// Loads a saved optimizer state.
+    /// Restores the optimizer's state from bytes written by [`Trainer::optimizer_bytes`] for
+    /// the same planner.
     ///
     /// # Errors
-    /// [`Error::Checkpoint`] when the file cannot be read as one.
-    pub fn load_optimizer(&mut self, path: &std::path::Path) -> Result<()> {
+    /// [`Error::Checkpoint`] naming `path` when the bytes are not an optimizer record.
+    pub fn load_optimizer_bytes(&mut self, path: &std::path::Path, bytes: Vec<u8>) -> Result<()> {
         let optim = self.settings.optimizer();
-        self.optimizer = optim.load(path).map_err(|e| {
-            Error::checkpoint(path, format!("cannot load the optimizer state: {e}"))
-        })?;
+        self.optimizer = optim
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+            .map_err(|e| {
+                Error::checkpoint(path, format!("cannot load the optimizer state: {e}"))
+            })?;
         Ok(())
     }
 }

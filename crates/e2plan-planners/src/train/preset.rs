@@ -23,7 +23,7 @@ use crate::planners::mp_vin::MpVinConfig;
 use crate::planners::sym_mp_vin::SymMpVinConfig;
 use crate::planners::sym_vin::SymVinConfig;
 use crate::planners::vin::VinConfig;
-use crate::planners::{Model, PlannerConfig, PolicyHead};
+use crate::planners::{Model, PlannerConfig, PolicyHead, check_group_order};
 use crate::{Error, Result};
 
 /// A named setting of every hyperparameter.
@@ -88,9 +88,11 @@ impl Preset {
         let [l_h, l_q, mp_h, mp_q, k] = self.mp_widths();
         let model = choice.model;
         let group = |examples: &str| {
-            choice.group.ok_or_else(|| {
+            let group = choice.group.ok_or_else(|| {
                 Error::setting("group", format!("a group ({examples}) for {model}"), "none")
-            })
+            })?;
+            check_group_order(group)?;
+            Ok::<Group, Error>(group)
         };
         let grid = || {
             choice
