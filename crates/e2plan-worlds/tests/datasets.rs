@@ -534,6 +534,28 @@ fn a_header_declaring_an_impossible_shape_is_refused_before_allocating() {
         e.contains("liar.npz") && e.contains("train/maze") && e.contains("more data than"),
         "{e}"
     );
+    // A header the npy parser cannot read: its error, which spans many lines, is cut to one.
+    let garbled = dir.path().join("garbled.npz");
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(&garbled).unwrap());
+    zip.start_file("metadata.npy", stored).unwrap();
+    zip.write_all(&buf).unwrap();
+    zip.start_file("train/maze.npy", stored).unwrap();
+    let mut header =
+        b"{'descr': '|u1', 'fortran_order': False, 'shape': (2, 9, 9), 'x': ]".to_vec();
+    while !(10 + header.len() + 1).is_multiple_of(64) {
+        header.push(b' ');
+    }
+    header.push(b'\n');
+    zip.write_all(b"\x93NUMPY\x01\x00").unwrap();
+    zip.write_all(&(header.len() as u16).to_le_bytes()).unwrap();
+    zip.write_all(&header).unwrap();
+    zip.write_all(&[0u8; 162]).unwrap();
+    zip.finish().unwrap();
+    let e = Dataset::read(&garbled).unwrap_err().to_string();
+    assert!(
+        e.contains("train/maze") && e.contains("not a valid .npy array") && !e.contains('\n'),
+        "{e}"
+    );
 }
 
 #[test]
