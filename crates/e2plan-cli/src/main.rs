@@ -19,12 +19,13 @@ macro_rules! say_raw {
 }
 
 mod alloc;
+mod charts;
 mod commands;
 mod files;
 mod plot;
 
 use commands::{
-    bench, check, demo, eval, export_graph, generate, import, inspect, plan, render, train,
+    bench, check, demo, eval, export_graph, generate, import, inspect, plan, render, repro, train,
 };
 
 /// Writes to standard output; exits 0 on a broken pipe.
@@ -74,6 +75,15 @@ enum Command {
     /// Check a planner's equivariance: every group element (and translations for R²
     /// variants) applied to the input graph, compared with the transformed output.
     CheckEquivariance(check::CheckArgs),
+    /// Reproduce an experiment of the paper from one command: datasets, every run, the
+    /// table beside the paper's numbers and the learning curves (resumable).
+    Repro(repro::ReproArgs),
+    /// One run of `e2plan repro` (started by it).
+    #[command(hide = true)]
+    ReproJob {
+        /// The job file `e2plan repro` wrote.
+        job: std::path::PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -143,6 +153,8 @@ fn main() -> ExitCode {
         Command::Demo(args) => demo::run(args),
         Command::Bench(args) => bench::run(args),
         Command::CheckEquivariance(args) => check::run(args),
+        Command::Repro(args) => repro::run(args),
+        Command::ReproJob { job } => repro::run_job(job),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -5,6 +5,10 @@
 //! next(i) = a minimiser j of |p_j − p_i| + d(j)   (ties broken uniformly at random)
 //! ```
 //!
+//! That is [`LabelRule::ShortestPath`], the default. [`LabelRule::GreedyValue`] labels the
+//! authors' way instead: `next(i)` minimises `d(j)` alone, the length of the edge `(i, j)`
+//! ignored. Both lead to the goal (every step lowers `d`), but not along the same edges.
+//!
 //! Obstacles, unreachable nodes and the goal have no `next`. Under
 //! [`ObstacleRule::Symmetric`] (the default) an edge is passable iff both ends are free.
 //! [`ObstacleRule::PaperAsymmetric`] reproduces the reference release's defect (`docs/worlds.md`): an
@@ -64,6 +68,55 @@ impl std::str::FromStr for ObstacleRule {
     }
 }
 
+/// Which neighbour the expert's label points to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LabelRule {
+    /// The next node of a shortest path: a minimiser of `|p_j − p_i| + d(j)` (default).
+    #[default]
+    ShortestPath,
+    /// The neighbour closest to the goal by path length, `argmin_j d(j)`, whatever the edge's
+    /// own length (the authors' Graph World generator, for comparing with the paper's numbers).
+    GreedyValue,
+}
+
+impl LabelRule {
+    /// Whether this is the default rule (for `skip_serializing_if`).
+    pub fn is_shortest_path(&self) -> bool {
+        *self == LabelRule::ShortestPath
+    }
+
+    /// The command-line spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            LabelRule::ShortestPath => "shortest-path",
+            LabelRule::GreedyValue => "greedy-value",
+        }
+    }
+
+    fn cost(self, edge: f64, distance: f64) -> f64 {
+        match self {
+            LabelRule::ShortestPath => edge + distance,
+            LabelRule::GreedyValue => distance,
+        }
+    }
+}
+
+impl std::str::FromStr for LabelRule {
+    type Err = crate::Error;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "shortest-path" => Ok(Self::ShortestPath),
+            "greedy-value" => Ok(Self::GreedyValue),
+            _ => Err(crate::Error::parameter(
+                "label rule",
+                "shortest-path or greedy-value",
+                s,
+            )),
+        }
+    }
+}
+
 /// The expert's answer for one graph.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExpertSolution {
@@ -102,6 +155,16 @@ const TIE_TOLERANCE: f64 = 1e-9;
 /// # Complexity
 /// `O(E log N)`.
 pub fn solve(graph: &Graph, rule: ObstacleRule, rng: &mut impl Rng) -> ExpertSolution {
+    solve_labelled(graph, rule, LabelRule::ShortestPath, rng)
+}
+
+/// [`solve`] with the labels chosen by `labels` (the distances are the same for both rules).
+pub fn solve_labelled(
+    graph: &Graph,
+    rule: ObstacleRule,
+    labels: LabelRule,
+    rng: &mut impl Rng,
+) -> ExpertSolution {
     let n = graph.num_nodes();
     // Reverse adjacency: for node j, the nodes i with an edge (i, j).
     let mut in_offsets = vec![0usize; n + 1];
@@ -154,7 +217,7 @@ pub fn solve(graph: &Graph, rule: ObstacleRule, rng: &mut impl Rng) -> ExpertSol
             if j == i || !rule.passable(graph, i, j) || !dist[j].is_finite() {
                 continue;
             }
-            let via = graph.edge_length(i, j) + dist[j];
+            let via = labels.cost(graph.edge_length(i, j), dist[j]);
             let tol = TIE_TOLERANCE * best.max(1.0);
             if !best.is_finite() || via < best - tol {
                 best = via;
@@ -288,5 +351,48 @@ mod tests {
         }
         assert!(seen[1] > 10 && seen[2] > 10, "{seen:?}");
         assert_eq!(seen[0] + seen[3], 0);
+    }
+
+    /// From node 0 at (10, 0) the goal (node 3, at the origin) is reached through node 1 at
+    /// (9, 0), one step from it (path 1 + 9 = 10), or through node 2 at (1, 5), nearer the goal
+    /// (d = 5.10) but 10.30 away (path 15.40). No edge joins 0 and the goal.
+    #[test]
+    fn the_greedy_value_rule_ignores_edge_lengths_where_the_shortest_path_does_not() {
+        let positions = vec![[10.0, 0.0], [9.0, 0.0], [1.0, 5.0], [0.0, 0.0]];
+        let mut edges = Vec::new();
+        for (a, b) in [(0, 1), (0, 2), (1, 3), (2, 3)] {
+            edges.push([a, b]);
+            edges.push([b, a]);
+        }
+        for i in 0..4 {
+            edges.push([i, i]);
+        }
+        let g = Graph::new(positions, edges, 3, vec![false; 4]).unwrap();
+        let rng = || stream(0, Purpose::Import, 0, 0);
+        let shortest = solve(&g, ObstacleRule::Symmetric, &mut rng());
+        let greedy = solve_labelled(
+            &g,
+            ObstacleRule::Symmetric,
+            LabelRule::GreedyValue,
+            &mut rng(),
+        );
+        assert_eq!(shortest.distance, greedy.distance);
+        assert!((shortest.distance[0] - 10.0).abs() < 1e-9);
+        assert_eq!(shortest.next, vec![Some(1), Some(3), Some(3), None]);
+        assert_eq!(greedy.next, vec![Some(2), Some(3), Some(3), None]);
+        assert_eq!(
+            solve_labelled(
+                &g,
+                ObstacleRule::Symmetric,
+                LabelRule::ShortestPath,
+                &mut rng()
+            ),
+            shortest
+        );
+        assert_eq!(
+            "greedy-value".parse::<LabelRule>().unwrap(),
+            LabelRule::GreedyValue
+        );
+        assert!("greedy".parse::<LabelRule>().is_err());
     }
 }

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::dataset::{Dataset, Generator, Metadata, SplitName, SplitSizes, WorldKind};
 use crate::error::{Error, Result};
-use crate::expert::{ObstacleRule, solve};
+use crate::expert::{ObstacleRule, solve, solve_labelled};
 use crate::graph_world::{GraphWorldConfig, generate_graph};
 use crate::grid::{GridWorldConfig, generate_maze};
 use crate::sample::Sample;
@@ -132,7 +132,7 @@ pub fn graph_world_sample(
         let stream_id = (split_id(split) << 48) | index as u64;
         let mut rng = stream(seed, Purpose::GraphWorld, stream_id, attempt);
         let graph = generate_graph(config, &mut rng);
-        let solution = solve(&graph, config.obstacle_rule, &mut rng);
+        let solution = solve_labelled(&graph, config.obstacle_rule, config.label_rule, &mut rng);
         let sample = Sample::from_expert(graph, &solution, f32::NEG_INFINITY);
         if !sample.valid_starts().is_empty() {
             return Ok(sample);

@@ -10,7 +10,7 @@ use rand::seq::index;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::expert::ObstacleRule;
+use crate::expert::{LabelRule, ObstacleRule};
 use crate::graph::{Graph, MAX_COORDINATE};
 
 /// The smallest side of the square the nodes are drawn from: below it, float32 positions of
@@ -28,6 +28,11 @@ pub struct GraphWorldConfig {
     pub extent: f32,
     /// How the expert treats obstacles.
     pub obstacle_rule: ObstacleRule,
+    /// Which neighbour the expert's labels point to. Written only when it is not the default
+    /// shortest path, so that the files (and fingerprints) of shortest-path data are those of
+    /// the versions before the field.
+    #[serde(default, skip_serializing_if = "LabelRule::is_shortest_path")]
+    pub label_rule: LabelRule,
 }
 
 impl Default for GraphWorldConfig {
@@ -37,6 +42,7 @@ impl Default for GraphWorldConfig {
             k: 10,
             extent: 15.0,
             obstacle_rule: ObstacleRule::Symmetric,
+            label_rule: LabelRule::ShortestPath,
         }
     }
 }

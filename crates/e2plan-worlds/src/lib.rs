@@ -31,7 +31,7 @@ pub mod seed;
 
 pub use dataset::{Dataset, Metadata, SplitName, SplitSizes, WorldKind};
 pub use error::{Error, GraphError, Result};
-pub use expert::{ExpertSolution, ObstacleRule};
+pub use expert::{ExpertSolution, LabelRule, ObstacleRule};
 pub use graph::Graph;
 pub use graph_world::GraphWorldConfig;
 pub use grid::{GridAction, GridWorldConfig, Maze};

@@ -11,7 +11,7 @@
 //! agreement (the policy's chosen successor lies on a shortest path).
 
 use rand::Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -219,7 +219,7 @@ fn agrees(sample: &Sample, actions: &ActionField, i: usize) -> bool {
 }
 
 /// The metrics over a set of graphs.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     /// Graphs scored (those with at least one valid start).
     pub graphs: usize,

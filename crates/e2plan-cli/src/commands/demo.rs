@@ -11,8 +11,8 @@ use e2plan_planners::burn::tensor::Device;
 use e2plan_planners::{Model, Run, Variant, plan};
 use e2plan_worlds::metric::{Budget, evaluate};
 use e2plan_worlds::{
-    ActionField, EvalReport, GraphJson, GraphWorldConfig, GridWorldConfig, ObstacleRule, Sample,
-    SplitSizes, generate,
+    ActionField, EvalReport, GraphJson, GraphWorldConfig, GridWorldConfig, LabelRule, ObstacleRule,
+    Sample, SplitSizes, generate,
 };
 
 use super::render::RenderArgs;
@@ -50,6 +50,7 @@ const SMALL: GraphWorldConfig = GraphWorldConfig {
     k: 6,
     extent: 8.0,
     obstacle_rule: ObstacleRule::Symmetric,
+    label_rule: LabelRule::ShortestPath,
 };
 
 /// Its splits: 640 training graphs make 20 steps of 32 per epoch.
@@ -80,9 +81,9 @@ pub fn run(args: &DemoArgs) -> CliResult {
         args.seed
     );
     say!(
-        "{:<18} {:<17} {:>8} {:>12} {:>12} {:>7}",
+        "{:<18} {:<31} {:>8} {:>12} {:>12} {:>7}",
         "world",
-        "obstacle rule",
+        "expert (obstacles + labels)",
         "graphs",
         "success",
         "all starts",
@@ -90,7 +91,7 @@ pub fn run(args: &DemoArgs) -> CliResult {
     );
     for (world, rule, r) in &ceilings {
         say!(
-            "{world:<18} {rule:<17} {:>8} {:>11.2}% {:>11.2}% {:>7.4}",
+            "{world:<18} {rule:<31} {:>8} {:>11.2}% {:>11.2}% {:>7.4}",
             r.graphs,
             100.0 * r.success_rate,
             100.0 * r.success_rate_all_starts,
@@ -195,10 +196,11 @@ pub fn run(args: &DemoArgs) -> CliResult {
     Ok(())
 }
 
-/// The label ceiling of one world: its name, the obstacle rule, the expert's rollout.
-type Ceiling = (&'static str, &'static str, EvalReport);
+/// The label ceiling of one world: its name, the expert's rules, the expert's rollout.
+type Ceiling = (&'static str, String, EvalReport);
 
-/// Generates Grid World 15 and Graph World 128 under both obstacle rules, writes them with a
+/// Generates Grid World 15 and Graph World 128 under both obstacle rules and under the paper's
+/// protocol (the asymmetric obstacle rule with the authors' greedy labels), writes them with a
 /// picture of a maze and a graph and a graph as JSON, and rolls out the expert's own labels.
 /// Returns the ceilings and the first test maze.
 fn label_ceilings(dir: &Path, seed: u64) -> CliResult<(Vec<Ceiling>, Sample)> {
@@ -212,19 +214,30 @@ fn label_ceilings(dir: &Path, seed: u64) -> CliResult<(Vec<Ceiling>, Sample)> {
     let fields: Vec<ActionField> = grid.test.iter().map(ActionField::expert_discrete).collect();
     let mut rows = vec![(
         "Grid World 15×15",
-        "symmetric",
+        "symmetric".into(),
         evaluate(&grid.test, &fields, seed, Budget::TwiceNodes)?,
     )];
-    for (rule, file) in [
-        (ObstacleRule::Symmetric, "graph-world-128.npz"),
+    for (rule, labels, file) in [
+        (
+            ObstacleRule::Symmetric,
+            LabelRule::ShortestPath,
+            "graph-world-128.npz",
+        ),
         (
             ObstacleRule::PaperAsymmetric,
+            LabelRule::ShortestPath,
             "graph-world-128-paper-asymmetric.npz",
+        ),
+        (
+            ObstacleRule::PaperAsymmetric,
+            LabelRule::GreedyValue,
+            "graph-world-128-paper-protocol.npz",
         ),
     ] {
         let cfg = GraphWorldConfig {
             nodes: 128,
             obstacle_rule: rule,
+            label_rule: labels,
             ..Default::default()
         };
         let sizes = SplitSizes {
@@ -237,10 +250,13 @@ fn label_ceilings(dir: &Path, seed: u64) -> CliResult<(Vec<Ceiling>, Sample)> {
         let fields: Vec<ActionField> = d.test.iter().map(ActionField::expert_continuous).collect();
         rows.push((
             "Graph World 128",
-            rule.name(),
+            match labels {
+                LabelRule::ShortestPath => rule.name().to_owned(),
+                LabelRule::GreedyValue => format!("{} + {}", rule.name(), labels.name()),
+            },
             evaluate(&d.test, &fields, seed, Budget::TwiceNodes)?,
         ));
-        if rule == ObstacleRule::Symmetric {
+        if file == "graph-world-128.npz" {
             let json = serde_json::to_string(&GraphJson::from_sample(&d.test[0]))?;
             let path = dir.join("graph-world-128-test-0.json");
             e2plan_worlds::atomic::write_atomically(&path, |w| {

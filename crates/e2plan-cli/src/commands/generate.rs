@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use clap::{Args, Subcommand};
 use e2plan_worlds::{
-    Dataset, GraphWorldConfig, GridWorldConfig, ObstacleRule, SplitSizes, generate,
+    Dataset, GraphWorldConfig, GridWorldConfig, LabelRule, ObstacleRule, SplitSizes, generate,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -60,6 +60,11 @@ pub enum World {
         /// symmetric (correct) or paper-asymmetric (the reference release's defect).
         #[arg(long, default_value = "symmetric")]
         obstacle_cost: String,
+        /// shortest-path (the next node of a shortest path) or greedy-value (the neighbour
+        /// nearest the goal, the edge's length ignored: the authors' generator). The paper's
+        /// protocol is --obstacle-cost paper-asymmetric --label-rule greedy-value.
+        #[arg(long, default_value = "shortest-path")]
+        label_rule: String,
         #[command(flatten)]
         common: Common,
     },
@@ -101,6 +106,7 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
             k,
             extent,
             obstacle_cost,
+            label_rule,
             ..
         } => {
             let sizes = sizes(common, (1_000, 200, 200))?;
@@ -109,6 +115,7 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
                 k: *k,
                 extent: *extent,
                 obstacle_rule: obstacle_cost.parse::<ObstacleRule>()?,
+                label_rule: label_rule.parse::<LabelRule>()?,
             };
             cfg.validate()?;
             let need =

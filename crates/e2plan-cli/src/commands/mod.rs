@@ -11,4 +11,5 @@ pub mod import;
 pub mod inspect;
 pub mod plan;
 pub mod render;
+pub mod repro;
 pub mod train;

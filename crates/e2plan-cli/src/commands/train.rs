@@ -69,6 +69,9 @@ pub struct TrainArgs {
     /// message passing on Q's channels, as the authors' release offers.
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
+    /// Value-iteration steps K (default: the preset's, 20; the paper uses 40 on 27×27 mazes).
+    #[arg(long, conflicts_with = "resume")]
+    pub k: Option<usize>,
 }
 
 impl TrainArgs {
@@ -90,6 +93,7 @@ impl TrainArgs {
             device: Backend::Cpu,
             precise_bn: 0,
             policy: None,
+            k: None,
         }
     }
 
@@ -140,6 +144,11 @@ impl TrainArgs {
         if self.epochs == Some(0) {
             return Err(CliError(
                 "--epochs: expected at least one epoch, found 0".into(),
+            ));
+        }
+        if self.k == Some(0) {
+            return Err(CliError(
+                "--k: expected at least one value-iteration step, found 0".into(),
             ));
         }
         if self.resume.is_some() {
@@ -196,44 +205,7 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
             .clone()
             .ok_or_else(|| CliError("--data expected a dataset file, found none".into()))?;
         let data = Dataset::read(&data_path)?;
-        let head = args.head.unwrap_or(match data.meta.world {
-            WorldKind::GridWorld => PolicyHead::Discrete,
-            WorldKind::GraphWorld => PolicyHead::Continuous,
-        });
-        if head == PolicyHead::Discrete && data.meta.world != WorldKind::GridWorld {
-            return Err(CliError(format!(
-                "{}: --head discrete expected a grid-world dataset, found {}",
-                data_path.display(),
-                data.meta.world.name()
-            )));
-        }
-        let choice = ModelChoice {
-            model: args.model,
-            variant: args.variant.unwrap_or(Variant::R2),
-            head,
-            aggregation: args.aggregation,
-            grid: if args.model.on_grid() {
-                Some(vin_grid(args.model, &data, &data_path)?)
-            } else {
-                None
-            },
-            group: args.group(),
-        };
-        let mut planner = args.preset.planner(&choice)?;
-        if let Some(policy) = args.policy {
-            planner.set_policy(policy)?;
-        }
-        let config = RunConfig {
-            preset: args.preset,
-            planner,
-            optimizer: args.preset.optimizer(),
-            epochs: args.epochs.unwrap_or(args.preset.epochs()),
-            seed: args.seed,
-            data: std::path::absolute(&data_path).unwrap_or(data_path),
-            data_fingerprint: Some(data.fingerprint()),
-            backend: args.device,
-            precise_bn: args.precise_bn,
-        };
+        let config = new_config(args, &data, &data_path)?;
         fits_one_step(&config, &data)?;
         let out = args
             .out
@@ -308,6 +280,55 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
         run.dir().display()
     );
     Ok((test, run.dir().to_owned()))
+}
+
+/// The configuration of a new run of `args` on `data` (read from `data_path`): the preset's
+/// hyperparameters with the flags' changes.
+///
+/// # Errors
+/// A flag that does not fit the planner or the data.
+pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResult<RunConfig> {
+    let head = args.head.unwrap_or(match data.meta.world {
+        WorldKind::GridWorld => PolicyHead::Discrete,
+        WorldKind::GraphWorld => PolicyHead::Continuous,
+    });
+    if head == PolicyHead::Discrete && data.meta.world != WorldKind::GridWorld {
+        return Err(CliError(format!(
+            "{}: --head discrete expected a grid-world dataset, found {}",
+            data_path.display(),
+            data.meta.world.name()
+        )));
+    }
+    let choice = ModelChoice {
+        model: args.model,
+        variant: args.variant.unwrap_or(Variant::R2),
+        head,
+        aggregation: args.aggregation,
+        grid: if args.model.on_grid() {
+            Some(vin_grid(args.model, data, data_path)?)
+        } else {
+            None
+        },
+        group: args.group(),
+    };
+    let mut planner = args.preset.planner(&choice)?;
+    if let Some(policy) = args.policy {
+        planner.set_policy(policy)?;
+    }
+    if let Some(k) = args.k {
+        planner.set_k(k);
+    }
+    Ok(RunConfig {
+        preset: args.preset,
+        planner,
+        optimizer: args.preset.optimizer(),
+        epochs: args.epochs.unwrap_or(args.preset.epochs()),
+        seed: args.seed,
+        data: std::path::absolute(data_path).unwrap_or(data_path.to_owned()),
+        data_fingerprint: Some(data.fingerprint()),
+        backend: args.device,
+        precise_bn: args.precise_bn,
+    })
 }
 
 /// Refuses a planner whose training step on a batch of the dataset's largest training graphs

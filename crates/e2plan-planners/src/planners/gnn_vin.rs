@@ -85,3 +85,10 @@ impl GnnVin {
         })
     }
 }
+
+impl GnnVin {
+    /// Sets the value-iteration steps K of the trained planner.
+    pub(crate) fn set_k(&mut self, k: usize) {
+        self.k = k;
+    }
+}

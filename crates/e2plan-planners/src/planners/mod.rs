@@ -342,6 +342,28 @@ impl PlannerConfig {
         }
     }
 
+    /// Sets the side of the grid VIN and SymVIN plan on (their weights do not depend on it).
+    ///
+    /// # Errors
+    /// [`Error::Setting`] for a side of 0, or for the graph planners, which have no grid.
+    pub fn set_grid_size(&mut self, m: usize) -> Result<()> {
+        if m == 0 {
+            return Err(Error::setting("grid", "a side of at least 1 cell", 0));
+        }
+        match self {
+            Self::Vin(c) => c.grid_size = m,
+            Self::SymVin(c) => c.grid_size = m,
+            other => {
+                return Err(Error::setting(
+                    "grid",
+                    "vin or sym-vin, the planners on a grid",
+                    other.name(),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Sets Sym-MP-VIN's policy layer (equivariant or plain).
     ///
     /// # Errors
@@ -443,6 +465,43 @@ impl BatchNormed for Planner {
 }
 
 impl Planner {
+    /// Carries a trained planner, and its `config`, to `k` value-iteration steps and (VIN and
+    /// SymVIN) a grid of side `grid`, for scoring it beyond the sizes it was trained on; the
+    /// weights are unchanged. A batch norm that keeps statistics per value-iteration step
+    /// uses its last step's for the steps beyond those it was trained with.
+    ///
+    /// # Errors
+    /// As [`PlannerConfig::set_grid_size`]; `k = 0` is refused.
+    pub fn retarget(
+        &mut self,
+        config: &mut PlannerConfig,
+        k: Option<usize>,
+        grid: Option<usize>,
+    ) -> Result<()> {
+        if let Some(m) = grid {
+            config.set_grid_size(m)?;
+            match self {
+                Self::Vin(p) => p.set_grid_size(m),
+                Self::SymVin(p) => p.set_grid_size(m),
+                _ => {}
+            }
+        }
+        if let Some(k) = k {
+            if k == 0 {
+                return Err(Error::setting("k", "at least one value-iteration step", 0));
+            }
+            config.set_k(k);
+            match self {
+                Self::MpVin(p) => p.set_k(k),
+                Self::GnnVin(p) => p.set_k(k),
+                Self::Vin(p) => p.set_k(k),
+                Self::SymMpVin(p) => p.set_k(k),
+                Self::SymVin(p) => p.set_k(k),
+            }
+        }
+        Ok(())
+    }
+
     /// Plans on a batch (of prepared samples: [`PlannerConfig::prepare`]).
     ///
     /// # Shapes

@@ -109,3 +109,10 @@ impl MpVin {
         })
     }
 }
+
+impl MpVin {
+    /// Sets the value-iteration steps K of the trained planner.
+    pub(crate) fn set_k(&mut self, k: usize) {
+        self.k = k;
+    }
+}

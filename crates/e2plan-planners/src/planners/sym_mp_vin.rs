@@ -336,3 +336,10 @@ impl DenseSymMpVin {
         plan_pooled(layers, &self.policy, self.k, self.group_order, batch, false)
     }
 }
+
+impl SymMpVin {
+    /// Sets the value-iteration steps K of the trained planner.
+    pub(crate) fn set_k(&mut self, k: usize) {
+        self.k = k;
+    }
+}

@@ -135,3 +135,14 @@ impl SymVin {
         per_node(out)
     }
 }
+
+impl SymVin {
+    /// Sets the value-iteration steps K of the trained planner.
+    pub(crate) fn set_k(&mut self, k: usize) {
+        self.k = k;
+    }
+    /// Sets the side of the grid the trained planner plans on.
+    pub(crate) fn set_grid_size(&mut self, m: usize) {
+        self.grid_size = m;
+    }
+}

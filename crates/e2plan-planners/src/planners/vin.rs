@@ -122,3 +122,14 @@ pub(crate) fn per_node(out: PlannerOutput<4>) -> PlannerOutput {
         actions: node(out.actions),
     }
 }
+
+impl Vin {
+    /// Sets the value-iteration steps K of the trained planner.
+    pub(crate) fn set_k(&mut self, k: usize) {
+        self.k = k;
+    }
+    /// Sets the side of the grid the trained planner plans on.
+    pub(crate) fn set_grid_size(&mut self, m: usize) {
+        self.grid_size = m;
+    }
+}

@@ -1,0 +1,715 @@
+//! `e2plan repro`: the paper's experiments, one command each (`docs/reproduce.md`). The
+//! harness crate (`e2plan-repro`) says what an experiment asks for; this command does it:
+//! generates the datasets, trains the runs in child processes (`e2plan repro-job`, one
+//! thread each, `--jobs` at once), scores them, and writes `results.csv`, `results.md` and
+//! the pictures from whatever the output directory holds.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use e2plan_planners::{Backend, Run, RunConfig, score};
+use e2plan_repro::experiment::WorldConfig;
+use e2plan_repro::plan::EVAL_SEED;
+use e2plan_repro::results::{self, EvalFile, Report};
+use e2plan_repro::{
+    Budget, DatasetJob, Experiment, PaperNumbers, Plan, Provenance, RunJob, RunSummary,
+};
+use e2plan_worlds::atomic::write_atomically;
+use e2plan_worlds::metric::{Budget as MoveBudget, evaluate};
+use e2plan_worlds::{ActionField, Dataset, EvalReport, WorldKind, generate};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use super::train::{TrainArgs, fits_one_step, new_config, train};
+use crate::charts::{draw_bars, draw_lines, draw_method_curves};
+use crate::plot::write_picture;
+use crate::{CliError, CliResult};
+
+/// `e2plan repro`.
+#[derive(Args)]
+pub struct ReproArgs {
+    /// Experiments: built-in names (see --list), `all`, or experiment files (`.toml`).
+    #[arg(required_unless_present = "list")]
+    pub experiments: Vec<String>,
+    /// smoke (a test of the pipeline), cpu (the committed results' budget) or paper.
+    #[arg(long, value_enum, default_value_t = Budget::Cpu)]
+    pub budget: Budget,
+    /// Seeds per cell (default: the budget's).
+    #[arg(long)]
+    pub seeds: Option<usize>,
+    /// Runs trained at once, one thread each.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// The output directory: datasets, runs, results.csv, results.md, pictures.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
+    /// Write the tables and pictures from what the output directory holds; train nothing.
+    #[arg(long)]
+    pub report_only: bool,
+    /// Also write the tables to this markdown file, the pictures linked relative to it
+    /// (e.g. docs/results.md).
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+    /// List the built-in experiments and exit.
+    #[arg(long)]
+    pub list: bool,
+}
+
+/// What a child process trains and scores: one run of the plan, with absolute paths.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct JobSpec {
+    /// The run directory.
+    pub dir: PathBuf,
+    /// The dataset trained on.
+    pub data: PathBuf,
+    /// `e2plan train` flags.
+    pub model: e2plan_planners::Model,
+    /// `--variant`.
+    pub variant: Option<e2plan_planners::Variant>,
+    /// `--group`.
+    pub group: Option<e2plan_symmetry::Group>,
+    /// `--aggregation`.
+    pub aggregation: Option<e2plan_planners::Aggregation>,
+    /// `--policy`.
+    pub policy: Option<e2plan_planners::PolicyKind>,
+    /// `--preset`.
+    pub preset: e2plan_planners::Preset,
+    /// `--epochs`.
+    pub epochs: usize,
+    /// `--k`.
+    pub k: Option<usize>,
+    /// `--seed`.
+    pub seed: u64,
+    /// The evaluations of the best checkpoint.
+    pub evals: Vec<EvalSpec>,
+}
+
+/// One evaluation of a job.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalSpec {
+    /// The report's file name in the run directory.
+    pub file_name: String,
+    /// The dataset whose test split is scored.
+    pub data: PathBuf,
+    /// Value-iteration steps K (`None`: the run's).
+    pub k: Option<usize>,
+    /// The grid side VIN and SymVIN plan on for this dataset.
+    pub grid_side: usize,
+}
+
+impl JobSpec {
+    fn new(out: &Path, job: &RunJob) -> Self {
+        let m = &job.method;
+        Self {
+            dir: out.join(&job.dir),
+            data: out.join(&job.data),
+            model: m.model,
+            variant: m.variant,
+            group: m.group,
+            aggregation: m.aggregation,
+            policy: m.policy,
+            preset: job.preset,
+            epochs: job.epochs,
+            k: job.k,
+            seed: job.seed,
+            evals: job
+                .evals
+                .iter()
+                .map(|e| EvalSpec {
+                    file_name: e.file_name.clone(),
+                    data: out.join(&e.data),
+                    k: e.k,
+                    grid_side: e.generation.grid_side(),
+                })
+                .collect(),
+        }
+    }
+
+    /// The `e2plan train` arguments of a new run.
+    fn train_args(&self) -> TrainArgs {
+        let mut a = TrainArgs::new(self.model, self.data.clone(), self.dir.clone());
+        a.variant = self.variant;
+        a.group = self.group;
+        a.aggregation = self.aggregation;
+        a.policy = self.policy;
+        a.preset = self.preset;
+        a.epochs = Some(self.epochs);
+        a.k = self.k;
+        a.seed = self.seed;
+        a
+    }
+}
+
+/// `e2plan repro`.
+pub fn run(args: &ReproArgs) -> CliResult {
+    if args.list {
+        for name in Experiment::built_in_names() {
+            let e = Experiment::load(name)?;
+            say!("{name:<28} {}", e.title);
+        }
+        return Ok(());
+    }
+    if args.jobs == 0 || args.seeds == Some(0) {
+        return Err(CliError(format!(
+            "--jobs, --seeds: expected at least 1, found {} and {}",
+            args.jobs,
+            args.seeds.unwrap_or(1)
+        )));
+    }
+    let mut names = Vec::new();
+    for n in &args.experiments {
+        if n == "all" {
+            names.extend(Experiment::built_in_names().into_iter().map(String::from));
+        } else {
+            names.push(n.clone());
+        }
+    }
+    let experiments = names
+        .iter()
+        .map(|n| Experiment::load(n))
+        .collect::<Result<Vec<_>, _>>()?;
+    let paper = PaperNumbers::built_in()?;
+    let plan = Plan::new(&experiments, args.budget, args.seeds);
+    let out = &args.out;
+    std::fs::create_dir_all(out).map_err(|e| {
+        CliError(format!(
+            "{}: cannot create the directory: {e}",
+            out.display()
+        ))
+    })?;
+    let mut failed = Vec::new();
+    if !args.report_only {
+        let datasets = prepare_datasets(out, &plan)?;
+        let pending = pending_runs(out, &plan, &datasets)?;
+        drop(datasets);
+        failed = execute(&pending, args.jobs)?;
+    }
+    let done = report(args, &experiments, &plan, &paper)?;
+    say!(
+        "{done} of {} cells scored → {}",
+        plan.cells.len(),
+        out.join("results.md").display()
+    );
+    if failed.is_empty() {
+        Ok(())
+    } else {
+        Err(CliError(format!(
+            "{} run(s) failed (their job.log says why; run the same command again to resume): {}",
+            failed.len(),
+            failed.join(", ")
+        )))
+    }
+}
+
+/// Generates the datasets the plan needs (or checks those already there) and writes their
+/// expert ceilings; returns them, by file.
+fn prepare_datasets(out: &Path, plan: &Plan) -> CliResult<BTreeMap<PathBuf, Dataset>> {
+    let mut all = BTreeMap::new();
+    for job in &plan.datasets {
+        let path = out.join(&job.file);
+        let data = if path.exists() {
+            let d = Dataset::read(&path)?;
+            check_dataset(&path, &d, job)?;
+            d
+        } else {
+            say!("generating {}", job.file.display());
+            let g = &job.generation;
+            let d = match &g.world {
+                WorldConfig::Grid(c) => generate::grid_world(c, g.sizes, g.seed, &|_| {})?,
+                WorldConfig::Graph(c) => generate::graph_world(c, g.sizes, g.seed, &|_| {})?,
+            };
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| {
+                    CliError(format!(
+                        "{}: cannot create the directory: {e}",
+                        dir.display()
+                    ))
+                })?;
+            }
+            d.write(&path)?;
+            d
+        };
+        write_ceiling(out, job, &data)?;
+        all.insert(job.file.clone(), data);
+    }
+    Ok(all)
+}
+
+/// Refuses a dataset file that is not what the experiment would generate.
+fn check_dataset(path: &Path, d: &Dataset, job: &DatasetJob) -> CliResult {
+    let g = &job.generation;
+    let generator_matches = match (&g.world, &d.meta.generator) {
+        (WorldConfig::Grid(c), e2plan_worlds::dataset::Generator::GridWorld(f)) => c == f,
+        (WorldConfig::Graph(c), e2plan_worlds::dataset::Generator::GraphWorld(f)) => c == f,
+        _ => false,
+    };
+    if !generator_matches || d.meta.seed != Some(g.seed) || d.meta.splits != g.sizes {
+        return Err(CliError(format!(
+            "{}: expected the dataset its name describes (generator, seed {}, {}/{}/{} graphs), found other metadata; remove the file to regenerate it",
+            path.display(),
+            g.seed,
+            g.sizes.train,
+            g.sizes.val,
+            g.sizes.test
+        )));
+    }
+    Ok(())
+}
+
+/// `ceilings/<stem>.json`: the rollout of the expert's own labels on the test split.
+fn write_ceiling(out: &Path, job: &DatasetJob, data: &Dataset) -> CliResult {
+    let path = results::ceiling_path(out, &job.generation);
+    if path.exists() || data.test.is_empty() {
+        return Ok(());
+    }
+    let fields: Vec<ActionField> = data
+        .test
+        .iter()
+        .map(match data.meta.world {
+            WorldKind::GridWorld => ActionField::expert_discrete,
+            WorldKind::GraphWorld => ActionField::expert_continuous,
+        })
+        .collect();
+    let report = evaluate(&data.test, &fields, EVAL_SEED, MoveBudget::TwiceNodes)?;
+    write_json(&path, &report)
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> CliResult {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            CliError(format!(
+                "{}: cannot create the directory: {e}",
+                dir.display()
+            ))
+        })?;
+    }
+    let text = serde_json::to_string_pretty(value)?;
+    write_atomically(path, |w| std::io::Write::write_all(w, text.as_bytes()))?;
+    Ok(())
+}
+
+/// A run left to do, with the relative cost of training it.
+struct Pending {
+    spec: JobSpec,
+    name: String,
+    weight: f64,
+    epochs: usize,
+}
+
+/// The runs of the plan that are not finished, each checked against what it would be if
+/// started now (a directory trained with other settings is refused, not reused), in the
+/// order they are started.
+fn pending_runs(
+    out: &Path,
+    plan: &Plan,
+    datasets: &BTreeMap<PathBuf, Dataset>,
+) -> CliResult<Vec<Pending>> {
+    let mut pending = Vec::new();
+    for job in &plan.runs {
+        let spec = JobSpec::new(out, job);
+        let data = &datasets[&job.data];
+        let expected = new_config(&spec.train_args(), data, &spec.data)?;
+        let summary = RunSummary::read(&spec.dir, job)?;
+        if spec.dir.join("config.json").exists() {
+            let found = Run::open(&spec.dir)?.config;
+            check_config(&spec.dir, &expected, &found)?;
+        }
+        if summary.done(job) {
+            continue;
+        }
+        fits_one_step(&expected, data)?;
+        let batch = expected.optimizer.batch_size.max(1) as u64;
+        let (nodes, edges) = data
+            .train
+            .first()
+            .map_or((1, 1), |s| (s.graph().num_nodes(), s.graph().num_edges()));
+        let step = expected
+            .planner
+            .step_bytes(batch, nodes as u64 * batch, edges as u64 * batch)
+            as f64;
+        let steps = (data.train.len() as f64 / batch as f64).ceil() * job.epochs as f64;
+        pending.push(Pending {
+            name: job.dir.display().to_string(),
+            weight: step * steps.max(1.0),
+            epochs: job.epochs,
+            spec,
+        });
+    }
+    // Seed by seed, the cheapest first: an interrupted grid leaves whole rows of one seed and
+    // every cheap cell scored, not many seeds of a few expensive cells.
+    pending.sort_by(|a, b| {
+        (a.spec.seed, a.weight)
+            .partial_cmp(&(b.spec.seed, b.weight))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    Ok(pending)
+}
+
+/// Refuses a run directory whose settings differ from the plan's, naming the first field.
+fn check_config(dir: &Path, expected: &RunConfig, found: &RunConfig) -> CliResult {
+    let key = |c: &RunConfig| {
+        serde_json::json!({
+            "preset": c.preset,
+            "planner": c.planner,
+            "optimizer": c.optimizer,
+            "epochs": c.epochs,
+            "seed": c.seed,
+            "data_fingerprint": c.data_fingerprint,
+            "precise_bn": c.precise_bn,
+        })
+    };
+    let (e, f) = (key(expected), key(found));
+    if e == f {
+        return Ok(());
+    }
+    let field = e
+        .as_object()
+        .and_then(|o| o.iter().find(|(k, v)| f.get(k.as_str()) != Some(v)))
+        .map_or("settings", |(k, _)| k.as_str());
+    Err(CliError(format!(
+        "{}: expected a run of the experiment's settings, found one whose `{field}` in config.json differs (remove the directory, or use another --out)",
+        dir.display()
+    )))
+}
+
+/// A child process at work on a run.
+struct Running {
+    child: Child,
+    index: usize,
+    started: Instant,
+}
+
+/// Trains and scores the pending runs, `jobs` at once, with one progress display; returns the
+/// runs that failed.
+fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
+    if pending.is_empty() {
+        return Ok(Vec::new());
+    }
+    let exe = std::env::current_exe()
+        .map_err(|e| CliError(format!("cannot find this program to start runs: {e}")))?;
+    let total: f64 = pending.iter().map(|p| p.weight).sum();
+    let bar = ProgressBar::new(1000);
+    bar.set_style(
+        ProgressStyle::with_template("[{bar:30}] {msg}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let mut next = 0;
+    let mut running: Vec<Running> = Vec::new();
+    let mut finished_weight = 0.0;
+    let mut done = 0;
+    let mut failed = Vec::new();
+    loop {
+        while running.len() < jobs && next < pending.len() {
+            let p = &pending[next];
+            running.push(Running {
+                child: spawn(&exe, &p.spec)?,
+                index: next,
+                started: Instant::now(),
+            });
+            bar.suspend(|| say!("started {}", p.name));
+            next += 1;
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(250));
+        let mut still = Vec::new();
+        for mut r in running {
+            match r.child.try_wait() {
+                Ok(None) => still.push(r),
+                Ok(Some(status)) => {
+                    let p = &pending[r.index];
+                    finished_weight += p.weight;
+                    let secs = r.started.elapsed().as_secs_f64();
+                    if status.success() {
+                        done += 1;
+                        bar.suspend(|| {
+                            say!(
+                                "done    {} ({} of {}, {secs:.0} s){}",
+                                p.name,
+                                done,
+                                pending.len(),
+                                test_line(&p.spec.dir)
+                            )
+                        });
+                    } else {
+                        bar.suspend(|| {
+                            say!(
+                                "FAILED  {} ({status}): {}",
+                                p.name,
+                                last_line(&p.spec.dir.join("job.log"))
+                            )
+                        });
+                        failed.push(p.name.clone());
+                    }
+                }
+                Err(e) => {
+                    return Err(CliError(format!(
+                        "{}: cannot watch the run's process: {e}",
+                        pending[r.index].name
+                    )));
+                }
+            }
+        }
+        running = still;
+        let partial: f64 = running
+            .iter()
+            .map(|r| {
+                let p = &pending[r.index];
+                p.weight * epochs_done(&p.spec.dir) as f64 / p.epochs.max(1) as f64
+            })
+            .sum();
+        let fraction = ((finished_weight + partial) / total).clamp(0.0, 1.0);
+        let elapsed = started.elapsed().as_secs_f64();
+        let left = if fraction > 0.0 {
+            format!(
+                ", about {} left",
+                duration(elapsed * (1.0 - fraction) / fraction)
+            )
+        } else {
+            String::new()
+        };
+        bar.set_position((fraction * 1000.0) as u64);
+        bar.set_message(format!(
+            "runs {done} done, {} running, {} left; {} elapsed{left}",
+            running.len(),
+            pending.len() - next,
+            duration(elapsed)
+        ));
+    }
+    bar.finish_and_clear();
+    Ok(failed)
+}
+
+/// Starts `e2plan repro-job` on a run: one thread, its output appended to `job.log`.
+fn spawn(exe: &Path, spec: &JobSpec) -> CliResult<Child> {
+    std::fs::create_dir_all(&spec.dir).map_err(|e| {
+        CliError(format!(
+            "{}: cannot create the run directory: {e}",
+            spec.dir.display()
+        ))
+    })?;
+    let spec_path = spec.dir.join("job.json");
+    write_json(&spec_path, spec)?;
+    let log_path = spec.dir.join("job.log");
+    let log = File::options()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(|e| CliError(format!("{}: cannot open the log: {e}", log_path.display())))?;
+    let err = log
+        .try_clone()
+        .map_err(|e| CliError(format!("{}: {e}", log_path.display())))?;
+    let mut command = Command::new(exe);
+    command
+        .arg("repro-job")
+        .arg(&spec_path)
+        .env("RAYON_NUM_THREADS", "1")
+        .stdin(Stdio::null())
+        .stdout(log)
+        .stderr(err);
+    // The tests' hook: stop each run at its N-th file replacement (docs/reproduce.md).
+    if let Ok(n) = std::env::var("E2PLAN_REPRO_ABORT_AT_RENAME") {
+        command.env("E2PLAN_ABORT_AT_RENAME", n);
+    }
+    command
+        .spawn()
+        .map_err(|e| CliError(format!("{}: cannot start the run: {e}", exe.display())))
+}
+
+fn epochs_done(dir: &Path) -> usize {
+    Run::open(dir)
+        .ok()
+        .and_then(|r| r.state().ok().flatten())
+        .map_or(0, |s| s.epochs_done)
+}
+
+fn test_line(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("test.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<EvalReport>(&t).ok())
+        .map(|r| format!(": test success {:.2} %", 100.0 * r.success_rate))
+        .unwrap_or_default()
+}
+
+fn last_line(path: &Path) -> String {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .map(str::to_owned)
+        })
+        .unwrap_or_else(|| format!("no output in {}", path.display()))
+}
+
+fn duration(seconds: f64) -> String {
+    let s = seconds.max(0.0) as u64;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min {} s", s / 60, s % 60),
+        _ => format!("{} h {} min", s / 3600, (s % 3600) / 60),
+    }
+}
+
+/// Writes `results.csv`, `results.md` (and `--markdown`) and the pictures; returns the number
+/// of cells with a result.
+fn report(
+    args: &ReproArgs,
+    experiments: &[Experiment],
+    plan: &Plan,
+    paper: &PaperNumbers,
+) -> CliResult<usize> {
+    let out = &args.out;
+    let (rows, _missing) = results::collect(plan, out)?;
+    write_text(&out.join("results.csv"), &results::csv(&rows)?)?;
+    let out_name = args.out.display().to_string();
+    let ceilings = results::ceilings(plan, out)?;
+    let mut targets = vec![(out.join("results.md"), String::new())];
+    if let Some(md) = &args.markdown {
+        let from = md.parent().unwrap_or(Path::new(""));
+        let prefix = pathdiff::diff_paths(
+            std::path::absolute(out)?,
+            std::path::absolute(if from.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                from
+            })?,
+        )
+        .map(|p| format!("{}/", p.display()))
+        .unwrap_or_default();
+        targets.push((md.clone(), prefix));
+    }
+    for (path, link_prefix) in targets {
+        let text = Report {
+            experiments,
+            plan,
+            rows: &rows,
+            paper,
+            ceilings: &ceilings,
+            link_prefix,
+            out_name: out_name.clone(),
+            seeds: args.seeds,
+        }
+        .markdown();
+        write_text(&path, &text)?;
+    }
+    let budget = args.budget;
+    for e in experiments {
+        for c in e.columns_of(budget) {
+            let curves = results::curves(plan, out, &e.name, &c.name);
+            if curves.iter().all(|c| c.points.is_empty()) {
+                continue;
+            }
+            let title = format!("{}: {} ({budget} budget)", e.name, c.name);
+            let path = out.join(results::curves_picture(&e.name, budget, &c.name));
+            make_parent(&path)?;
+            write_picture(&path, |tmp| draw_method_curves(&curves, &title, tmp))?;
+        }
+        if let Some(kind) = e.plot {
+            let summary = results::column_summary(e, budget, &rows);
+            if summary.is_empty() {
+                continue;
+            }
+            let path = out.join(results::summary_picture(&e.name, budget));
+            make_parent(&path)?;
+            let x_label = e.x_label.as_deref().unwrap_or("");
+            let title = format!("{} ({budget} budget)", e.name);
+            write_picture(&path, |tmp| match kind {
+                e2plan_repro::experiment::SummaryPlot::Bars => {
+                    draw_bars(&summary, x_label, &title, tmp)
+                }
+                e2plan_repro::experiment::SummaryPlot::Lines => {
+                    draw_lines(&summary, x_label, &title, tmp)
+                }
+            })?;
+        }
+    }
+    Ok(rows.len())
+}
+
+fn make_parent(path: &Path) -> CliResult {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            CliError(format!(
+                "{}: cannot create the directory: {e}",
+                dir.display()
+            ))
+        })?;
+    }
+    Ok(())
+}
+
+fn write_text(path: &Path, text: &str) -> CliResult {
+    make_parent(path)?;
+    write_atomically(path, |w| std::io::Write::write_all(w, text.as_bytes()))?;
+    Ok(())
+}
+
+/// `e2plan repro-job JOB`: trains (or resumes) one run of a plan and scores it; the parent
+/// `e2plan repro` starts it.
+pub fn run_job(spec_path: &Path) -> CliResult {
+    let text = std::fs::read_to_string(spec_path)
+        .map_err(|e| CliError(format!("{}: cannot read the job: {e}", spec_path.display())))?;
+    let spec: JobSpec = serde_json::from_str(&text).map_err(|e| {
+        CliError(format!(
+            "{}: expected a job of e2plan repro: {e}",
+            spec_path.display()
+        ))
+    })?;
+    let dir = &spec.dir;
+    let configured = dir.join("config.json").exists();
+    let from_epoch = if configured { epochs_done(dir) } else { 0 };
+    let provenance = Provenance::start(dir, from_epoch)?;
+    if !dir.join("test.json").exists() {
+        let mut args = spec.train_args();
+        if configured {
+            args.out = None;
+            args.resume = Some(dir.clone());
+        }
+        train(&args)?;
+    }
+    let run = Run::open(dir)?;
+    let device = Backend::Cpu.device()?;
+    let epoch = run.state()?.map_or(0, |s| s.best_epoch);
+    for eval in &spec.evals {
+        let path = dir.join(&eval.file_name);
+        if path.exists() {
+            continue;
+        }
+        let mut config = run.config.planner.clone();
+        let mut model = run.best_model(&device)?;
+        let grid = config.grid().map(|_| eval.grid_side);
+        model.retarget(&mut config, eval.k, grid)?;
+        let data = Dataset::read(&eval.data)?;
+        let report = score(&config, &model, &data.test, EVAL_SEED, &device)?;
+        say!(
+            "{}: test success {:.2} % (all starts {:.2} %), SPL {:.3}, K = {}",
+            eval.file_name,
+            100.0 * report.success_rate,
+            100.0 * report.success_rate_all_starts,
+            report.spl,
+            config.k()
+        );
+        write_json(
+            &path,
+            &EvalFile {
+                data: eval.data.clone(),
+                split: "test".into(),
+                rollout_seed: EVAL_SEED,
+                k: config.k(),
+                epoch,
+                report,
+            },
+        )?;
+    }
+    provenance.finish(dir)?;
+    Ok(())
+}

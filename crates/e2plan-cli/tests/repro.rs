@@ -1,0 +1,203 @@
+//! `e2plan repro` end to end at the smoke budget (`docs/reproduce.md`): the table and its
+//! files, a second invocation that redoes nothing, runs killed mid-training that resume to the
+//! same numbers, and the refusals of experiments and run directories that do not fit.
+
+mod common;
+
+use std::path::Path;
+
+use common::{e2plan, e2plan_with_env, fails, ok};
+
+const SMOKE: [&str; 4] = ["repro", "table1-graph128", "--budget", "smoke"];
+
+fn repro(out: &str, dir: &Path) -> String {
+    let mut args = SMOKE.to_vec();
+    args.extend(["--out", out]);
+    ok(&args, dir)
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The figures of `results.csv` that do not depend on when and how fast a run was made.
+fn figures(out: &Path) -> Vec<Vec<String>> {
+    let text = read(&out.join("results.csv"));
+    let mut rows = csv_rows(&text);
+    let header = rows.remove(0);
+    let keep: Vec<usize> = header
+        .iter()
+        .enumerate()
+        .filter(|(_, h)| !matches!(h.as_str(), "wall_seconds" | "finished"))
+        .map(|(i, _)| i)
+        .collect();
+    rows.iter()
+        .map(|r| keep.iter().map(|&i| r[i].clone()).collect())
+        .collect()
+}
+
+/// A csv reader for the harness's own file (quoted fields may hold commas).
+fn csv_rows(text: &str) -> Vec<Vec<String>> {
+    text.lines()
+        .map(|line| {
+            let (mut fields, mut field, mut quoted) = (Vec::new(), String::new(), false);
+            for c in line.chars() {
+                match c {
+                    '"' => quoted = !quoted,
+                    ',' if !quoted => fields.push(std::mem::take(&mut field)),
+                    _ => field.push(c),
+                }
+            }
+            fields.push(field);
+            fields
+        })
+        .collect()
+}
+
+#[test]
+fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+
+    // The whole pipeline: a dataset, two runs, their evaluations, the table and pictures.
+    let first = repro("a", d);
+    assert!(
+        first.contains("generating data/graph-world-128-k10-s15-symmetric-seed0-64-16-16.npz"),
+        "{first}"
+    );
+    assert!(first.contains("2 of 2 cells scored"), "{first}");
+    let rows = figures(&d.join("a"));
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert_eq!(rows[0][1], "VIN");
+    assert_eq!(rows[1][1], "MP-VIN R²");
+    let md = read(&d.join("a/results.md"));
+    for needle in [
+        "## Table I, Graph World 128 nodes (symmetric obstacle rule)",
+        "`e2plan repro table1-graph128 --budget smoke --out a`",
+        "| MP-VIN R² | ",
+        "70.24 ± 2.69",
+        "| *the expert's own labels (ceiling)* | 100.00 |",
+        "**Budget smoke:** the cpu preset, 2 epochs (4 steps), 64/16/16",
+    ] {
+        assert!(md.contains(needle), "`{needle}` missing from:\n{md}");
+    }
+    let picture = d.join("a/pictures/table1-graph128-smoke-graph-world-128-curves.png");
+    assert_eq!(&std::fs::read(picture).unwrap()[1..4], b"PNG");
+    let run = d.join("a/runs/graph-world-128-k10-s15-symmetric-seed0-64-16-16/mp-vin-r2-cpu-e2-s0");
+    let provenance: serde_json::Value =
+        serde_json::from_str(&read(&run.join("repro.json"))).unwrap();
+    assert_eq!(provenance["attempts"].as_array().unwrap().len(), 1);
+    assert!(provenance["attempts"][0]["finished"].is_string());
+
+    // Nothing is redone: no run starts, and the table is the same to the byte.
+    let csv = read(&d.join("a/results.csv"));
+    let again = repro("a", d);
+    assert!(
+        !again.contains("started") && !again.contains("generating"),
+        "{again}"
+    );
+    assert_eq!(read(&d.join("a/results.csv")), csv);
+
+    // Both runs killed during their second epoch (their 10th file replacement) ...
+    let mut args = SMOKE.to_vec();
+    args.extend(["--out", "b"]);
+    let killed = e2plan_with_env(&args, d, &[("E2PLAN_REPRO_ABORT_AT_RENAME", "10")]);
+    assert!(!killed.status.success());
+    let err = String::from_utf8_lossy(&killed.stderr);
+    assert!(
+        err.contains("2 run(s) failed") && err.contains("run the same command again"),
+        "{err}"
+    );
+    assert!(String::from_utf8_lossy(&killed.stdout).contains("FAILED"));
+    // ... resume from their first epoch to the numbers of the uninterrupted runs.
+    let resumed = repro("b", d);
+    assert!(resumed.contains("2 of 2 cells scored"), "{resumed}");
+    assert_eq!(figures(&d.join("b")), rows);
+    let run_b =
+        d.join("b/runs/graph-world-128-k10-s15-symmetric-seed0-64-16-16/mp-vin-r2-cpu-e2-s0");
+    let provenance: serde_json::Value =
+        serde_json::from_str(&read(&run_b.join("repro.json"))).unwrap();
+    assert_eq!(provenance["attempts"][1]["from_epoch"], 1);
+
+    // A run directory with other settings is refused, not reused.
+    let config = run.join("config.json");
+    let changed = read(&config).replace("\"epochs\": 2", "\"epochs\": 3");
+    std::fs::write(&config, changed).unwrap();
+    let mut args = SMOKE.to_vec();
+    args.extend(["--out", "a"]);
+    fails(
+        &args,
+        d,
+        &["mp-vin-r2-cpu-e2-s0", "`epochs` in config.json differs"],
+    );
+
+    // --report-only writes the table from what is there and trains nothing.
+    let report = ok(
+        &[
+            "repro",
+            "table1-graph128",
+            "--budget",
+            "smoke",
+            "--out",
+            "b",
+            "--report-only",
+            "--markdown",
+            "docs/results.md",
+        ],
+        d,
+    );
+    assert!(
+        report.contains("2 of 2 cells scored") && !report.contains("started"),
+        "{report}"
+    );
+    let docs = read(&d.join("docs/results.md"));
+    assert!(
+        docs.contains("](../b/pictures/table1-graph128-smoke-graph-world-128-curves.png)"),
+        "{docs}"
+    );
+}
+
+#[test]
+fn experiments_that_cannot_work_are_refused_in_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    fails(
+        &["repro", "table9"],
+        d,
+        &["table9", "expected a built-in experiment", "table1-grid15"],
+    );
+    fails(
+        &["repro", "table1-graph128", "--jobs", "0"],
+        d,
+        &["--jobs", "expected at least 1"],
+    );
+    std::fs::write(
+        d.join("mine.toml"),
+        "name = \"mine\"\ntitle = \"x\"\nsection = \"y\"\ncolour = 3\n",
+    )
+    .unwrap();
+    fails(
+        &["repro", "mine.toml"],
+        d,
+        &["mine.toml", "unknown field `colour`"],
+    );
+    fails(
+        &["repro", "missing.toml"],
+        d,
+        &["missing.toml", "cannot read it"],
+    );
+    let listed = ok(&["repro", "--list"], d);
+    for name in [
+        "table1-grid15",
+        "table1-grid27",
+        "table1-graph128",
+        "table1-graph128-paper-rule",
+        "table1-graph256",
+        "ablation-group",
+        "data-efficiency",
+        "size-generalisation",
+    ] {
+        assert!(listed.contains(name), "{name} missing from:\n{listed}");
+    }
+    assert!(!e2plan(&["repro"], d).status.success());
+}
