@@ -31,6 +31,33 @@ fn generate_inspect_export_render() {
         "{text}"
     );
 
+    // A test-only dataset: its empty splits print a dash, not "-0.00%".
+    ok(
+        &[
+            "generate",
+            "graph-world",
+            "--nodes",
+            "16",
+            "--train",
+            "0",
+            "--val",
+            "0",
+            "--test",
+            "2",
+            "--out",
+            "t.npz",
+        ],
+        f.path(),
+    );
+    let text = ok(&["inspect", "t.npz"], f.path());
+    assert!(
+        !text.contains("-0.00")
+            && text
+                .lines()
+                .any(|l| l.starts_with("train") && l.contains('–')),
+        "{text}"
+    );
+
     let json = ok(
         &["export-graph", "g.npz", "--split", "test", "--index", "5"],
         f.path(),

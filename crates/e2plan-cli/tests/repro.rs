@@ -131,7 +131,13 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         &["mp-vin-r2-cpu-e2-s0", "`epochs` in config.json differs"],
     );
 
-    // --report-only writes the table from what is there and trains nothing.
+    // --report-only writes the table from what is there and trains nothing; --summary
+    // replaces the README's table between its markers and nothing else.
+    std::fs::write(
+        d.join("README.md"),
+        "# x\n\n<!-- e2plan repro summary: begin -->\nold\n<!-- e2plan repro summary: end -->\n\ntail\n",
+    )
+    .unwrap();
     let report = ok(
         &[
             "repro",
@@ -143,8 +149,20 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
             "--report-only",
             "--markdown",
             "docs/results.md",
+            "--summary",
+            "README.md",
         ],
         d,
+    );
+    let readme = read(&d.join("README.md"));
+    assert!(
+        readme.starts_with("# x\n\n<!-- e2plan repro summary: begin -->\n| method | Graph World 128 | paper |")
+            && readme.contains("| MP-VIN R² | ")
+            && readme.contains("70.24 ± 2.69")
+            && readme.contains("`e2plan repro table1-graph128 --budget smoke --out b --report-only --markdown docs/results.md --summary README.md`")
+            && readme.ends_with("<!-- e2plan repro summary: end -->\n\ntail\n")
+            && !readme.contains("old"),
+        "{readme}"
     );
     assert!(
         report.contains("2 of 2 cells scored") && !report.contains("started"),
@@ -185,6 +203,24 @@ fn experiments_that_cannot_work_are_refused_in_one_line() {
         &["repro", "missing.toml"],
         d,
         &["missing.toml", "cannot read it"],
+    );
+    std::fs::write(d.join("notes.md"), "no markers here\n").unwrap();
+    fails(
+        &[
+            "repro",
+            "table1-graph128",
+            "--budget",
+            "smoke",
+            "--report-only",
+            "--summary",
+            "notes.md",
+        ],
+        d,
+        &["notes.md", "expected the lines", "found neither"],
+    );
+    assert_eq!(
+        std::fs::read_to_string(d.join("notes.md")).unwrap(),
+        "no markers here\n"
     );
     let listed = ok(&["repro", "--list"], d);
     for name in [

@@ -569,6 +569,118 @@ impl Report<'_> {
     }
 }
 
+/// The markers between which [`Report::summary`] replaces a file's text (`--summary`).
+pub const SUMMARY_BEGIN: &str = "<!-- e2plan repro summary: begin -->";
+/// See [`SUMMARY_BEGIN`].
+pub const SUMMARY_END: &str = "<!-- e2plan repro summary: end -->";
+
+impl Report<'_> {
+    /// One table over every experiment's columns: a row per method, the test success of
+    /// each column with rows, and the paper's number beside it where the paper has one
+    /// (the README's summary).
+    pub fn summary(&self, command: &str) -> String {
+        let Some(budget) = self.plan.budget else {
+            return String::new();
+        };
+        let mut columns: Vec<(&Experiment, &ColumnSpec)> = Vec::new();
+        for e in self.experiments {
+            for c in e.columns_of(budget) {
+                if self
+                    .rows
+                    .iter()
+                    .any(|r| r.experiment == e.name && r.column == c.name)
+                {
+                    columns.push((e, c));
+                }
+            }
+        }
+        let mut methods: Vec<&str> = Vec::new();
+        for (e, c) in &columns {
+            for m in e.methods_of(c, budget) {
+                if !methods.contains(&m.name.as_str()) {
+                    methods.push(&m.name);
+                }
+            }
+        }
+        let paper_of = |c: &ColumnSpec| c.paper.as_deref().and_then(|k| self.paper.column(k));
+        let mut md = String::new();
+        let _ = write!(md, "| method |");
+        for (_, c) in &columns {
+            let _ = write!(md, " {} |", c.name);
+            if paper_of(c).is_some() {
+                let _ = write!(md, " paper |");
+            }
+        }
+        let _ = writeln!(md);
+        let _ = write!(md, "|---|");
+        for (_, c) in &columns {
+            let _ = write!(
+                md,
+                "{}",
+                if paper_of(c).is_some() {
+                    "---|---|"
+                } else {
+                    "---|"
+                }
+            );
+        }
+        let _ = writeln!(md);
+        for m in methods {
+            let _ = write!(md, "| {m} |");
+            for (e, c) in &columns {
+                let planned = self.seeds.unwrap_or(e.budgets.get(budget).seeds);
+                let cell = if e.methods_of(c, budget).any(|x| x.name == m) {
+                    summary(
+                        &cell_rows(self.rows, &e.name, m, &c.name),
+                        planned,
+                        |r| r.success,
+                        2,
+                    )
+                } else {
+                    String::new()
+                };
+                let _ = write!(md, " {cell} |");
+                if let Some(p) = paper_of(c) {
+                    let _ = write!(md, " {} |", p.cell(m).unwrap_or_else(|| "–".into()));
+                }
+            }
+            let _ = writeln!(md);
+        }
+        let _ = writeln!(
+            md,
+            "\nTest success in %, mean ± std over seeds, e2plan at the **{budget} budget**; the \
+             paper's columns are at the paper's budget, not the same one. Written by `{command}`."
+        );
+        md
+    }
+}
+
+/// `text` with the part between [`SUMMARY_BEGIN`] and [`SUMMARY_END`] replaced by `block`.
+///
+/// # Errors
+/// A message when the markers are missing or out of order.
+pub fn splice_summary(text: &str, block: &str) -> std::result::Result<String, String> {
+    let begin = text.find(SUMMARY_BEGIN);
+    let end = text.find(SUMMARY_END);
+    match (begin, end) {
+        (Some(b), Some(e)) if b < e => Ok(format!(
+            "{}{SUMMARY_BEGIN}\n{}\n{}",
+            &text[..b],
+            block.trim_end(),
+            &text[e..]
+        )),
+        _ => Err(format!(
+            "expected the lines `{SUMMARY_BEGIN}` and then `{SUMMARY_END}`, found {}",
+            match (begin, end) {
+                (None, None) => "neither",
+                (None, Some(_)) => "only the second",
+                (Some(_), None) => "only the first",
+                _ => "them in the wrong order",
+            }
+        )),
+    }
+}
+
 fn seconds_span(rows: &[&ResultRow]) -> String {
     if rows.is_empty() {
         return "–".into();
@@ -729,6 +841,25 @@ pub fn column_summary(e: &Experiment, budget: Budget, rows: &[ResultRow]) -> Vec
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_summary_replaces_only_the_text_between_its_markers() {
+        let text = format!("# e2plan\n\n{SUMMARY_BEGIN}\nold table\n{SUMMARY_END}\n\nmore\n");
+        let new = splice_summary(&text, "| a |\n").unwrap();
+        assert_eq!(
+            new,
+            format!("# e2plan\n\n{SUMMARY_BEGIN}\n| a |\n{SUMMARY_END}\n\nmore\n")
+        );
+        assert_eq!(splice_summary(&new, "| a |").unwrap(), new);
+        let e = splice_summary("no markers", "x").unwrap_err();
+        assert!(e.contains("found neither"), "{e}");
+        let reversed = format!("{SUMMARY_END}\n{SUMMARY_BEGIN}");
+        assert!(
+            splice_summary(&reversed, "x")
+                .unwrap_err()
+                .contains("wrong order")
+        );
+    }
 
     #[test]
     fn slugs_are_ascii() {

@@ -120,6 +120,10 @@ pub fn run(args: &InspectArgs) -> CliResult {
         "SPL"
     );
     for s in &splits {
+        if s.graphs == 0 {
+            say!("{:<6} {:>7} {:>7}", s.split, 0, "–");
+            continue;
+        }
         let c = &s.label_ceiling;
         say!(
             "{:<6} {:>7} {:>7.1} {:>8.1} {:>6.1} {:>9.2}%   {:>21.2}% {:>10.2}% {:>7.4}",

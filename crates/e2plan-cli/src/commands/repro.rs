@@ -54,6 +54,10 @@ pub struct ReproArgs {
     /// (e.g. docs/results.md).
     #[arg(long)]
     pub markdown: Option<PathBuf>,
+    /// Also replace the summary table in this file (e.g. README.md): the text between the
+    /// lines `<!-- e2plan repro summary: begin -->` and `<!-- e2plan repro summary: end -->`.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
     /// List the built-in experiments and exit.
     #[arg(long)]
     pub list: bool,
@@ -601,6 +605,24 @@ fn report(
         .markdown();
         write_text(&path, &text)?;
     }
+    if let Some(path) = &args.summary {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| CliError(format!("{}: cannot read the file: {e}", path.display())))?;
+        let report = Report {
+            experiments,
+            plan,
+            rows: &rows,
+            paper,
+            ceilings: &ceilings,
+            link_prefix: String::new(),
+            out_name: out_name.clone(),
+            seeds: args.seeds,
+        };
+        let block = report.summary(&command_line(args));
+        let text = results::splice_summary(&text, &block)
+            .map_err(|e| CliError(format!("{}: {e}", path.display())))?;
+        write_text(path, &text)?;
+    }
     let budget = args.budget;
     for e in experiments {
         for c in e.columns_of(budget) {
@@ -633,6 +655,26 @@ fn report(
         }
     }
     Ok(rows.len())
+}
+
+/// The `e2plan repro` command that writes the tables of `args`, as the summary names it.
+fn command_line(args: &ReproArgs) -> String {
+    let mut c = format!(
+        "e2plan repro {} --budget {}",
+        args.experiments.join(" "),
+        args.budget
+    );
+    if let Some(s) = args.seeds {
+        c += &format!(" --seeds {s}");
+    }
+    c += &format!(" --out {} --report-only", args.out.display());
+    if let Some(md) = &args.markdown {
+        c += &format!(" --markdown {}", md.display());
+    }
+    if let Some(s) = &args.summary {
+        c += &format!(" --summary {}", s.display());
+    }
+    c
 }
 
 fn make_parent(path: &Path) -> CliResult {
