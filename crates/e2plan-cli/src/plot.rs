@@ -343,6 +343,113 @@ pub fn draw_curves(history: &[(f32, f64)], title: &str, path: &Path) -> Result<(
     area.present().map_err(e)
 }
 
+/// What [`draw_views`] shows: a node's camera views beside its maze or graph.
+pub struct ViewsPicture<'a> {
+    /// The graph (a grid layout's grid graph, or a graph layout's graph).
+    pub sample: &'a Sample,
+    /// The maze side and its walls (row-major).
+    pub maze: (usize, &'a [bool]),
+    /// The node whose views are shown.
+    pub node: usize,
+    /// Its views, `K × H × W × 3` u8, HWC.
+    pub views: &'a [u8],
+    /// The cameras' names (`N, W, S, E`).
+    pub order: &'a [String],
+    /// `(H, W)` of a view.
+    pub image: (usize, usize),
+}
+
+/// The maze (walls grey, the graph's edges and nodes over it when it is not a grid), the
+/// chosen node ringed in red, and its views to the right, each under its camera's name.
+pub fn draw_views(p: &ViewsPicture, path: &Path) -> Result<(), String> {
+    let (m, walls) = p.maze;
+    let cell = (640 / m).clamp(8, 48) as i32;
+    let side = cell * m as i32;
+    let scale = 6i32;
+    let (h, w) = (p.image.0 as i32, p.image.1 as i32);
+    let cols = 2;
+    let rows = p.order.len().div_ceil(cols) as i32;
+    let panel_w = cols as i32 * (w * scale + 20) + 20;
+    let panel_h = rows * (h * scale + 40) + 20;
+    let area = BitMapBackend::new(path, ((side + panel_w) as u32, side.max(panel_h) as u32))
+        .into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| e.to_string();
+    area.fill(&WHITE).map_err(e)?;
+    for r in 0..m {
+        for c in 0..m {
+            let color = if walls[r * m + c] { WALL } else { FREE };
+            let (x, y) = (c as i32 * cell, r as i32 * cell);
+            area.draw(&Rectangle::new(
+                [(x, y), (x + cell, y + cell)],
+                color.filled(),
+            ))
+            .map_err(e)?;
+        }
+    }
+    let g = p.sample.graph();
+    let grid = g.num_nodes() == m * m && g.positions()[1] == [0.0, 1.0];
+    // Grid nodes stand at cell centres; graph nodes where they are.
+    let at = |q: [f32; 2]| {
+        let off = if grid { 0.5 } else { 0.0 };
+        (
+            ((q[1] as f64 + off) * cell as f64).round() as i32,
+            ((q[0] as f64 + off) * cell as f64).round() as i32,
+        )
+    };
+    if !grid {
+        for edge in g.edges() {
+            let (a, b) = (edge[0] as usize, edge[1] as usize);
+            if a < b {
+                area.draw(&PathElement::new(
+                    vec![at(g.positions()[a]), at(g.positions()[b])],
+                    EDGE.stroke_width(1),
+                ))
+                .map_err(e)?;
+            }
+        }
+        for (i, &q) in g.positions().iter().enumerate() {
+            let color = if g.is_obstacle(i) { BLACK } else { NODE };
+            area.draw(&Circle::new(at(q), 3, color.filled()))
+                .map_err(e)?;
+        }
+    }
+    let goal = at(g.positions()[g.goal()]);
+    area.draw(&Circle::new(goal, 6, GOAL.filled())).map_err(e)?;
+    area.draw(&Circle::new(
+        at(g.positions()[p.node]),
+        9,
+        GOAL.stroke_width(3),
+    ))
+    .map_err(e)?;
+    let font = ("sans-serif", 18).into_font().color(&BLACK);
+    let view_bytes = (h * w * 3) as usize;
+    for (k, name) in p.order.iter().enumerate() {
+        let (gx, gy) = ((k % cols) as i32, (k / cols) as i32);
+        let x0 = side + 20 + gx * (w * scale + 20);
+        let y0 = 30 + gy * (h * scale + 40);
+        area.draw(&Text::new(
+            format!("{name} (view {k})"),
+            (x0, y0 - 24),
+            font.clone(),
+        ))
+        .map_err(e)?;
+        let view = &p.views[k * view_bytes..(k + 1) * view_bytes];
+        for y in 0..h {
+            for x in 0..w {
+                let o = ((y * w + x) * 3) as usize;
+                let color = RGBColor(view[o], view[o + 1], view[o + 2]);
+                let (px, py) = (x0 + x * scale, y0 + y * scale);
+                area.draw(&Rectangle::new(
+                    [(px, py), (px + scale, py + scale)],
+                    color.filled(),
+                ))
+                .map_err(e)?;
+            }
+        }
+    }
+    area.present().map_err(e)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -32,6 +32,7 @@ use crate::expert::ObstacleRule;
 use crate::graph::Graph;
 use crate::graph_world::GraphWorldConfig;
 use crate::grid::{GridAction, GridWorldConfig, Maze};
+use crate::layout::{Layout, LayoutKind, MiniworldGraphConfig};
 use crate::npz::{NpzReader, NpzWriter};
 use crate::sample::Sample;
 
@@ -68,6 +69,8 @@ pub enum Generator {
     GridWorld(GridWorldConfig),
     /// e2plan's Graph World generator.
     GraphWorld(GraphWorldConfig),
+    /// e2plan's Miniworld-Graph layout generator (graphs in mazes, `docs/visual.md`).
+    MiniworldGraph(MiniworldGraphConfig),
     /// Imported from a legacy GPPN `.npz`.
     GppnImport {
         /// The source file name.
@@ -120,6 +123,10 @@ pub struct Metadata {
     pub generator: Generator,
     /// Graphs per split.
     pub splits: SplitSizes,
+    /// For the layouts of the visual tasks: which, its identifier and the generator's
+    /// rejections (absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layout: Option<Layout>,
 }
 
 impl Metadata {
@@ -150,6 +157,17 @@ impl Metadata {
                 val: 0,
                 test: 0,
             },
+            layout: None,
+        }
+    }
+
+    /// The maze side of a graph layout (whose graphs stand in `m × m` mazes).
+    pub fn layout_maze_size(&self) -> Option<usize> {
+        match (&self.layout, &self.generator) {
+            (Some(l), Generator::MiniworldGraph(c)) if l.kind == LayoutKind::MiniworldGraph => {
+                Some(c.maze_size)
+            }
+            _ => None,
         }
     }
 }
@@ -202,6 +220,9 @@ pub struct Dataset {
     pub val: Vec<Sample>,
     /// Test samples.
     pub test: Vec<Sample>,
+    /// For a graph layout, the walls (`m × m`, row-major) of each graph's maze, per split in
+    /// [`SplitName::ALL`] order; empty otherwise.
+    pub walls: [Vec<Vec<bool>>; 3],
 }
 
 impl Dataset {
@@ -225,7 +246,19 @@ impl Dataset {
             train,
             val,
             test,
+            walls: Default::default(),
         }
+    }
+
+    /// The dataset with the mazes its graphs stand in (a graph layout), per split.
+    pub fn with_walls(mut self, walls: [Vec<Vec<bool>>; 3]) -> Self {
+        self.walls = walls;
+        self
+    }
+
+    /// The maze walls of graph `index` of a split, for a graph layout.
+    pub fn walls_of(&self, split: SplitName, index: usize) -> Option<&[bool]> {
+        self.walls[split_index(split)].get(index).map(Vec::as_slice)
     }
 
     /// The samples of one split.
@@ -270,6 +303,10 @@ impl Dataset {
                 h.update(&buf);
             }
         }
+        // Written only for graph layouts, so other datasets keep their fingerprints.
+        for walls in self.walls.iter().flatten() {
+            h.update(walls.iter().map(|&w| u8::from(w)).collect::<Vec<u8>>());
+        }
         h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
 
@@ -291,6 +328,15 @@ impl Dataset {
                     }
                     WorldKind::GraphWorld => write_graph_split(&mut npz, name.name(), samples)?,
                 }
+                if let Some(m) = self.meta.layout_maze_size() {
+                    let walls = &self.walls[split_index(name)];
+                    let flat: Vec<u8> = walls.iter().flatten().map(|&w| u8::from(w)).collect();
+                    npz.add(
+                        &format!("{}/maze", name.name()),
+                        &[walls.len(), m, m],
+                        &flat,
+                    )?;
+                }
             }
             npz.finish().map(|_| ())
         })
@@ -304,6 +350,7 @@ impl Dataset {
         let mut npz = NpzReader::open(path)?;
         let meta = read_metadata(&mut npz)?;
         let mut splits = Vec::with_capacity(3);
+        let mut walls: [Vec<Vec<bool>>; 3] = Default::default();
         for name in SplitName::ALL {
             let samples = match meta.world {
                 WorldKind::GridWorld => {
@@ -314,6 +361,30 @@ impl Dataset {
                 }
                 WorldKind::GraphWorld => read_graph_split(&mut npz, name.name())?,
             };
+            if let Some(m) = meta.layout_maze_size() {
+                let key = format!("{}/maze", name.name());
+                let mm = Some(m as u64);
+                let (flat, _) = npz.read::<u8>(&key, &[Some(samples.len() as u64), mm, mm])?;
+                let maps: Vec<Vec<bool>> = flat
+                    .chunks_exact(m * m)
+                    .map(|c| c.iter().map(|&w| w != 0).collect())
+                    .collect();
+                for (g, (s, w)) in samples.iter().zip(&maps).enumerate() {
+                    let bad = s.graph().positions().iter().enumerate().find(|&(i, p)| {
+                        let (r, c) = (p[0].floor() as usize, p[1].floor() as usize);
+                        r >= m || c >= m || w[r * m + c] != s.graph().is_obstacle(i)
+                    });
+                    if let Some((i, _)) = bad {
+                        return Err(Error::file(
+                            path,
+                            format!(
+                                "array `{key}` [{g}]: expected node {i} to be an obstacle exactly when its cell is a wall, found otherwise"
+                            ),
+                        ));
+                    }
+                }
+                walls[split_index(name)] = maps;
+            }
             splits.push(samples);
         }
         let [train, val, test]: [Vec<Sample>; 3] = splits.try_into().expect("three splits");
@@ -336,7 +407,16 @@ impl Dataset {
             train,
             val,
             test,
+            walls,
         })
+    }
+}
+
+fn split_index(s: SplitName) -> usize {
+    match s {
+        SplitName::Train => 0,
+        SplitName::Val => 1,
+        SplitName::Test => 2,
     }
 }
 

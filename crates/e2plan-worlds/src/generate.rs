@@ -1,4 +1,4 @@
-//! Seeded dataset generation for Grid World and Graph World, parallel over both cores and
+//! Seeded dataset generation for Grid World, Graph World and the visual layouts, parallel over both cores and
 //! deterministic: every candidate draws from its own stream `(seed, world, split, index)`, so
 //! the thread count never changes the result.
 //!
@@ -16,6 +16,9 @@ use crate::error::{Error, Result};
 use crate::expert::{ObstacleRule, solve, solve_labelled};
 use crate::graph_world::{GraphWorldConfig, generate_graph};
 use crate::grid::{GridWorldConfig, generate_maze};
+use crate::layout::{
+    Layout, LayoutKind, MiniworldGraphConfig, layout_id, miniworld_graph_candidate,
+};
 use crate::sample::Sample;
 use crate::seed::{Purpose, stream};
 
@@ -178,4 +181,86 @@ pub fn graph_world(
         Generator::GraphWorld(config.clone()),
     );
     Ok(Dataset::new(meta, train, val, test))
+}
+
+/// Generates a Miniworld grid layout: the Grid World dataset of `config`, marked as a layout
+/// with its identifier (`docs/visual.md`).
+///
+/// # Errors
+/// As [`grid_world`].
+pub fn miniworld_grid(
+    config: &GridWorldConfig,
+    sizes: SplitSizes,
+    seed: u64,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Dataset> {
+    let mut data = grid_world(config, sizes, seed, progress)?;
+    data.meta.layout = Some(Layout {
+        kind: LayoutKind::MiniworldGrid,
+        layout_id: layout_id(&(LayoutKind::MiniworldGrid, config, seed, sizes)),
+        rejected: 0,
+    });
+    Ok(data)
+}
+
+/// Generates a Miniworld-Graph layout: per graph a fresh maze and the graph in it, drawn
+/// again (next attempt stream) while its goal reaches fewer than
+/// [`MiniworldGraphConfig::min_goal_component`] of the free nodes; the metadata counts the
+/// rejected draws.
+///
+/// # Errors
+/// [`Error::Parameter`] for bad parameters; [`Error::Generation`] when 1000 draws in a row
+/// are rejected.
+pub fn miniworld_graph(
+    config: &MiniworldGraphConfig,
+    sizes: SplitSizes,
+    seed: u64,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Dataset> {
+    config.validate()?;
+    let mut out: [Vec<Sample>; 3] = Default::default();
+    let mut walls: [Vec<Vec<bool>>; 3] = Default::default();
+    let mut rejected = 0u64;
+    for split in GENERATION_ORDER {
+        let drawn: Result<Vec<(u64, Vec<bool>, Sample)>> = (0..count(sizes, split))
+            .into_par_iter()
+            .map(|i| {
+                let stream_id = (split_id(split) << 48) | i as u64;
+                for attempt in 0..1000u64 {
+                    let mut rng = stream(seed, Purpose::MiniworldGraph, stream_id, attempt);
+                    if let Some((w, s)) = miniworld_graph_candidate(config, &mut rng) {
+                        progress(1);
+                        return Ok((attempt, w, s));
+                    }
+                }
+                Err(Error::Generation(format!(
+                    "graph {i} of the {} split: 1000 draws in a row had a goal reaching fewer than {} of the free nodes (m = {}, N = {}, k = {})",
+                    split.name(),
+                    config.min_goal_component,
+                    config.maze_size,
+                    config.nodes,
+                    config.k
+                )))
+            })
+            .collect();
+        for (r, w, s) in drawn? {
+            rejected += r;
+            walls[split_id(split) as usize].push(w);
+            out[split_id(split) as usize].push(s);
+        }
+    }
+    let [train, val, test] = out;
+    let mut meta = Metadata::new(
+        WorldKind::GraphWorld,
+        None,
+        Some(seed),
+        ObstacleRule::Symmetric,
+        Generator::MiniworldGraph(config.clone()),
+    );
+    meta.layout = Some(Layout {
+        kind: LayoutKind::MiniworldGraph,
+        layout_id: layout_id(&(LayoutKind::MiniworldGraph, config, seed, sizes)),
+        rejected,
+    });
+    Ok(Dataset::new(meta, train, val, test).with_walls(walls))
 }

@@ -25,6 +25,8 @@ pub enum Purpose {
     EquivarianceCheck = 7,
     /// The batches that re-estimate batch-norm statistics (precise batch norm).
     BatchNormCalibration = 8,
+    /// A Miniworld-Graph layout candidate (maze, positions, goal, expert tie-breaks).
+    MiniworldGraph = 9,
 }
 
 /// The stream for `(seed, purpose, a, b)`; `a` and `b` are e.g. split and item index.

@@ -52,6 +52,10 @@ pub struct BenchArgs {
     /// rate in GFLOP/s: the floor of MP-VIN's training step on this machine.
     #[arg(long)]
     pub matmul: bool,
+    /// Also time the visual tasks' image encoder (32×32 RGB views → 256 features) on a
+    /// batch of this many views: forward, and forward + backward, per view and in GFLOP/s.
+    #[arg(long, value_name = "VIEWS")]
+    pub encoder: Option<usize>,
     /// Sym-MP-VIN's policy layer: equivariant (default) or plain (not equivariant).
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
@@ -126,6 +130,60 @@ fn matmul_rates(reps: usize, threads: usize, json: bool) {
     }
 }
 
+/// Multiply–adds of the image encoder per view: 8·8·32 outputs of a 10·10·3 kernel,
+/// 4·4·64 of 5·5·32, 256 of 4·4·64.
+const ENCODER_MACS: f64 = (8 * 8 * 32 * 300 + 4 * 4 * 64 * 800 + 256 * 1024) as f64;
+
+/// `bench --encoder N`: the image encoder's forward and forward + backward on `N` views.
+fn encoder_rates(views: usize, reps: usize, threads: usize, json: bool) -> CliResult {
+    use e2plan_planners::burn::tensor::Device;
+    use e2plan_planners::{IMAGE_SIDE, ImageEncoder, pixels};
+    if views == 0 {
+        return Err(CliError(
+            "--encoder: expected at least one view, found 0".into(),
+        ));
+    }
+    let side = IMAGE_SIDE;
+    ensure_fits(
+        (views as u64).saturating_mul((side * side * 3 * 4 * 8) as u64),
+        format!("the encoder on {views} views"),
+    )?;
+    let bytes: Vec<u8> = (0..views * side * side * 3)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
+    let device = Device::flex();
+    let encoder = ImageEncoder::new(&device); // not autodiff: batch norm uses its running statistics
+    let images = pixels(&bytes, views, side, side, &device);
+    let forward = median_seconds(reps, || sync(encoder.forward(images.clone())));
+    let train_device = Device::flex().autodiff();
+    let trained = ImageEncoder::new(&train_device);
+    let images = pixels(&bytes, views, side, side, &train_device);
+    let both = median_seconds(reps, || {
+        let _ = trained.forward(images.clone()).sum().backward();
+    });
+    let flop = 2.0 * ENCODER_MACS * views as f64;
+    let rows = [
+        ("forward", forward, flop),
+        ("forward + backward", both, 3.0 * flop),
+    ];
+    for (what, s, f) in rows {
+        if json {
+            say!(
+                "{}",
+                serde_json::json!({"encoder": what, "views": views, "s": s, "us_per_view": 1e6 * s / views as f64, "gflops": f / s / 1e9, "threads": threads})
+            );
+        } else {
+            say!(
+                "encoder {what:<18} {views} views: {:.1} ms, {:.1} µs a view, {:.1} GFLOP/s ({threads} threads)",
+                1e3 * s,
+                1e6 * s / views as f64,
+                f / s / 1e9
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Graph World at the node density of the 128-node world (S = 15) for every size, with 10
 /// neighbours (fewer for graphs that have fewer other nodes).
 fn bench_world(nodes: usize) -> GraphWorldConfig {
@@ -195,6 +253,9 @@ pub fn run(args: &BenchArgs) -> CliResult {
     let threads = rayon::current_num_threads(); // the pool burn-flex and the kernels use
     if args.matmul {
         matmul_rates(args.reps, threads, args.json);
+    }
+    if let Some(views) = args.encoder {
+        encoder_rates(views, args.reps, threads, args.json)?;
     }
     if !args.json {
         say!(

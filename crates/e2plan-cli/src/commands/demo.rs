@@ -272,6 +272,8 @@ fn label_ceilings(dir: &Path, seed: u64) -> CliResult<(Vec<Ceiling>, Sample)> {
             pick: test_graph(dir, file),
             out: Some(dir.join(png)),
             ascii: false,
+            views: None,
+            node: None,
         })?;
     }
     let maze = grid.test.into_iter().next().expect("200 test mazes");

@@ -1,11 +1,13 @@
-//! `e2plan generate grid-world|graph-world`: a dataset with expert labels.
+//! `e2plan generate grid-world|graph-world|miniworld-grid|miniworld-graph`: a dataset with
+//! expert labels (the `miniworld-…` ones are layouts for the visual tasks, `docs/visual.md`).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use clap::{Args, Subcommand};
 use e2plan_worlds::{
-    Dataset, GraphWorldConfig, GridWorldConfig, LabelRule, ObstacleRule, SplitSizes, generate,
+    Dataset, GraphWorldConfig, GridWorldConfig, LabelRule, MiniworldGraphConfig, ObstacleRule,
+    SplitSizes, generate,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -36,6 +38,8 @@ pub struct Common {
 }
 
 /// The world to generate.
+// The variants are the subcommands' names (`grid-world`, `graph-world`, …).
+#[allow(clippy::enum_variant_names)]
 #[derive(Subcommand)]
 pub enum World {
     /// Random mazes (`docs/worlds.md`), labelled by the Dijkstra expert; default 10000/2000/2000.
@@ -68,6 +72,46 @@ pub enum World {
         #[command(flatten)]
         common: Common,
     },
+    /// Grid World mazes as a layout for the Miniworld renderer (`docs/visual.md`); default
+    /// 200/50/100 (the cpu visual preset; the paper's 1000/200/200 with the flags).
+    MiniworldGrid {
+        /// Maze side m (odd, ≥ 5).
+        #[arg(long, default_value_t = 15)]
+        size: usize,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Random graphs in mazes as a layout for the Miniworld renderer (`docs/visual.md`):
+    /// obstacles are the nodes in wall cells, edges that enter a wall cell are removed;
+    /// default 200/50/100.
+    MiniworldGraph {
+        /// Maze side m (odd, ≥ 5).
+        #[arg(long, default_value_t = 15)]
+        size: usize,
+        /// Positions per maze, obstacles included.
+        #[arg(long, default_value_t = 256)]
+        nodes: usize,
+        /// Nearest neighbours per node (the graph is then made undirected).
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        /// A graph whose goal reaches fewer than this fraction of the free nodes is drawn
+        /// again.
+        #[arg(long, default_value_t = 0.5)]
+        min_goal_component: f64,
+        #[command(flatten)]
+        common: Common,
+    },
+}
+
+impl World {
+    fn common(&self) -> &Common {
+        match self {
+            World::GridWorld { common, .. }
+            | World::GraphWorld { common, .. }
+            | World::MiniworldGrid { common, .. }
+            | World::MiniworldGraph { common, .. } => common,
+        }
+    }
 }
 
 fn progress(total: usize, what: &str) -> ProgressBar {
@@ -84,9 +128,7 @@ fn progress(total: usize, what: &str) -> ProgressBar {
 /// Generates the requested world and writes it; returns the dataset.
 pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError> {
     let started = Instant::now();
-    let common = match world {
-        World::GridWorld { common, .. } | World::GraphWorld { common, .. } => common,
-    };
+    let common = world.common();
     check_out(&common.out)?;
     let dataset = match world {
         World::GridWorld { size, .. } => {
@@ -126,6 +168,47 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
             bar.finish_and_clear();
             d?
         }
+        World::MiniworldGrid { size, .. } => {
+            let sizes = sizes(common, (200, 50, 100))?;
+            let cfg = GridWorldConfig { size: *size };
+            cfg.validate()?;
+            let need =
+                (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(cfg.bytes_per_maze());
+            ensure_fits(need, "--size, --train, --val, --test")?;
+            let bar = progress(sizes.total().unwrap_or(0), "mazes");
+            let d = generate::miniworld_grid(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
+            bar.finish_and_clear();
+            d?
+        }
+        World::MiniworldGraph {
+            size,
+            nodes,
+            k,
+            min_goal_component,
+            ..
+        } => {
+            let sizes = sizes(common, (200, 50, 100))?;
+            let cfg = MiniworldGraphConfig {
+                maze_size: *size,
+                nodes: *nodes,
+                k: *k,
+                min_goal_component: *min_goal_component,
+            };
+            cfg.validate()?;
+            let per_graph = GraphWorldConfig {
+                nodes: *nodes,
+                k: *k,
+                ..Default::default()
+            }
+            .bytes_per_graph()
+            .saturating_add((*size as u64).saturating_mul(*size as u64));
+            let need = (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(per_graph);
+            ensure_fits(need, "--size, --nodes, --k, --train, --val, --test")?;
+            let bar = progress(sizes.total().unwrap_or(0), "graphs");
+            let d = generate::miniworld_graph(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
+            bar.finish_and_clear();
+            d?
+        }
     };
     dataset.write(&common.out)?;
     Ok((dataset, common.out.clone(), started.elapsed().as_secs_f64()))
@@ -148,9 +231,7 @@ fn sizes(c: &Common, default: (usize, usize, usize)) -> CliResult<SplitSizes> {
 
 /// `e2plan generate …`.
 pub fn run(world: &World) -> CliResult {
-    let json = match world {
-        World::GridWorld { common, .. } | World::GraphWorld { common, .. } => common.json,
-    };
+    let json = world.common().json;
     let (d, out, secs) = generate_world(world)?;
     summary(&d, &out, secs, json)
 }
@@ -161,10 +242,19 @@ pub(crate) fn summary(d: &Dataset, out: &Path, secs: f64, json: bool) -> CliResu
         say!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         let s = d.meta.splits;
+        let what = match &d.meta.layout {
+            Some(l) if l.kind == e2plan_worlds::LayoutKind::MiniworldGraph => format!(
+                "{} layout {}, {} graphs redrawn by the goal-component rule",
+                l.kind.name(),
+                l.layout_id,
+                l.rejected
+            ),
+            Some(l) => format!("{} layout {}", l.kind.name(), l.layout_id),
+            None => d.meta.world.name().to_owned(),
+        };
         say!(
-            "wrote {} ({}, {} train / {} val / {} test) in {secs:.2} s",
+            "wrote {} ({what}, {} train / {} val / {} test) in {secs:.2} s",
             out.display(),
-            d.meta.world.name(),
             s.train,
             s.val,
             s.test

@@ -23,6 +23,33 @@ pub struct InspectArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
+    /// A views file rendered from this layout (`scripts/miniworld_render.py`): checked
+    /// against the layout and summarised.
+    #[arg(long)]
+    pub views: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct ViewsSummary {
+    file: PathBuf,
+    layout_id: String,
+    view_order: Vec<String>,
+    image: [usize; 3],
+    rendered: [usize; 3],
+    renderer: serde_json::Value,
+}
+
+fn summarise_views(path: &std::path::Path, data: &Dataset) -> Result<ViewsSummary, CliError> {
+    let views = e2plan_worlds::Views::open(path, data)?;
+    let m = views.meta();
+    Ok(ViewsSummary {
+        file: path.to_owned(),
+        layout_id: m.layout_id.clone(),
+        view_order: m.view_order.clone(),
+        image: [m.image.height, m.image.width, m.image.channels],
+        rendered: SplitName::ALL.map(|s| views.rendered(s)),
+        renderer: m.extra.get("renderer").cloned().unwrap_or_default(),
+    })
 }
 
 /// The expert's own labels as the action field the metric scores.
@@ -79,9 +106,14 @@ pub fn run(args: &InspectArgs) -> CliResult {
         .iter()
         .map(|&s| summarise(world, s, dataset.split(s), args.seed))
         .collect::<Result<_, _>>()?;
+    let views = match &args.views {
+        Some(path) => Some(summarise_views(path, &dataset)?),
+        None => None,
+    };
     if args.json {
         let v = serde_json::json!({
             "file": args.file, "metadata": dataset.meta, "splits": splits, "arrays": arrays,
+            "views": views,
         });
         say!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -106,6 +138,14 @@ pub fn run(args: &InspectArgs) -> CliResult {
     say!("action order    {}", m.action_order);
     say!("obstacle rule   {}", m.obstacle_rule.name());
     say!("generator       {}", serde_json::to_string(&m.generator)?);
+    if let Some(l) = &m.layout {
+        say!(
+            "layout          {} {} ({} graphs redrawn by the goal-component rule)",
+            l.kind.name(),
+            l.layout_id,
+            l.rejected
+        );
+    }
     say!();
     say!(
         "{:<6} {:>7} {:>7} {:>8} {:>6} {:>10}   {:>22} {:>11} {:>7}",
@@ -146,6 +186,32 @@ pub fn run(args: &InspectArgs) -> CliResult {
     say!("{:<22} {:<6} shape", "array", "dtype");
     for a in arrays {
         say!("{:<22} {:<6} {:?}", a.name, a.dtype, a.shape);
+    }
+    if let Some(v) = views {
+        say!();
+        say!("views           {}", v.file.display());
+        say!("layout_id       {} (matches the dataset)", v.layout_id);
+        say!(
+            "per node        {} views ({}), {}×{}×{} HWC u8",
+            v.view_order.len(),
+            v.view_order.join(", "),
+            v.image[0],
+            v.image[1],
+            v.image[2]
+        );
+        say!(
+            "rendered nodes  {} train / {} val / {} test (wall cells and obstacle nodes have none: their missing images reveal occupancy)",
+            v.rendered[0],
+            v.rendered[1],
+            v.rendered[2]
+        );
+        let r = &v.renderer;
+        say!(
+            "renderer        {}, {} MSAA samples, miniworld {}",
+            r["gl_renderer"].as_str().unwrap_or("?"),
+            r["msaa_samples"],
+            r["miniworld"].as_str().unwrap_or("?")
+        );
     }
     Ok(())
 }

@@ -129,6 +129,8 @@ fn vin_grid(model: Model, data: &Dataset, path: &Path) -> CliResult<(usize, bool
             }
             Ok((side as usize, true))
         }
+        // A graph layout stands in its maze: the grid is the maze's.
+        (WorldKind::GraphWorld, Generator::MiniworldGraph(c), _) => Ok((c.maze_size, true)),
         _ => Err(CliError(format!(
             "{}: --model {model} expected a grid-world dataset or a generated graph-world dataset, found {} without a grid size or extent",
             path.display(),

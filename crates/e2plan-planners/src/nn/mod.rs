@@ -1,13 +1,14 @@
 //! The layers the planners are built from: message passing (plain and equivariant), graph
-//! convolutions, equivariant linear maps, convolutions and the lift, batch normalisation, and
-//! the initialisation they share. Each layer is a burn [`burn::module::Module`]; the heavy
-//! per-edge work runs on the kernels of `kernels`.
+//! convolutions, equivariant linear maps, convolutions and the lift, batch normalisation, the
+//! image encoder of the visual tasks, and the initialisation they share. Each layer is a burn
+//! [`burn::module::Module`]; the heavy per-edge work runs on the kernels of `kernels`.
 
 pub(crate) mod batch_norm;
 pub(crate) mod equivariant;
 pub(crate) mod graph_conv;
 pub(crate) mod init;
 pub(crate) mod message_passing;
+pub(crate) mod vision;
 
 pub use batch_norm::{
     BatchNormed, FieldBatchNorm, calibration_batches, copy_batch_norm_statistics,
@@ -22,3 +23,4 @@ pub use message_passing::{
     Affine, AffineLayer, EdgeMlp, MessagePassing, MessagePassingConfig, Mlp, PositionMode,
     apply_affine,
 };
+pub use vision::{IMAGE_SIDE, ImageEncoder, VIEW_FEATURES, pixels};

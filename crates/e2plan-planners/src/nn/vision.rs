@@ -1,0 +1,177 @@
+//! The image encoder of the visual tasks (`docs/visual.md`; the paper's §V-C mappers): one
+//! small convolutional network shared by every node and every camera, 32×32 RGB → 256
+//! features.
+//!
+//! `conv(3→32, k10, s4, p4) → BN → ReLU → conv(32→64, k5, s2, p2) → BN → ReLU →
+//! conv(64→256, k4, s1, p0) → BN → ReLU`: 32 → 8 → 4 → 1 pixels. Views are stored HWC (as
+//! the renderer writes them); [`pixels`] permutes them to burn's CHW — the authors' release
+//! reinterprets the HWC bytes as CHW instead, which scrambles every image.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::nn::init::bias;
+
+/// Features per view.
+pub const VIEW_FEATURES: usize = 256;
+/// The side of the images the encoder takes.
+pub const IMAGE_SIDE: usize = 32;
+
+/// The shared image encoder: `[views, 3, 32, 32]` in `[0, 1]` → `[views, 256]`.
+#[derive(Module, Debug)]
+pub struct ImageEncoder {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    conv2: Conv2d,
+    bn2: BatchNorm,
+    conv3: Conv2d,
+    bn3: BatchNorm,
+}
+
+/// A strided convolution: Kaiming-normal kernel (gain √2), bias 0.01.
+fn conv(
+    c_in: usize,
+    c_out: usize,
+    kernel: usize,
+    stride: usize,
+    pad: usize,
+    device: &Device,
+) -> Conv2d {
+    let mut conv = Conv2dConfig::new([c_in, c_out], [kernel, kernel])
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+        .with_initializer(Initializer::KaimingNormal {
+            gain: std::f64::consts::SQRT_2,
+            fan_out_only: false,
+        })
+        .init(device);
+    conv.bias = conv.bias.map(|_| bias(c_out, device));
+    conv
+}
+
+fn batch_norm(c: usize, device: &Device) -> BatchNorm {
+    BatchNormConfig::new(c)
+        .with_epsilon(1e-5)
+        .with_momentum(0.1)
+        .init(device)
+}
+
+impl ImageEncoder {
+    /// A freshly initialised encoder.
+    pub fn new(device: &Device) -> Self {
+        Self {
+            conv1: conv(3, 32, 10, 4, 4, device),
+            bn1: batch_norm(32, device),
+            conv2: conv(32, 64, 5, 2, 2, device),
+            bn2: batch_norm(64, device),
+            conv3: conv(64, VIEW_FEATURES, 4, 1, 0, device),
+            bn3: batch_norm(VIEW_FEATURES, device),
+        }
+    }
+
+    /// `[views, 3, 32, 32]` → `[views, 256]`.
+    pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
+        let [views, _, _, _] = images.dims();
+        let x = relu(self.bn1.forward(self.conv1.forward(images)));
+        let x = relu(self.bn2.forward(self.conv2.forward(x)));
+        let x = relu(self.bn3.forward(self.conv3.forward(x)));
+        x.reshape([views, VIEW_FEATURES])
+    }
+}
+
+/// Views stored HWC u8 (`views × h × w × 3` bytes, as in a views file) as the tensor
+/// `[views, 3, h, w]` in `[0, 1]`: channel `c` of pixel `(y, x)` of view `v` is byte
+/// `((v·h + y)·w + x)·3 + c`.
+///
+/// # Panics
+/// If `bytes` is not `views · h · w · 3` long.
+pub fn pixels(bytes: &[u8], views: usize, h: usize, w: usize, device: &Device) -> Tensor<4> {
+    assert_eq!(bytes.len(), views * h * w * 3, "views × h × w × 3 bytes");
+    let values: Vec<f32> = bytes.iter().map(|&b| f32::from(b) / 255.0).collect();
+    Tensor::<4>::from_data(TensorData::new(values, [views, h, w, 3]), device).permute([0, 3, 1, 2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pixels_are_permuted_not_reinterpreted() {
+        let device = Device::flex();
+        // Two 2×3 views; byte = 100·v + 10·(3·y + x)/… made unique per (v, y, x, c).
+        let (views, h, w) = (2, 2, 3);
+        let bytes: Vec<u8> = (0..views * h * w * 3).map(|i| i as u8).collect();
+        let t = pixels(&bytes, views, h, w, &device);
+        assert_eq!(t.dims(), [2, 3, 2, 3]);
+        let got: Vec<f32> = t.into_data().try_to_vec::<f32>().unwrap();
+        for v in 0..views {
+            for c in 0..3 {
+                for y in 0..h {
+                    for x in 0..w {
+                        let want = bytes[((v * h + y) * w + x) * 3 + c] as f32 / 255.0;
+                        let at = ((v * 3 + c) * h + y) * w + x;
+                        assert_eq!(got[at], want, "view {v}, channel {c}, pixel ({y}, {x})");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_red_image_lights_only_the_red_channel() {
+        let device = Device::flex();
+        let mut bytes = vec![0u8; 32 * 32 * 3];
+        for p in bytes.chunks_exact_mut(3) {
+            p[0] = 255;
+        }
+        let t = pixels(&bytes, 1, 32, 32, &device);
+        let sums: Vec<f32> = t
+            .sum_dim(3)
+            .sum_dim(2)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert_eq!(sums, vec![1024.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_encoder_maps_32_pixel_views_to_256_features() {
+        let device = Device::flex();
+        let encoder = ImageEncoder::new(&device);
+        let bytes: Vec<u8> = (0..5 * 32 * 32 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let out = encoder.forward(pixels(&bytes, 5, 32, 32, &device));
+        assert_eq!(out.dims(), [5, VIEW_FEATURES]);
+        let values: Vec<f32> = out.into_data().try_to_vec::<f32>().unwrap();
+        assert!(
+            values.iter().all(|v| v.is_finite() && *v >= 0.0),
+            "after a ReLU"
+        );
+    }
+
+    #[test]
+    fn gradients_reach_the_first_convolution() {
+        let device = Device::flex().autodiff();
+        let encoder = ImageEncoder::new(&device);
+        let bytes: Vec<u8> = (0..3 * 32 * 32 * 3).map(|i| (i * 13 % 241) as u8).collect();
+        let loss = encoder
+            .forward(pixels(&bytes, 3, 32, 32, &device))
+            .powf_scalar(2.0)
+            .sum();
+        let grads = loss.backward();
+        let g = encoder.conv1.weight.val().grad(&grads).expect("a gradient");
+        let g: Vec<f32> = g.into_data().try_to_vec::<f32>().unwrap();
+        assert!(g.iter().any(|v| *v != 0.0));
+        let b = encoder
+            .conv1
+            .bias
+            .as_ref()
+            .unwrap()
+            .val()
+            .grad(&grads)
+            .expect("the bias trains");
+        assert_eq!(b.dims(), [32]);
+    }
+}

@@ -1,0 +1,336 @@
+//! Views files (`docs/file-formats.md`, "Views files"): the camera images of every free node
+//! of a layout, as `scripts/miniworld_render.py` writes them, read graph by graph so that a
+//! trainer inflates only what a batch needs.
+//!
+//! | array | dtype | shape | meaning |
+//! |---|---|---|---|
+//! | `metadata` | u8 | (bytes,) | UTF-8 JSON [`ViewsMeta`] |
+//! | `S/view_index` | i32 | `(graphs, m, m)` (grid layouts) or `(nodes of S,)` (graph layouts) | the node's row in its graph's block of views, −1 where nothing was rendered |
+//! | `S/views/GGGGGG` | u8 | `(rendered nodes of graph G, K, H, W, C)` | the K views of each rendered node, HWC |
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::atomic::write_atomically;
+use crate::dataset::{Dataset, SplitName, WorldKind};
+use crate::error::{Error, Result};
+use crate::npz::{NpzReader, NpzWriter};
+
+/// The `format` field of every views file.
+pub const VIEWS_FORMAT: &str = "e2plan-views";
+/// The format version this build reads.
+pub const VIEWS_FORMAT_VERSION: u32 = 1;
+
+/// The image part of a views file's metadata.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageSpec {
+    /// Rows of pixels.
+    pub height: usize,
+    /// Columns of pixels.
+    pub width: usize,
+    /// Channels (3).
+    pub channels: usize,
+    /// Always `HWC`.
+    pub layout: String,
+}
+
+/// The metadata of a views file (the renderer records more: camera, scene, renderer; they are
+/// kept as they are in `extra`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewsMeta {
+    /// Always [`VIEWS_FORMAT`].
+    pub format: String,
+    /// [`VIEWS_FORMAT_VERSION`].
+    pub format_version: u32,
+    /// The `layout_id` of the layout the views were rendered from.
+    pub layout_id: String,
+    /// The cameras of a node, counter-clockwise from north (`N, W, S, E` for Miniworld): a
+    /// turn of the world by `360°/K` moves what view `k` saw to view `k + 1`.
+    pub view_order: Vec<String>,
+    /// Image size and layout.
+    pub image: ImageSpec,
+    /// Everything else the renderer recorded.
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// A views file opened against its layout: every index and every block's shape checked.
+pub struct Views {
+    reader: NpzReader,
+    meta: ViewsMeta,
+    /// Per split, per graph, each node's row in the graph's block (`None`: not rendered).
+    rows: [Vec<Vec<Option<u32>>>; 3],
+}
+
+fn split_index(s: SplitName) -> usize {
+    match s {
+        SplitName::Train => 0,
+        SplitName::Val => 1,
+        SplitName::Test => 2,
+    }
+}
+
+impl Views {
+    /// Opens `path` and checks it against the layout `data` it was rendered from: the
+    /// format, the layout's identifier, each split's index (shape, rendered exactly where a
+    /// node is free, rows `0, 1, …` in node order) and the shape of every graph's block.
+    ///
+    /// # Errors
+    /// [`Error::File`] in one line naming the file and the field or array.
+    pub fn open(path: &Path, data: &Dataset) -> Result<Self> {
+        let mut reader = NpzReader::open(path)?;
+        let fail = |msg: String| Error::file(path, msg);
+        let Some(layout) = &data.meta.layout else {
+            return Err(fail(
+                "expected the views of a layout dataset (`e2plan generate miniworld-…`), but the dataset is not one".into(),
+            ));
+        };
+        if !reader.contains("metadata") {
+            return Err(fail(
+                "expected an e2plan views file with a `metadata` array, found none".into(),
+            ));
+        }
+        let (bytes, _) = reader.read::<u8>("metadata", &[None])?;
+        let meta: ViewsMeta = serde_json::from_slice(&bytes)
+            .map_err(|e| fail(format!("array `metadata`: expected views JSON, {e}")))?;
+        if meta.format != VIEWS_FORMAT || meta.format_version != VIEWS_FORMAT_VERSION {
+            return Err(fail(format!(
+                "field `metadata.format`: expected \"{VIEWS_FORMAT}\" version {VIEWS_FORMAT_VERSION}, found \"{}\" version {}",
+                meta.format, meta.format_version
+            )));
+        }
+        if meta.layout_id != layout.layout_id {
+            return Err(fail(format!(
+                "field `metadata.layout_id`: expected {} (the dataset's layout), found {}: these views were rendered from another layout",
+                layout.layout_id, meta.layout_id
+            )));
+        }
+        if meta.view_order.is_empty() || meta.image.layout != "HWC" {
+            return Err(fail(format!(
+                "field `metadata.view_order` / `metadata.image.layout`: expected at least one view and HWC images, found {} views and {}",
+                meta.view_order.len(),
+                meta.image.layout
+            )));
+        }
+        let block = [
+            meta.view_order.len() as u64,
+            meta.image.height as u64,
+            meta.image.width as u64,
+            meta.image.channels as u64,
+        ];
+        let mut rows: [Vec<Vec<Option<u32>>>; 3] = Default::default();
+        for split in SplitName::ALL {
+            let samples = data.split(split);
+            let key = format!("{}/view_index", split.name());
+            let shape: Vec<Option<u64>> = match (data.meta.world, data.meta.grid_size) {
+                (WorldKind::GridWorld, Some(m)) => {
+                    vec![Some(samples.len() as u64), Some(m as u64), Some(m as u64)]
+                }
+                _ => vec![Some(
+                    samples.iter().map(|s| s.graph().num_nodes() as u64).sum(),
+                )],
+            };
+            let (index, _) = reader.read::<i32>(&key, &shape)?;
+            let mut at = 0;
+            for (g, s) in samples.iter().enumerate() {
+                let n = s.graph().num_nodes();
+                let mut graph_rows = Vec::with_capacity(n);
+                let mut next = 0u32;
+                for (i, &row) in index[at..at + n].iter().enumerate() {
+                    let free = !s.graph().is_obstacle(i);
+                    let expected = if free { i64::from(next) } else { -1 };
+                    if i64::from(row) != expected {
+                        return Err(fail(format!(
+                            "array `{key}`: graph {g}, node {i} ({}): expected {expected}, found {row} (rendered exactly the free nodes, in node order)",
+                            if free { "free" } else { "a wall" }
+                        )));
+                    }
+                    graph_rows.push(free.then_some(next));
+                    next += u32::from(free);
+                }
+                let name = views_name(split, g);
+                let info = reader.info(&name)?;
+                let mut want = vec![u64::from(next)];
+                want.extend(block);
+                if !info.dtype.ends_with("u1") || info.shape != want {
+                    return Err(fail(format!(
+                        "array `{name}`: expected u8 {want:?}, found {} {:?}",
+                        info.dtype, info.shape
+                    )));
+                }
+                rows[split_index(split)].push(graph_rows);
+                at += n;
+            }
+        }
+        Ok(Self { reader, meta, rows })
+    }
+
+    /// The metadata.
+    pub fn meta(&self) -> &ViewsMeta {
+        &self.meta
+    }
+
+    /// The file.
+    pub fn path(&self) -> PathBuf {
+        self.reader.path().to_owned()
+    }
+
+    /// Cameras per node.
+    pub fn views_per_node(&self) -> usize {
+        self.meta.view_order.len()
+    }
+
+    /// Bytes of one view (`H · W · C`).
+    pub fn view_bytes(&self) -> usize {
+        self.meta.image.height * self.meta.image.width * self.meta.image.channels
+    }
+
+    /// Node `i` of graph `g`'s row in the graph's block, `None` where it was not rendered.
+    pub fn row(&self, split: SplitName, g: usize, i: usize) -> Option<usize> {
+        self.rows[split_index(split)]
+            .get(g)
+            .and_then(|r| r.get(i).copied().flatten())
+            .map(|r| r as usize)
+    }
+
+    /// Rendered nodes of a split.
+    pub fn rendered(&self, split: SplitName) -> usize {
+        self.rows[split_index(split)]
+            .iter()
+            .flatten()
+            .filter(|r| r.is_some())
+            .count()
+    }
+
+    /// Graph `g`'s block: `(rendered nodes, K, H, W, C)` u8, inflated from the file.
+    ///
+    /// # Errors
+    /// [`Error::File`] when the block is missing or damaged.
+    pub fn block(&mut self, split: SplitName, g: usize) -> Result<Vec<u8>> {
+        let name = views_name(split, g);
+        let (data, _) = self
+            .reader
+            .read::<u8>(&name, &[None, None, None, None, None])?;
+        Ok(data)
+    }
+}
+
+/// The array of graph `g`'s block.
+pub fn views_name(split: SplitName, g: usize) -> String {
+    format!("{}/views/{g:06}", split.name())
+}
+
+/// Writes a views file for the layout `data` (atomically): the index of every split (the
+/// free nodes in node order), and graph by graph the block `block(split, graph, rendered)`
+/// returns, `rendered × K × H × W × C` bytes. The renderer is `scripts/miniworld_render.py`;
+/// this is the same format for views made elsewhere (another simulator, synthetic images).
+///
+/// # Errors
+/// [`Error::Parameter`] when `data` is not a layout, `meta` names another layout, or a block
+/// has the wrong length; [`Error::File`] when writing fails.
+pub fn write(
+    path: &Path,
+    data: &Dataset,
+    meta: &ViewsMeta,
+    mut block: impl FnMut(SplitName, usize, usize) -> Vec<u8>,
+) -> Result<()> {
+    let Some(layout) = &data.meta.layout else {
+        return Err(Error::parameter(
+            "dataset",
+            "a layout dataset (`e2plan generate miniworld-…`)",
+            data.meta.world.name(),
+        ));
+    };
+    if meta.layout_id != layout.layout_id {
+        return Err(Error::parameter(
+            "layout_id",
+            format!("the dataset's {}", layout.layout_id),
+            &meta.layout_id,
+        ));
+    }
+    let per_node =
+        meta.view_order.len() * meta.image.height * meta.image.width * meta.image.channels;
+    let mut splits = Vec::new();
+    for split in SplitName::ALL {
+        let mut index: Vec<i32> = Vec::new();
+        let mut blocks = Vec::new();
+        for (g, s) in data.split(split).iter().enumerate() {
+            let mut next = 0i32;
+            for i in 0..s.graph().num_nodes() {
+                if s.graph().is_obstacle(i) {
+                    index.push(-1);
+                } else {
+                    index.push(next);
+                    next += 1;
+                }
+            }
+            let rendered = next as usize;
+            let bytes = block(split, g, rendered);
+            if bytes.len() != rendered * per_node {
+                return Err(Error::parameter(
+                    "block",
+                    format!(
+                        "{} bytes for graph {g} of {}",
+                        rendered * per_node,
+                        split.name()
+                    ),
+                    bytes.len(),
+                ));
+            }
+            blocks.push((rendered, bytes));
+        }
+        let shape = match data.meta.grid_size {
+            Some(m) if data.meta.world == WorldKind::GridWorld => {
+                vec![data.split(split).len(), m, m]
+            }
+            _ => vec![index.len()],
+        };
+        splits.push((split, shape, index, blocks));
+    }
+    let json = serde_json::to_vec(meta).expect("metadata serialises");
+    let image = [
+        meta.view_order.len(),
+        meta.image.height,
+        meta.image.width,
+        meta.image.channels,
+    ];
+    write_atomically(path, |w| {
+        let mut npz = NpzWriter::new(w);
+        npz.add("metadata", &[json.len()], &json)?;
+        for (split, shape, index, blocks) in &splits {
+            npz.add(&format!("{}/view_index", split.name()), shape, index)?;
+            for (g, (rendered, bytes)) in blocks.iter().enumerate() {
+                let mut dims = vec![*rendered];
+                dims.extend(image);
+                npz.add(&views_name(*split, g), &dims, bytes)?;
+            }
+        }
+        npz.finish().map(|_| ())
+    })
+}
+
+impl ViewsMeta {
+    /// The metadata of views of `layout_id` in Miniworld's conventions (`N, W, S, E`,
+    /// `height × width` RGB), with `renderer` recorded as given.
+    pub fn new(layout_id: &str, height: usize, width: usize, renderer: &str) -> Self {
+        let mut extra = serde_json::Map::new();
+        extra.insert(
+            "renderer".into(),
+            serde_json::json!({ "gl_renderer": renderer }),
+        );
+        Self {
+            format: VIEWS_FORMAT.into(),
+            format_version: VIEWS_FORMAT_VERSION,
+            layout_id: layout_id.into(),
+            view_order: ["N", "W", "S", "E"].map(String::from).to_vec(),
+            image: ImageSpec {
+                height,
+                width,
+                channels: 3,
+                layout: "HWC".into(),
+            },
+            extra,
+        }
+    }
+}

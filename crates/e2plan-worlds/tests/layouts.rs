@@ -1,0 +1,228 @@
+//! The visual tasks' layouts: generated, written and read back, with their invariants.
+
+use e2plan_worlds::{
+    Dataset, GridWorldConfig, LayoutKind, MiniworldGraphConfig, SplitName, SplitSizes, Views,
+    generate, views::ViewsMeta,
+};
+
+fn sizes() -> SplitSizes {
+    SplitSizes {
+        train: 6,
+        val: 2,
+        test: 3,
+    }
+}
+
+fn graph_layout(seed: u64) -> Dataset {
+    let config = MiniworldGraphConfig {
+        maze_size: 11,
+        nodes: 96,
+        ..Default::default()
+    };
+    generate::miniworld_graph(&config, sizes(), seed, &|_| {}).unwrap()
+}
+
+#[test]
+fn graph_layouts_round_trip_with_their_mazes_and_the_same_seed_gives_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.npz"), dir.path().join("b.npz"));
+    let d = graph_layout(3);
+    d.write(&a).unwrap();
+    graph_layout(3).write(&b).unwrap();
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    let back = Dataset::read(&a).unwrap();
+    assert_eq!(back, d);
+    assert_eq!(back.fingerprint(), d.fingerprint());
+    let layout = back.meta.layout.as_ref().unwrap();
+    assert_eq!(layout.kind, LayoutKind::MiniworldGraph);
+    assert_eq!(layout.layout_id.len(), 16);
+    assert_ne!(
+        layout.layout_id,
+        graph_layout(4).meta.layout.unwrap().layout_id
+    );
+    for split in SplitName::ALL {
+        for (g, s) in back.split(split).iter().enumerate() {
+            let walls = back.walls_of(split, g).unwrap();
+            assert_eq!(walls.len(), 121);
+            for (i, p) in s.graph().positions().iter().enumerate() {
+                let cell = p[0].floor() as usize * 11 + p[1].floor() as usize;
+                assert_eq!(walls[cell], s.graph().is_obstacle(i));
+            }
+        }
+    }
+}
+
+#[test]
+fn a_maze_that_contradicts_the_obstacles_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("a.npz");
+    let mut d = graph_layout(5);
+    // Flip the cell of the first node of the first test graph.
+    let p = d.test[0].graph().positions()[0];
+    let cell = p[0].floor() as usize * 11 + p[1].floor() as usize;
+    d.walls[2][0][cell] = !d.walls[2][0][cell];
+    d.write(&path).unwrap();
+    let e = Dataset::read(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("test/maze") && e.contains("node 0") && e.contains("wall"),
+        "{e}"
+    );
+}
+
+#[test]
+fn grid_layouts_are_grid_world_with_an_identifier() {
+    let config = GridWorldConfig { size: 9 };
+    let d = generate::miniworld_grid(&config, sizes(), 1, &|_| {}).unwrap();
+    let plain = generate::grid_world(&config, sizes(), 1, &|_| {}).unwrap();
+    assert_eq!(d.train, plain.train);
+    assert_eq!(
+        d.meta.layout.as_ref().unwrap().kind,
+        LayoutKind::MiniworldGrid
+    );
+    assert!(plain.meta.layout.is_none());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("g.npz");
+    d.write(&path).unwrap();
+    assert_eq!(Dataset::read(&path).unwrap(), d);
+}
+
+/// A views file for `data` whose pixel values are `(node row + view) mod 256`, so blocks can
+/// be told apart.
+fn write_views(data: &Dataset, path: &std::path::Path, layout_id: Option<&str>) {
+    let id = layout_id.map_or_else(
+        || data.meta.layout.as_ref().unwrap().layout_id.clone(),
+        str::to_owned,
+    );
+    let mut meta = ViewsMeta::new(&id, 2, 3, "hand-made");
+    // The writer refuses another layout's id; write it under the right one and edit after.
+    meta.layout_id = data.meta.layout.as_ref().unwrap().layout_id.clone();
+    e2plan_worlds::views::write(path, data, &meta, |_, _, rendered| {
+        (0..rendered * 4 * 18)
+            .map(|b| ((b / 18 / 4) + (b / 18) % 4) as u8)
+            .collect()
+    })
+    .unwrap();
+    if id != meta.layout_id {
+        meta.layout_id = id;
+        let json = serde_json::to_vec(&meta).unwrap();
+        replace_member(path, "metadata", |_| {
+            json.iter().map(|&b| b as i32).collect()
+        });
+    }
+}
+
+/// Rewrites the archive with member `name` — an i32 index, or the u8 `metadata` (edited as
+/// i32 bytes) — replaced by `edit` of it.
+fn replace_member(path: &std::path::Path, name: &str, edit: impl Fn(Vec<i32>) -> Vec<i32>) {
+    use e2plan_worlds::npz::{NpzReader, NpzWriter};
+    let mut r = NpzReader::open(path).unwrap();
+    let copy = path.with_extension("copy.npz");
+    e2plan_worlds::atomic::write_atomically(&copy, |w| {
+        let mut npz = NpzWriter::new(w);
+        for n in r.names() {
+            let dims = vec![None; r.info(&n).unwrap().shape.len()];
+            if n.ends_with("view_index") {
+                let (a, shape) = r.read::<i32>(&n, &dims).unwrap();
+                let a = if n == name { edit(a) } else { a };
+                let shape: Vec<usize> = shape.iter().map(|&x| x as usize).collect();
+                npz.add(&n, &shape, &a)?;
+            } else {
+                let (mut a, shape) = r.read::<u8>(&n, &dims).unwrap();
+                let mut shape: Vec<usize> = shape.iter().map(|&x| x as usize).collect();
+                if n == name {
+                    a = edit(a.iter().map(|&b| i32::from(b)).collect())
+                        .iter()
+                        .map(|&b| b as u8)
+                        .collect();
+                    shape = vec![a.len()];
+                }
+                npz.add(&n, &shape, &a)?;
+            }
+        }
+        npz.finish().map(|_| ())
+    })
+    .unwrap();
+    std::fs::rename(copy, path).unwrap();
+}
+
+#[test]
+fn views_files_are_checked_against_their_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v.npz");
+    let data = graph_layout(2);
+    write_views(&data, &path, None);
+    let mut views = Views::open(&path, &data).unwrap();
+    assert_eq!(views.views_per_node(), 4);
+    let s = &data.test[1];
+    let free: Vec<usize> = (0..s.graph().num_nodes())
+        .filter(|&i| !s.graph().is_obstacle(i))
+        .collect();
+    assert_eq!(views.row(SplitName::Test, 1, free[2]), Some(2));
+    let obstacle = (0..s.graph().num_nodes()).find(|&i| s.graph().is_obstacle(i));
+    if let Some(o) = obstacle {
+        assert_eq!(views.row(SplitName::Test, 1, o), None);
+    }
+    let block = views.block(SplitName::Test, 1).unwrap();
+    assert_eq!(block.len(), free.len() * 4 * 18);
+    assert_eq!(block[(2 * 4 + 3) * 18], 5, "node row 2, view 3");
+
+    // Another layout's views.
+    write_views(&data, &path, Some("0123456789abcdef"));
+    let e = Views::open(&path, &data).err().unwrap().to_string();
+    assert!(
+        e.contains("layout_id") && e.contains("0123456789abcdef"),
+        "{e}"
+    );
+    // A wall node given views.
+    write_views(&data, &path, None);
+    replace_member(&path, "val/view_index", |mut index| {
+        let first_wall = index.iter().position(|&r| r == -1).unwrap();
+        index[first_wall] = 0;
+        index
+    });
+    let e = Views::open(&path, &data).err().unwrap().to_string();
+    assert!(e.contains("val/view_index") && e.contains("a wall"), "{e}");
+    // A dataset that is not a layout.
+    let plain = generate::grid_world(&GridWorldConfig { size: 9 }, sizes(), 1, &|_| {}).unwrap();
+    let e = Views::open(&path, &plain).err().unwrap().to_string();
+    assert!(e.contains("not one"), "{e}");
+    // The writer refuses blocks of the wrong size.
+    let meta = ViewsMeta::new(&data.meta.layout.as_ref().unwrap().layout_id, 2, 3, "x");
+    let e = e2plan_worlds::views::write(&path, &data, &meta, |_, _, _| vec![0; 5])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("block") && e.contains('5'), "{e}");
+}
+
+#[test]
+fn grid_layout_views_are_indexed_by_row_and_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v.npz");
+    let data = generate::miniworld_grid(&GridWorldConfig { size: 9 }, sizes(), 1, &|_| {}).unwrap();
+    write_views(&data, &path, None);
+    let views = Views::open(&path, &data).unwrap();
+    let g = data.train[0].graph();
+    let free = (0..81).filter(|&i| !g.is_obstacle(i)).count();
+    assert_eq!(
+        views.row(SplitName::Train, 0, 80),
+        None,
+        "the border is wall"
+    );
+    assert_eq!(
+        (0..81)
+            .filter_map(|i| views.row(SplitName::Train, 0, i))
+            .max(),
+        Some(free - 1)
+    );
+    // Rows out of node order.
+    replace_member(&path, "train/view_index", |mut index| {
+        let first_free = index.iter().position(|&r| r == 0).unwrap();
+        index[first_free] = 99;
+        index
+    });
+    let e = Views::open(&path, &data).err().unwrap().to_string();
+    assert!(
+        e.contains("train/view_index") && e.contains("found 99"),
+        "{e}"
+    );
+}
