@@ -123,10 +123,10 @@ def read_layout(path: str) -> dict:
                 s["object_positions"] = get("object_positions", "f4", 2)
             splits[split] = s
         if world == "miniworld-semantic":
-            categories = meta.get("categories")
+            categories = (meta.get("generator") or {}).get("categories")
             if not isinstance(categories, list) or any(c not in CATEGORIES for c in categories):
                 raise LayoutError(
-                    f"{path}: field `categories` of `metadata`: expected a list of "
+                    f"{path}: field `generator.categories` of `metadata`: expected a list of "
                     f"{', '.join(CATEGORIES)}, found {categories!r}"
                 )
     if not splits:
@@ -137,7 +137,7 @@ def read_layout(path: str) -> dict:
 def tasks(layout: dict):
     """One unit of work per maze or graph, in file order: (split, index, what to render)."""
     world = layout["world"]
-    categories = layout["meta"].get("categories", [])
+    categories = (layout["meta"].get("generator") or {}).get("categories", [])
     for split, s in layout["splits"].items():
         for g, maze in enumerate(s["maze"]):
             if world == "miniworld-grid":

@@ -116,3 +116,76 @@ fn layouts_are_generated_inspected_with_their_views_and_drawn() {
         &["--min-goal-component", "2"],
     );
 }
+
+#[test]
+fn semantic_layouts_are_generated_rendered_from_views_only_and_refused_for_goal_training() {
+    let f = Fixture::new();
+    ok(
+        &[
+            "generate",
+            "miniworld-semantic",
+            "--size",
+            "11",
+            "--nodes",
+            "40",
+            "--graphs-per-maze",
+            "2",
+            "--train",
+            "2",
+            "--val",
+            "1",
+            "--test",
+            "1",
+            "--level",
+            "b",
+            "--out",
+            "s.npz",
+        ],
+        f.path(),
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&ok(&["inspect", "s.npz", "--json"], f.path())).unwrap();
+    assert_eq!(v["metadata"]["layout"]["kind"], "miniworld-semantic");
+    assert_eq!(v["metadata"]["generator"]["level"], "b");
+    assert_eq!(v["splits"][0]["graphs"], 4, "2 mazes × 2 graphs");
+    assert_eq!(v["splits"][0]["obstacles_per_graph"], 0.0);
+    assert!(
+        v["arrays"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a["name"] == "train/object_positions")
+    );
+    fails(
+        &[
+            "train", "--model", "mp-vin", "--data", "s.npz", "--out", "run",
+        ],
+        f.path(),
+        &["s.npz", "miniworld-semantic", "images"],
+    );
+    assert!(!f.file("run").exists());
+    fails(
+        &[
+            "generate",
+            "miniworld-semantic",
+            "--level",
+            "c",
+            "--out",
+            "x.npz",
+        ],
+        f.path(),
+        &["--level", "found c"],
+    );
+    fails(
+        &[
+            "generate",
+            "miniworld-semantic",
+            "--distractors",
+            "9",
+            "--out",
+            "x.npz",
+        ],
+        f.path(),
+        &["--distractors", "9"],
+    );
+}

@@ -35,6 +35,7 @@ use crate::grid::{GridAction, GridWorldConfig, Maze};
 use crate::layout::{Layout, LayoutKind, MiniworldGraphConfig};
 use crate::npz::{NpzReader, NpzWriter};
 use crate::sample::Sample;
+use crate::semantic::{MiniworldSemanticConfig, Object, SceneInfo};
 
 /// The `format` field of every e2plan dataset.
 pub const FORMAT_NAME: &str = "e2plan-dataset";
@@ -71,6 +72,8 @@ pub enum Generator {
     GraphWorld(GraphWorldConfig),
     /// e2plan's Miniworld-Graph layout generator (graphs in mazes, `docs/visual.md`).
     MiniworldGraph(MiniworldGraphConfig),
+    /// e2plan's Miniworld-Semantic layout generator (semantic goals, `docs/visual.md`).
+    MiniworldSemantic(MiniworldSemanticConfig),
     /// Imported from a legacy GPPN `.npz`.
     GppnImport {
         /// The source file name.
@@ -167,6 +170,11 @@ impl Metadata {
             (Some(l), Generator::MiniworldGraph(c)) if l.kind == LayoutKind::MiniworldGraph => {
                 Some(c.maze_size)
             }
+            (Some(l), Generator::MiniworldSemantic(c))
+                if l.kind == LayoutKind::MiniworldSemantic =>
+            {
+                Some(c.maze_size)
+            }
             _ => None,
         }
     }
@@ -223,6 +231,9 @@ pub struct Dataset {
     /// For a graph layout, the walls (`m × m`, row-major) of each graph's maze, per split in
     /// [`SplitName::ALL`] order; empty otherwise.
     pub walls: [Vec<Vec<bool>>; 3],
+    /// For a semantic layout, each graph's scene, target and objects, per split; empty
+    /// otherwise.
+    pub scenes: [Vec<SceneInfo>; 3],
 }
 
 impl Dataset {
@@ -247,7 +258,19 @@ impl Dataset {
             val,
             test,
             walls: Default::default(),
+            scenes: Default::default(),
         }
+    }
+
+    /// The dataset with each graph's scene, target and objects (a semantic layout).
+    pub fn with_scenes(mut self, scenes: [Vec<SceneInfo>; 3]) -> Self {
+        self.scenes = scenes;
+        self
+    }
+
+    /// The scene of graph `index` of a split, for a semantic layout.
+    pub fn scene_of(&self, split: SplitName, index: usize) -> Option<&SceneInfo> {
+        self.scenes[split_index(split)].get(index)
     }
 
     /// The dataset with the mazes its graphs stand in (a graph layout), per split.
@@ -307,6 +330,15 @@ impl Dataset {
         for walls in self.walls.iter().flatten() {
             h.update(walls.iter().map(|&w| u8::from(w)).collect::<Vec<u8>>());
         }
+        for s in self.scenes.iter().flatten() {
+            h.update(s.scene.to_le_bytes());
+            h.update(s.target.to_le_bytes());
+            for o in &s.objects {
+                h.update(o.category.to_le_bytes());
+                h.update(o.position[0].to_le_bytes());
+                h.update(o.position[1].to_le_bytes());
+            }
+        }
         h.finalize().iter().map(|b| format!("{b:02x}")).collect()
     }
 
@@ -337,6 +369,10 @@ impl Dataset {
                         &flat,
                     )?;
                 }
+                if self.meta.layout.as_ref().map(|l| l.kind) == Some(LayoutKind::MiniworldSemantic)
+                {
+                    write_scenes(&mut npz, name.name(), &self.scenes[split_index(name)])?;
+                }
             }
             npz.finish().map(|_| ())
         })
@@ -351,6 +387,7 @@ impl Dataset {
         let meta = read_metadata(&mut npz)?;
         let mut splits = Vec::with_capacity(3);
         let mut walls: [Vec<Vec<bool>>; 3] = Default::default();
+        let mut scenes: [Vec<SceneInfo>; 3] = Default::default();
         for name in SplitName::ALL {
             let samples = match meta.world {
                 WorldKind::GridWorld => {
@@ -385,6 +422,9 @@ impl Dataset {
                 }
                 walls[split_index(name)] = maps;
             }
+            if meta.layout.as_ref().map(|l| l.kind) == Some(LayoutKind::MiniworldSemantic) {
+                scenes[split_index(name)] = read_scenes(&mut npz, name.name(), samples.len())?;
+            }
             splits.push(samples);
         }
         let [train, val, test]: [Vec<Sample>; 3] = splits.try_into().expect("three splits");
@@ -408,8 +448,89 @@ impl Dataset {
             val,
             test,
             walls,
+            scenes,
         })
     }
+}
+
+fn write_scenes<W: std::io::Write + std::io::Seek>(
+    npz: &mut NpzWriter<W>,
+    split: &str,
+    scenes: &[SceneInfo],
+) -> std::io::Result<()> {
+    let mut offsets = vec![0i64];
+    let (mut category, mut positions) = (Vec::new(), Vec::new());
+    for s in scenes {
+        offsets.push(offsets.last().unwrap() + s.objects.len() as i64);
+        category.extend(s.objects.iter().map(|o| o.category as i32));
+        positions.extend(s.objects.iter().flat_map(|o| o.position));
+    }
+    let scene: Vec<u32> = scenes.iter().map(|s| s.scene).collect();
+    let target: Vec<u32> = scenes.iter().map(|s| s.target).collect();
+    npz.add(&format!("{split}/scene"), &[scene.len()], &scene)?;
+    npz.add(&format!("{split}/target"), &[target.len()], &target)?;
+    npz.add(
+        &format!("{split}/object_offsets"),
+        &[offsets.len()],
+        &offsets,
+    )?;
+    npz.add(
+        &format!("{split}/object_category"),
+        &[category.len()],
+        &category,
+    )?;
+    npz.add(
+        &format!("{split}/object_positions"),
+        &[category.len(), 2],
+        &positions,
+    )
+}
+
+fn read_scenes(npz: &mut NpzReader, split: &str, n: usize) -> Result<Vec<SceneInfo>> {
+    let path = npz.path().to_owned();
+    let n64 = Some(n as u64);
+    let (scene, _) = npz.read::<u32>(&format!("{split}/scene"), &[n64])?;
+    let (target, _) = npz.read::<u32>(&format!("{split}/target"), &[n64])?;
+    let (raw, _) = npz.read::<i64>(&format!("{split}/object_offsets"), &[Some(n as u64 + 1)])?;
+    let (category, cshape) = npz.read::<i32>(&format!("{split}/object_category"), &[None])?;
+    let (positions, _) = npz.read::<f32>(
+        &format!("{split}/object_positions"),
+        &[Some(cshape[0]), Some(2)],
+    )?;
+    let offsets = offsets(&path, &format!("{split}/object_offsets"), &raw, cshape[0])?;
+    let names = crate::semantic::CATEGORIES.len() as i32;
+    if let Some(bad) = category.iter().find(|&&c| !(0..names).contains(&c)) {
+        return Err(Error::file(
+            &path,
+            format!(
+                "array `{split}/object_category`: expected category ids in 0..{names}, found {bad}"
+            ),
+        ));
+    }
+    let mut out = Vec::with_capacity(n);
+    for g in 0..n {
+        let objects: Vec<Object> = (offsets[g]..offsets[g + 1])
+            .map(|o| Object {
+                category: category[o] as u32,
+                position: [positions[2 * o], positions[2 * o + 1]],
+            })
+            .collect();
+        if !objects.iter().any(|o| o.category == target[g]) {
+            return Err(Error::file(
+                &path,
+                format!(
+                    "array `{split}/target` [{g}]: expected a category with an object in the scene, found {}",
+                    target[g]
+                ),
+            ));
+        }
+        out.push(SceneInfo {
+            scene: scene[g],
+            target: target[g],
+            objects,
+        });
+    }
+    Ok(out)
 }
 
 fn split_index(s: SplitName) -> usize {

@@ -21,6 +21,7 @@ use crate::layout::{
 };
 use crate::sample::Sample;
 use crate::seed::{Purpose, stream};
+use crate::semantic::{MiniworldSemanticConfig, SceneInfo, semantic_graph, semantic_scene};
 
 fn split_id(s: SplitName) -> u64 {
     match s {
@@ -263,4 +264,104 @@ pub fn miniworld_graph(
         rejected,
     });
     Ok(Dataset::new(meta, train, val, test).with_walls(walls))
+}
+
+/// Generates a Miniworld-Semantic layout: `sizes` counts **mazes** ("scenes") per split, each
+/// with [`MiniworldSemanticConfig::graphs_per_maze`] graphs, so train, validation and test
+/// share no maze (as the paper's scene split). A maze too small for its objects, and a graph
+/// whose largest component is too small or whose target no node sees, are drawn again (next
+/// attempt stream) and counted in the metadata.
+///
+/// # Errors
+/// [`Error::Parameter`] for bad parameters; [`Error::Generation`] after 1000 failed draws in
+/// a row.
+pub fn miniworld_semantic(
+    config: &MiniworldSemanticConfig,
+    sizes: SplitSizes,
+    seed: u64,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<Dataset> {
+    config.validate()?;
+    let mut out: [Vec<Sample>; 3] = Default::default();
+    let mut walls: [Vec<Vec<bool>>; 3] = Default::default();
+    let mut scenes: [Vec<SceneInfo>; 3] = Default::default();
+    let mut rejected = 0u64;
+    let failed = |what: String| {
+        Error::Generation(format!(
+            "{what}: 1000 draws in a row were rejected (m = {}, N = {}, k = {})",
+            config.maze_size, config.nodes, config.k
+        ))
+    };
+    for split in GENERATION_ORDER {
+        type Drawn = (
+            u64,
+            Vec<bool>,
+            Vec<(u32, Sample)>,
+            Vec<crate::semantic::Object>,
+        );
+        let drawn: Result<Vec<Drawn>> = (0..count(sizes, split))
+            .into_par_iter()
+            .map(|maze| {
+                let stream_id = (split_id(split) << 48) | maze as u64;
+                let mut redrawn = 0u64;
+                let (w, objects) = (0..1000u64)
+                    .find_map(|attempt| {
+                        let mut rng = stream(seed, Purpose::MiniworldSemantic, stream_id, attempt);
+                        let scene = semantic_scene(config, &mut rng);
+                        redrawn += u64::from(scene.is_none());
+                        scene
+                    })
+                    .ok_or_else(|| failed(format!("maze {maze} of the {} split", split.name())))?;
+                let mut graphs = Vec::with_capacity(config.graphs_per_maze);
+                for g in 0..config.graphs_per_maze as u64 {
+                    let graph = (0..1000u64)
+                        .find_map(|attempt| {
+                            let b = ((g + 1) << 32) | attempt;
+                            let mut rng = stream(seed, Purpose::MiniworldSemantic, stream_id, b);
+                            let graph = semantic_graph(config, &w, &objects, &mut rng);
+                            redrawn += u64::from(graph.is_none());
+                            graph
+                        })
+                        .ok_or_else(|| {
+                            failed(format!(
+                                "graph {g} of maze {maze} of the {} split",
+                                split.name()
+                            ))
+                        })?;
+                    graphs.push(graph);
+                }
+                progress(1);
+                Ok((redrawn, w, graphs, objects))
+            })
+            .collect();
+        let at = split_id(split) as usize;
+        for (maze, (r, w, graphs, objects)) in drawn?.into_iter().enumerate() {
+            rejected += r;
+            for (target, sample) in graphs {
+                walls[at].push(w.clone());
+                scenes[at].push(SceneInfo {
+                    scene: maze as u32,
+                    target,
+                    objects: objects.clone(),
+                });
+                out[at].push(sample);
+            }
+        }
+    }
+    let [train, val, test] = out;
+    let mut meta = Metadata::new(
+        WorldKind::GraphWorld,
+        None,
+        Some(seed),
+        ObstacleRule::Symmetric,
+        Generator::MiniworldSemantic(config.clone()),
+    );
+    meta.layout = Some(Layout {
+        kind: LayoutKind::MiniworldSemantic,
+        layout_id: layout_id(&(LayoutKind::MiniworldSemantic, config, seed, sizes)),
+        rejected,
+    });
+    Ok(Dataset::new(meta, train, val, test)
+        .with_walls(walls)
+        .with_scenes(scenes))
 }

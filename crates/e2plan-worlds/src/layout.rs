@@ -31,6 +31,8 @@ pub enum LayoutKind {
     MiniworldGrid,
     /// Random graphs in mazes, every free node a camera position.
     MiniworldGraph,
+    /// Semantic-goal graphs in mazes with objects (`crate::semantic`).
+    MiniworldSemantic,
 }
 
 impl LayoutKind {
@@ -39,6 +41,7 @@ impl LayoutKind {
         match self {
             Self::MiniworldGrid => "miniworld-grid",
             Self::MiniworldGraph => "miniworld-graph",
+            Self::MiniworldSemantic => "miniworld-semantic",
         }
     }
 }

@@ -29,6 +29,7 @@ pub mod metric;
 pub mod npz;
 pub mod sample;
 pub mod seed;
+pub mod semantic;
 pub mod views;
 
 pub use dataset::{Dataset, Metadata, SplitName, SplitSizes, WorldKind};
@@ -41,4 +42,5 @@ pub use interchange::GraphJson;
 pub use layout::{Layout, LayoutKind, MiniworldGraphConfig};
 pub use metric::{ActionField, EvalReport};
 pub use sample::Sample;
+pub use semantic::{MiniworldSemanticConfig, SceneInfo, SemanticLevel};
 pub use views::Views;

@@ -27,6 +27,8 @@ pub enum Purpose {
     BatchNormCalibration = 8,
     /// A Miniworld-Graph layout candidate (maze, positions, goal, expert tie-breaks).
     MiniworldGraph = 9,
+    /// A Miniworld-Semantic scene (maze and objects) or one of its graphs.
+    MiniworldSemantic = 10,
 }
 
 /// The stream for `(seed, purpose, a, b)`; `a` and `b` are e.g. split and item index.

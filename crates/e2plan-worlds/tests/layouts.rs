@@ -226,3 +226,59 @@ fn grid_layout_views_are_indexed_by_row_and_column() {
         "{e}"
     );
 }
+
+#[test]
+fn semantic_layouts_split_by_maze_and_round_trip_with_their_objects() {
+    use e2plan_worlds::{MiniworldSemanticConfig, SemanticLevel};
+    let config = MiniworldSemanticConfig {
+        maze_size: 11,
+        nodes: 48,
+        graphs_per_maze: 3,
+        level: SemanticLevel::B,
+        ..Default::default()
+    };
+    let mazes = SplitSizes {
+        train: 2,
+        val: 1,
+        test: 1,
+    };
+    let d = generate::miniworld_semantic(&config, mazes, 8, &|_| {}).unwrap();
+    assert_eq!((d.train.len(), d.val.len(), d.test.len()), (6, 3, 3));
+    assert_eq!(
+        d.meta.layout.as_ref().unwrap().kind,
+        LayoutKind::MiniworldSemantic
+    );
+    // Graphs of one maze share its walls and objects; the two training mazes differ.
+    let (a, b) = (
+        d.scene_of(SplitName::Train, 0).unwrap(),
+        d.scene_of(SplitName::Train, 2).unwrap(),
+    );
+    assert_eq!(a.scene, 0);
+    assert_eq!(a.objects, b.objects);
+    assert_eq!(
+        d.walls_of(SplitName::Train, 0),
+        d.walls_of(SplitName::Train, 2)
+    );
+    assert_ne!(
+        d.walls_of(SplitName::Train, 0),
+        d.walls_of(SplitName::Train, 3)
+    );
+    assert_eq!(d.scene_of(SplitName::Train, 3).unwrap().scene, 1);
+    for s in &d.train {
+        assert!((0..s.graph().num_nodes()).all(|i| !s.graph().is_obstacle(i)));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("s.npz");
+    d.write(&path).unwrap();
+    let back = Dataset::read(&path).unwrap();
+    assert_eq!(back, d);
+    let again = dir.path().join("t.npz");
+    generate::miniworld_semantic(&config, mazes, 8, &|_| {})
+        .unwrap()
+        .write(&again)
+        .unwrap();
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        std::fs::read(&again).unwrap()
+    );
+}

@@ -6,8 +6,8 @@ use std::time::Instant;
 
 use clap::{Args, Subcommand};
 use e2plan_worlds::{
-    Dataset, GraphWorldConfig, GridWorldConfig, LabelRule, MiniworldGraphConfig, ObstacleRule,
-    SplitSizes, generate,
+    Dataset, GraphWorldConfig, GridWorldConfig, LabelRule, MiniworldGraphConfig,
+    MiniworldSemanticConfig, ObstacleRule, SemanticLevel, SplitSizes, generate,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -101,6 +101,32 @@ pub enum World {
         #[command(flatten)]
         common: Common,
     },
+    /// Semantic-goal graphs in mazes with objects, the stand-in for the paper's semantic
+    /// proof of concept (`docs/visual.md`). --train/--val/--test count **mazes**, each with
+    /// --graphs-per-maze graphs; default 24/4/7 mazes.
+    MiniworldSemantic {
+        /// Maze side m (odd, ≥ 5).
+        #[arg(long, default_value_t = 15)]
+        size: usize,
+        /// Positions drawn per graph (the largest component is kept).
+        #[arg(long, default_value_t = 128)]
+        nodes: usize,
+        /// Nearest neighbours per node (the graph is then made undirected).
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        /// Graphs per maze.
+        #[arg(long, default_value_t = 20)]
+        graphs_per_maze: usize,
+        /// Distractor objects per maze.
+        #[arg(long, default_value_t = 3)]
+        distractors: usize,
+        /// a: one target category (red-pillar); b: a target category per graph, given as a
+        /// one-hot.
+        #[arg(long, default_value = "a")]
+        level: String,
+        #[command(flatten)]
+        common: Common,
+    },
 }
 
 impl World {
@@ -109,7 +135,8 @@ impl World {
             World::GridWorld { common, .. }
             | World::GraphWorld { common, .. }
             | World::MiniworldGrid { common, .. }
-            | World::MiniworldGraph { common, .. } => common,
+            | World::MiniworldGraph { common, .. }
+            | World::MiniworldSemantic { common, .. } => common,
         }
     }
 }
@@ -209,6 +236,53 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
             bar.finish_and_clear();
             d?
         }
+        World::MiniworldSemantic {
+            size,
+            nodes,
+            k,
+            graphs_per_maze,
+            distractors,
+            level,
+            ..
+        } => {
+            let mazes = sizes(common, (24, 4, 7))?;
+            let level = match level.as_str() {
+                "a" | "A" => SemanticLevel::A,
+                "b" | "B" => SemanticLevel::B,
+                other => {
+                    return Err(CliError(format!(
+                        "--level: expected a (one target category) or b (one per graph), found {other}"
+                    )));
+                }
+            };
+            let cfg = MiniworldSemanticConfig {
+                maze_size: *size,
+                nodes: *nodes,
+                k: *k,
+                graphs_per_maze: *graphs_per_maze,
+                distractors: *distractors,
+                level,
+                ..Default::default()
+            };
+            cfg.validate()?;
+            let graphs = (mazes.total().unwrap_or(usize::MAX) as u64)
+                .saturating_mul(*graphs_per_maze as u64);
+            let per_graph = GraphWorldConfig {
+                nodes: *nodes,
+                k: *k,
+                ..Default::default()
+            }
+            .bytes_per_graph()
+            .saturating_add((*size as u64).saturating_mul(*size as u64));
+            ensure_fits(
+                graphs.saturating_mul(per_graph),
+                "--size, --nodes, --k, --graphs-per-maze, --train, --val, --test",
+            )?;
+            let bar = progress(mazes.total().unwrap_or(0), "mazes");
+            let d = generate::miniworld_semantic(&cfg, mazes, common.seed, &|n| bar.inc(n as u64));
+            bar.finish_and_clear();
+            d?
+        }
     };
     dataset.write(&common.out)?;
     Ok((dataset, common.out.clone(), started.elapsed().as_secs_f64()))
@@ -243,8 +317,8 @@ pub(crate) fn summary(d: &Dataset, out: &Path, secs: f64, json: bool) -> CliResu
     } else {
         let s = d.meta.splits;
         let what = match &d.meta.layout {
-            Some(l) if l.kind == e2plan_worlds::LayoutKind::MiniworldGraph => format!(
-                "{} layout {}, {} graphs redrawn by the goal-component rule",
+            Some(l) if l.kind != e2plan_worlds::LayoutKind::MiniworldGrid => format!(
+                "{} layout {}, {} draws rejected by the generator's rules",
                 l.kind.name(),
                 l.layout_id,
                 l.rejected

@@ -138,9 +138,17 @@ pub fn run(args: &InspectArgs) -> CliResult {
     say!("action order    {}", m.action_order);
     say!("obstacle rule   {}", m.obstacle_rule.name());
     say!("generator       {}", serde_json::to_string(&m.generator)?);
+    if let e2plan_worlds::dataset::Generator::MiniworldSemantic(c) = &m.generator {
+        say!(
+            "semantic        level {:?}, {} graphs per maze, success within {} of path length of the goal (the ceiling below counts reaching the goal node itself)",
+            c.level,
+            c.graphs_per_maze,
+            c.success_radius
+        );
+    }
     if let Some(l) = &m.layout {
         say!(
-            "layout          {} {} ({} graphs redrawn by the goal-component rule)",
+            "layout          {} {} ({} draws rejected by the generator's rules)",
             l.kind.name(),
             l.layout_id,
             l.rejected

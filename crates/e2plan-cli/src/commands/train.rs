@@ -207,6 +207,16 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
             .clone()
             .ok_or_else(|| CliError("--data expected a dataset file, found none".into()))?;
         let data = Dataset::read(&data_path)?;
+        if data.meta.layout.as_ref().map(|l| l.kind)
+            == Some(e2plan_worlds::LayoutKind::MiniworldSemantic)
+        {
+            // Its goal must be found in the images: training on the goal flag would be
+            // another task.
+            return Err(CliError(format!(
+                "{}: expected a dataset with a goal input, found a miniworld-semantic layout, whose goal is given only by images (training from views is not in e2plan yet, docs/visual.md)",
+                data_path.display()
+            )));
+        }
         let config = new_config(args, &data, &data_path)?;
         fits_one_step(&config, &data)?;
         let out = args
