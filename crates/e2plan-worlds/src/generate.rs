@@ -251,18 +251,13 @@ pub fn miniworld_graph(
         }
     }
     let [train, val, test] = out;
-    let mut meta = Metadata::new(
-        WorldKind::GraphWorld,
-        None,
-        Some(seed),
-        ObstacleRule::Symmetric,
+    let meta = layout_metadata(
+        LayoutKind::MiniworldGraph,
         Generator::MiniworldGraph(config.clone()),
-    );
-    meta.layout = Some(Layout {
-        kind: LayoutKind::MiniworldGraph,
-        layout_id: layout_id(&(LayoutKind::MiniworldGraph, config, seed, sizes)),
+        layout_id(&(LayoutKind::MiniworldGraph, config, seed, sizes)),
+        seed,
         rejected,
-    });
+    );
     Ok(Dataset::new(meta, train, val, test).with_walls(walls))
 }
 
@@ -349,19 +344,37 @@ pub fn miniworld_semantic(
         }
     }
     let [train, val, test] = out;
+    let meta = layout_metadata(
+        LayoutKind::MiniworldSemantic,
+        Generator::MiniworldSemantic(config.clone()),
+        layout_id(&(LayoutKind::MiniworldSemantic, config, seed, sizes)),
+        seed,
+        rejected,
+    );
+    Ok(Dataset::new(meta, train, val, test)
+        .with_walls(walls)
+        .with_scenes(scenes))
+}
+
+/// The metadata of a graph layout: Graph World's, marked as the layout `kind`.
+fn layout_metadata(
+    kind: LayoutKind,
+    generator: Generator,
+    layout_id: String,
+    seed: u64,
+    rejected: u64,
+) -> Metadata {
     let mut meta = Metadata::new(
         WorldKind::GraphWorld,
         None,
         Some(seed),
         ObstacleRule::Symmetric,
-        Generator::MiniworldSemantic(config.clone()),
+        generator,
     );
     meta.layout = Some(Layout {
-        kind: LayoutKind::MiniworldSemantic,
-        layout_id: layout_id(&(LayoutKind::MiniworldSemantic, config, seed, sizes)),
+        kind,
+        layout_id,
         rejected,
     });
-    Ok(Dataset::new(meta, train, val, test)
-        .with_walls(walls)
-        .with_scenes(scenes))
+    meta
 }

@@ -69,23 +69,7 @@ impl GraphWorldConfig {
     /// [`Error::Parameter`] for fewer than 3 nodes, `k = 0`, `k ≥ N`, or an extent outside
     /// `[MIN_EXTENT, MAX_COORDINATE]`.
     pub fn validate(&self) -> Result<()> {
-        if self.nodes < 3 || self.nodes > u32::MAX as usize / 2 {
-            return Err(Error::parameter(
-                "--nodes",
-                "at least 3 nodes per graph",
-                self.nodes,
-            ));
-        }
-        if self.k == 0 || self.k >= self.nodes {
-            return Err(Error::parameter(
-                "--k",
-                format!(
-                    "a neighbour count in 1..{} (fewer than --nodes)",
-                    self.nodes
-                ),
-                self.k,
-            ));
-        }
+        check_nodes_and_k(self.nodes, self.k)?;
         if !(self.extent.is_finite() && (MIN_EXTENT..=MAX_COORDINATE).contains(&self.extent)) {
             return Err(Error::parameter(
                 "--extent",
@@ -96,6 +80,29 @@ impl GraphWorldConfig {
         }
         Ok(())
     }
+}
+
+/// Checks the node count (3 to 2³¹) and the neighbour count (1 to `nodes − 1`) of a kNN
+/// graph generator.
+///
+/// # Errors
+/// [`Error::Parameter`] naming `--nodes` or `--k`.
+pub(crate) fn check_nodes_and_k(nodes: usize, k: usize) -> Result<()> {
+    if nodes < 3 || nodes > u32::MAX as usize / 2 {
+        return Err(Error::parameter(
+            "--nodes",
+            "at least 3 nodes per graph",
+            nodes,
+        ));
+    }
+    if k == 0 || k >= nodes {
+        return Err(Error::parameter(
+            "--k",
+            format!("a neighbour count in 1..{nodes} (fewer than --nodes)"),
+            k,
+        ));
+    }
+    Ok(())
 }
 
 /// The undirected kNN edge list of a point set, with a self-loop per node, sorted.

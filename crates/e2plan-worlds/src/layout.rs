@@ -105,23 +105,7 @@ impl MiniworldGraphConfig {
             size: self.maze_size,
         }
         .validate()?;
-        if self.nodes < 3 || self.nodes > u32::MAX as usize / 2 {
-            return Err(Error::parameter(
-                "--nodes",
-                "at least 3 nodes per graph",
-                self.nodes,
-            ));
-        }
-        if self.k == 0 || self.k >= self.nodes {
-            return Err(Error::parameter(
-                "--k",
-                format!(
-                    "a neighbour count in 1..{} (fewer than --nodes)",
-                    self.nodes
-                ),
-                self.k,
-            ));
-        }
+        crate::graph_world::check_nodes_and_k(self.nodes, self.k)?;
         if !(0.0..=1.0).contains(&self.min_goal_component) {
             return Err(Error::parameter(
                 "--min-goal-component",

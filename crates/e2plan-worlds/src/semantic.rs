@@ -105,20 +105,7 @@ impl MiniworldSemanticConfig {
             size: self.maze_size,
         }
         .validate()?;
-        if self.nodes < 3 || self.nodes > u32::MAX as usize / 2 {
-            return Err(Error::parameter(
-                "--nodes",
-                "at least 3 nodes per graph",
-                self.nodes,
-            ));
-        }
-        if self.k == 0 || self.k >= self.nodes {
-            return Err(Error::parameter(
-                "--k",
-                format!("a neighbour count in 1..{}", self.nodes),
-                self.k,
-            ));
-        }
+        crate::graph_world::check_nodes_and_k(self.nodes, self.k)?;
         if self.graphs_per_maze == 0 {
             return Err(Error::parameter("--graphs-per-maze", "at least 1", 0));
         }

@@ -158,17 +158,27 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
     let common = world.common();
     check_out(&common.out)?;
     let dataset = match world {
-        World::GridWorld { size, .. } => {
-            let sizes = sizes(common, (10_000, 2_000, 2_000))?;
+        World::GridWorld { size, .. } | World::MiniworldGrid { size, .. } => {
+            let layout = matches!(world, World::MiniworldGrid { .. });
+            let sizes = sizes(
+                common,
+                if layout {
+                    (200, 50, 100)
+                } else {
+                    (10_000, 2_000, 2_000)
+                },
+            )?;
             let cfg = GridWorldConfig { size: *size };
             cfg.validate()?;
-            let need =
-                (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(cfg.bytes_per_maze());
-            ensure_fits(need, "--size, --train, --val, --test")?;
-            let bar = progress(sizes.total().unwrap_or(0), "mazes");
-            let d = generate::grid_world(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
-            bar.finish_and_clear();
-            d?
+            let flags = "--size, --train, --val, --test";
+            let each = cfg.bytes_per_maze();
+            generate_behind_bar(sizes.total(), 1, each, flags, "mazes", |p| {
+                if layout {
+                    generate::miniworld_grid(&cfg, sizes, common.seed, p)
+                } else {
+                    generate::grid_world(&cfg, sizes, common.seed, p)
+                }
+            })?
         }
         World::GraphWorld {
             nodes,
@@ -187,25 +197,15 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
                 label_rule: label_rule.parse::<LabelRule>()?,
             };
             cfg.validate()?;
-            let need =
-                (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(cfg.bytes_per_graph());
-            ensure_fits(need, "--nodes, --k, --train, --val, --test")?;
-            let bar = progress(sizes.total().unwrap_or(0), "graphs");
-            let d = generate::graph_world(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
-            bar.finish_and_clear();
-            d?
-        }
-        World::MiniworldGrid { size, .. } => {
-            let sizes = sizes(common, (200, 50, 100))?;
-            let cfg = GridWorldConfig { size: *size };
-            cfg.validate()?;
-            let need =
-                (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(cfg.bytes_per_maze());
-            ensure_fits(need, "--size, --train, --val, --test")?;
-            let bar = progress(sizes.total().unwrap_or(0), "mazes");
-            let d = generate::miniworld_grid(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
-            bar.finish_and_clear();
-            d?
+            let flags = "--nodes, --k, --train, --val, --test";
+            generate_behind_bar(
+                sizes.total(),
+                1,
+                cfg.bytes_per_graph(),
+                flags,
+                "graphs",
+                |p| generate::graph_world(&cfg, sizes, common.seed, p),
+            )?
         }
         World::MiniworldGraph {
             size,
@@ -222,19 +222,11 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
                 min_goal_component: *min_goal_component,
             };
             cfg.validate()?;
-            let per_graph = GraphWorldConfig {
-                nodes: *nodes,
-                k: *k,
-                ..Default::default()
-            }
-            .bytes_per_graph()
-            .saturating_add((*size as u64).saturating_mul(*size as u64));
-            let need = (sizes.total().unwrap_or(usize::MAX) as u64).saturating_mul(per_graph);
-            ensure_fits(need, "--size, --nodes, --k, --train, --val, --test")?;
-            let bar = progress(sizes.total().unwrap_or(0), "graphs");
-            let d = generate::miniworld_graph(&cfg, sizes, common.seed, &|n| bar.inc(n as u64));
-            bar.finish_and_clear();
-            d?
+            let flags = "--size, --nodes, --k, --train, --val, --test";
+            let each = layout_graph_bytes(*size, *nodes, *k);
+            generate_behind_bar(sizes.total(), 1, each, flags, "graphs", |p| {
+                generate::miniworld_graph(&cfg, sizes, common.seed, p)
+            })?
         }
         World::MiniworldSemantic {
             size,
@@ -265,27 +257,44 @@ pub fn generate_world(world: &World) -> Result<(Dataset, PathBuf, f64), CliError
                 ..Default::default()
             };
             cfg.validate()?;
-            let graphs = (mazes.total().unwrap_or(usize::MAX) as u64)
-                .saturating_mul(*graphs_per_maze as u64);
-            let per_graph = GraphWorldConfig {
-                nodes: *nodes,
-                k: *k,
-                ..Default::default()
-            }
-            .bytes_per_graph()
-            .saturating_add((*size as u64).saturating_mul(*size as u64));
-            ensure_fits(
-                graphs.saturating_mul(per_graph),
-                "--size, --nodes, --k, --graphs-per-maze, --train, --val, --test",
-            )?;
-            let bar = progress(mazes.total().unwrap_or(0), "mazes");
-            let d = generate::miniworld_semantic(&cfg, mazes, common.seed, &|n| bar.inc(n as u64));
-            bar.finish_and_clear();
-            d?
+            let flags = "--size, --nodes, --k, --graphs-per-maze, --train, --val, --test";
+            let each = layout_graph_bytes(*size, *nodes, *k);
+            generate_behind_bar(mazes.total(), *graphs_per_maze, each, flags, "mazes", |p| {
+                generate::miniworld_semantic(&cfg, mazes, common.seed, p)
+            })?
         }
     };
     dataset.write(&common.out)?;
     Ok((dataset, common.out.clone(), started.elapsed().as_secs_f64()))
+}
+
+/// Refuses a dataset that cannot fit in memory (`items × per_item` graphs of `bytes` each),
+/// then generates it behind a progress bar counting `what`.
+fn generate_behind_bar(
+    items: Option<usize>,
+    per_item: usize,
+    bytes: u64,
+    flags: &str,
+    what: &str,
+    generate: impl FnOnce(&(dyn Fn(usize) + Sync)) -> e2plan_worlds::Result<Dataset>,
+) -> CliResult<Dataset> {
+    let graphs = (items.unwrap_or(usize::MAX) as u64).saturating_mul(per_item as u64);
+    ensure_fits(graphs.saturating_mul(bytes), flags)?;
+    let bar = progress(items.unwrap_or(0), what);
+    let d = generate(&|n| bar.inc(n as u64));
+    bar.finish_and_clear();
+    Ok(d?)
+}
+
+/// About how many bytes one graph of a layout takes in memory: the graph and its maze.
+fn layout_graph_bytes(size: usize, nodes: usize, k: usize) -> u64 {
+    GraphWorldConfig {
+        nodes,
+        k,
+        ..Default::default()
+    }
+    .bytes_per_graph()
+    .saturating_add((size as u64).saturating_mul(size as u64))
 }
 
 fn sizes(c: &Common, default: (usize, usize, usize)) -> CliResult<SplitSizes> {
