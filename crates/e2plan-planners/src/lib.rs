@@ -69,10 +69,11 @@ pub use error::{Error, Result};
 pub use inference::{Plan, action_fields, plan, predict, score};
 pub use nn::{
     Affine, AffineLayer, BatchNormed, DenseMlp, EdgeMlp, EluMlp, EquivariantBias,
-    EquivariantConv2d, EquivariantLinear, FieldBatchNorm, GatConv, GcnConv, GraphConv, IMAGE_SIDE,
-    ImageEncoder, Lift, MessagePassing, MessagePassingConfig, Mlp, PositionMode, SymMlp,
-    VIEW_FEATURES, apply_affine, calibration_batches, copy_batch_norm_statistics, max_over_copies,
-    pixels, recalibrate_batch_norm, regular_fields, sym_message_passing,
+    EquivariantConv2d, EquivariantLinear, FieldBatchNorm, GatConv, GcnConv, GraphConv, GraphMapper,
+    GridMapper, IMAGE_SIDE, ImageEncoder, Lift, LiftMapper, MAPPER_HIDDEN, MessagePassing,
+    MessagePassingConfig, Mlp, PositionMode, SymMlp, VIEW_FEATURES, apply_affine,
+    calibration_batches, copy_batch_norm_statistics, max_over_copies, pixels,
+    recalibrate_batch_norm, regular_fields, sym_message_passing,
 };
 pub use planners::gnn_vin::{GnnKind, GnnVin, GnnVinConfig};
 pub use planners::mp_vin::{MpVin, MpVinConfig};

@@ -30,7 +30,7 @@ use crate::kernels::norm_act::{Activation, NormInput, NormParams, norm_act};
 /// application by its own batch statistics, whose distribution changes with the iteration
 /// (`V` starts at zero and grows), so one shared running average — dominated by the last
 /// iterations — would normalise the early ones wrongly in evaluation mode (the measurement is
-/// in `docs/results.md`, *Batch norm inside value iteration*). The training-mode function is
+/// in `docs/results-by-hand.md`, *Batch norm inside value iteration*). The training-mode function is
 /// unchanged; momentum 0.1, ε 1e-5 as burn's [`burn::nn::BatchNorm`].
 #[derive(Module, Debug)]
 pub struct FieldBatchNorm {

@@ -8,7 +8,7 @@
 //!   takes MP-VIN's plain widths and turns each into `int(w / √|G|) + 1` regular fields.
 //!   MP-VIN and Sym-MP-VIN aggregate messages by their **mean** at the cpu preset (the paper
 //!   sums): with the sum, MP-VIN R² did not learn Graph World 128 within the cpu budget, with
-//!   the mean it did (`docs/results.md`).
+//!   the mean it did (`docs/results-by-hand.md`).
 
 use std::fmt;
 
