@@ -226,14 +226,7 @@ fn prepare_datasets(out: &Path, plan: &Plan) -> CliResult<BTreeMap<PathBuf, Data
                 WorldConfig::Grid(c) => generate::grid_world(c, g.sizes, g.seed, &|_| {})?,
                 WorldConfig::Graph(c) => generate::graph_world(c, g.sizes, g.seed, &|_| {})?,
             };
-            if let Some(dir) = path.parent() {
-                std::fs::create_dir_all(dir).map_err(|e| {
-                    CliError(format!(
-                        "{}: cannot create the directory: {e}",
-                        dir.display()
-                    ))
-                })?;
-            }
+            make_parent(&path)?;
             d.write(&path)?;
             d
         };
@@ -283,14 +276,7 @@ fn write_ceiling(out: &Path, job: &DatasetJob, data: &Dataset) -> CliResult {
 }
 
 fn write_json(path: &Path, value: &impl Serialize) -> CliResult {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| {
-            CliError(format!(
-                "{}: cannot create the directory: {e}",
-                dir.display()
-            ))
-        })?;
-    }
+    make_parent(path)?;
     let text = serde_json::to_string_pretty(value)?;
     write_atomically(path, |w| std::io::Write::write_all(w, text.as_bytes()))?;
     Ok(())
