@@ -19,13 +19,23 @@ fn layout(f: &Fixture, world: &str, out: &str) {
 }
 
 fn views(f: &Fixture, layout: &str, out: &str) {
+    views_of_side(f, layout, out, 8);
+}
+
+/// Synthetic views of `side × side` pixels: bytes that differ by graph, node and camera.
+fn views_of_side(f: &Fixture, layout: &str, out: &str, side: usize) {
     let data = Dataset::read(&f.file(layout)).unwrap();
     let id = data.meta.layout.as_ref().unwrap().layout_id.clone();
+    let per = side * side * 3;
     write(
         &f.file(out),
         &data,
-        &ViewsMeta::new(&id, 8, 8, "synthetic"),
-        |_, g, n| (0..n * 4 * 8 * 8 * 3).map(|b| (b + g) as u8).collect(),
+        &ViewsMeta::new(&id, side, side, "synthetic"),
+        |_, g, n| {
+            (0..n * 4 * per)
+                .map(|b| ((b / per) * 29 + g * 7 + (b % per) / 97) as u8)
+                .collect()
+        },
     )
     .unwrap();
 }
@@ -187,5 +197,100 @@ fn semantic_layouts_are_generated_rendered_from_views_only_and_refused_for_goal_
         ],
         f.path(),
         &["--distractors", "9"],
+    );
+}
+
+#[test]
+fn planners_train_and_are_scored_from_views_with_their_map() {
+    let f = Fixture::new();
+    layout(&f, "miniworld-graph", "lg.npz");
+    layout(&f, "miniworld-grid", "lm.npz");
+    views_of_side(&f, "lg.npz", "gv.npz", 32);
+    views_of_side(&f, "lm.npz", "mv.npz", 32);
+    let train = |data: &str, views: &str, model: &str, extra: &[&str], out: &str| {
+        let mut args = vec![
+            "train", "--data", data, "--views", views, "--model", model, "--epochs", "1", "--k",
+            "3", "--out", out,
+        ];
+        args.extend(extra);
+        ok(&args, f.path())
+    };
+    train("lg.npz", "gv.npz", "mp-vin", &[], "plain");
+    train("lg.npz", "gv.npz", "sym-mp-vin", &["--group", "d4"], "lift");
+    train("lm.npz", "mv.npz", "vin", &[], "vin");
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("lift/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["planner"]["model"], "visual");
+    assert_eq!(config["planner"]["mapper"], "lift");
+    assert_eq!(config["planner"]["planner"]["model"], "sym-mp-vin");
+    let test: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("vin/test.json")).unwrap()).unwrap();
+    assert!(test["map"]["accuracy"].as_f64().is_some(), "{test}");
+    // Eval finds each run's own views; the map's scores stand beside the success.
+    let v: serde_json::Value = serde_json::from_str(&ok(
+        &[
+            "eval", "--run", "plain", "--run", "lift", "--data", "lg.npz", "--json",
+        ],
+        f.path(),
+    ))
+    .unwrap();
+    assert_eq!(v["maps"].as_array().unwrap().len(), 2);
+    assert!(v["summary"]["map_f1"]["mean"].as_f64().is_some());
+    // Resuming reads the run's own views.
+    ok(&["train", "--resume", "plain", "--epochs", "2"], f.path());
+    assert_eq!(
+        std::fs::read_to_string(f.file("plain/metrics.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        3
+    );
+
+    // Refusals, each before a run directory is made.
+    views(&f, "lg.npz", "small.npz");
+    fails(
+        &[
+            "train",
+            "--data",
+            "lg.npz",
+            "--views",
+            "small.npz",
+            "--out",
+            "r1",
+        ],
+        f.path(),
+        &["32×32", "8×8"],
+    );
+    fails(
+        &[
+            "train", "--data", "lg.npz", "--views", "gv.npz", "--mapper", "lift", "--out", "r2",
+        ],
+        f.path(),
+        &["mapper", "lift for mp-vin"],
+    );
+    fails(
+        &[
+            "train", "--data", "lg.npz", "--views", "gv.npz", "--model", "vin", "--out", "r3",
+        ],
+        f.path(),
+        &["no camera views"],
+    );
+    fails(
+        &[
+            "train", "--data", "lm.npz", "--views", "gv.npz", "--out", "r4",
+        ],
+        f.path(),
+        &["gv.npz", "layout_id"],
+    );
+    for r in ["r1", "r2", "r3", "r4"] {
+        assert!(!f.file(r).exists(), "{r} was created");
+    }
+    fails(
+        &[
+            "eval", "--run", "plain", "--data", "lg.npz", "--views", "mv.npz",
+        ],
+        f.path(),
+        &["mv.npz", "layout_id"],
     );
 }

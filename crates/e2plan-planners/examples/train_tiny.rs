@@ -48,6 +48,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         data_fingerprint: Some(data.fingerprint()),
         backend: Backend::Cpu,
         precise_bn: 0,
+        views: None,
     };
     let run = Run::create(&out, config)?;
     let test = run.train(

@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 ///   sorted by destination), padded with the index `num_edges` (a padding row)
 /// - gcn_norm: `[num_edges, 1]` `1 / sqrt(deg_i · deg_j)` (GCN's symmetric normalisation;
 ///   the self-loops are already edges)
+/// - views: the camera images, when every sample carries them ([`BatchViews`])
 pub struct GraphBatch {
     /// Node positions.
     pub positions: Tensor<2>,
@@ -51,6 +52,67 @@ pub struct GraphBatch {
     pub gcn_norm: Tensor<2>,
     /// The edges as host arrays (for the kernels).
     pub edges: Arc<EdgeIndex>,
+    /// The nodes' camera views (the visual tasks), when every sample has them.
+    pub views: Option<BatchViews>,
+}
+
+/// The camera views of a batch's nodes, for the image encoder.
+///
+/// # Shapes
+/// - images: `[rendered · K + 1, 3, H, W]` in `[0, 1]`: the `K` views of each rendered node
+///   of the batch, node by node, then one black image
+/// - rows: `[num_nodes · K]` the image each camera of each node sees: its own, or the black
+///   image for a node that was not rendered (a wall: one image of "nothing", so that the
+///   encoder runs once per real view)
+pub struct BatchViews {
+    /// The images.
+    pub images: Tensor<4>,
+    /// Per node and camera, its image's row in `images`.
+    pub rows: Tensor<1, Int>,
+    /// Cameras per node (counter-clockwise).
+    pub cameras: usize,
+}
+
+impl BatchViews {
+    /// The views of `samples`, when all of them carry views of one shape.
+    fn new(samples: &[&Sample], device: &Device) -> Option<Self> {
+        let first = samples.first()?.views()?;
+        let (cameras, (h, w)) = (first.cameras(), first.image_size());
+        let mut bytes = Vec::new();
+        let mut rows = Vec::new();
+        let mut rendered = 0i64;
+        for s in samples {
+            let v = s.views()?;
+            if v.cameras() != cameras || v.image_size() != (h, w) {
+                return None;
+            }
+            bytes.extend_from_slice(v.bytes());
+            for r in v.rows() {
+                match r {
+                    Some(r) => rows.extend(
+                        (0..cameras as i64)
+                            .map(|k| (rendered + i64::from(*r)) * cameras as i64 + k),
+                    ),
+                    None => rows.extend(std::iter::repeat_n(-1, cameras)),
+                }
+            }
+            rendered += v.rendered() as i64;
+        }
+        let black = rendered * cameras as i64;
+        for r in &mut rows {
+            if *r < 0 {
+                *r = black;
+            }
+        }
+        bytes.extend(std::iter::repeat_n(0u8, h * w * 3));
+        let images = crate::nn::pixels(&bytes, black as usize + 1, h, w, device);
+        let n = rows.len();
+        Some(Self {
+            images,
+            rows: Tensor::from_data(TensorData::new(rows, [n]), device),
+            cameras,
+        })
+    }
 }
 
 /// How messages arriving at a node are combined (the paper sums; `docs/planners.md`).
@@ -127,6 +189,7 @@ impl GraphBatch {
         let num_labelled = mask.iter().filter(|&&m| m > 0.0).count();
         let edges = Arc::new(EdgeIndex::new(n, &src, &dst));
         Self {
+            views: BatchViews::new(samples, device),
             edges,
             targets: Tensor::from_data(TensorData::new(targets, [n, 2]), device),
             actions: Tensor::from_data(TensorData::new(actions, [n]), device),
@@ -144,6 +207,29 @@ impl GraphBatch {
             ),
             max_degree,
             gcn_norm: Tensor::from_data(TensorData::new(gcn_norm, [e, 1]), device),
+        }
+    }
+
+    /// The same batch with other node features (`[num_nodes, C]`) and without the views:
+    /// what a visual planner hands its planner, the predicted occupancy in place of the
+    /// true one. The tensors are shared, not copied.
+    pub fn with_features(&self, features: Tensor<2>) -> Self {
+        Self {
+            positions: self.positions.clone(),
+            features,
+            src: self.src.clone(),
+            dst: self.dst.clone(),
+            degree: self.degree.clone(),
+            targets: self.targets.clone(),
+            actions: self.actions.clone(),
+            mask: self.mask.clone(),
+            num_labelled: self.num_labelled,
+            node_offsets: self.node_offsets.clone(),
+            neighbourhood: self.neighbourhood.clone(),
+            max_degree: self.max_degree,
+            gcn_norm: self.gcn_norm.clone(),
+            edges: Arc::clone(&self.edges),
+            views: None,
         }
     }
 

@@ -15,6 +15,11 @@
 //!   heads are swept over angles outside the group, comparing the actions (rotated by the
 //!   angle) and the invariant node values — how far a finite `G` is from O(2).
 //!
+//! * A visual planner (encoder, mapper, planner) is checked under the rotations by whole
+//!   camera steps only (C4 for four cameras): positions turned and every node's views shifted
+//!   cyclically (what camera `k` saw, camera `k + 1` sees), and under translations; the
+//!   stored views are permuted, never rendered again.
+//!
 //! Errors are the maximum absolute difference and that maximum divided by the largest
 //! entry of the expected output, per quantity; a check's error is its worst quantity's.
 
@@ -230,6 +235,7 @@ fn output_types(config: &PlannerConfig, group: Group) -> Result<(OutputTypes, bo
         }
         PlannerConfig::MpVin(c) => (plain(c.l_q, c.head)?, c.positions == PositionMode::Relative),
         PlannerConfig::GnnVin(c) => (plain(c.l_q, c.head)?, false),
+        PlannerConfig::Visual(c) => return output_types(&c.planner, group),
         PlannerConfig::Vin(_) | PlannerConfig::SymVin(_) => {
             return Err(Error::setting(
                 "model",
@@ -310,6 +316,40 @@ pub fn check_equivariance(
             "none",
         ));
     }
+    // A visual planner sees the world through K cameras: only the rotations by whole camera
+    // steps have an image (its views shifted); reflections and other angles have none.
+    let cameras = config.visual().map(|v| v.cameras);
+    if let Some(k) = cameras {
+        config.prepare(samples, 0)?;
+        if !group.rotation_order().is_multiple_of(k) {
+            return Err(Error::setting(
+                "group",
+                format!("a group whose rotations hold the cameras' C{k}"),
+                group,
+            ));
+        }
+    }
+    let camera_steps = |g: Element| -> Option<usize> {
+        let Some(k) = cameras else { return Some(0) };
+        let per_step = group.rotation_order() / k;
+        (!g.flip && g.rotation.is_multiple_of(per_step)).then(|| g.rotation / per_step)
+    };
+    let turned: Vec<Vec<Sample>> = match cameras {
+        None => Vec::new(),
+        Some(k) => (0..k)
+            .map(|steps| {
+                samples
+                    .iter()
+                    .map(|s| {
+                        let views = s.views().expect("checked by prepare").shifted(steps);
+                        s.clone()
+                            .with_views(std::sync::Arc::new(views))
+                            .expect("the same nodes")
+                    })
+                    .collect()
+            })
+            .collect(),
+    };
     let refs: Vec<&Sample> = samples.iter().collect();
     let (device, model) = match mode {
         Mode::Train => {
@@ -324,8 +364,11 @@ pub fn check_equivariance(
         .flat_map(|s| s.graph().positions().iter())
         .map(|p| [f64::from(p[0]), f64::from(p[1])])
         .collect();
-    let run_moved = |motion: Option<Motion>, jitter: &[f64]| -> Outputs {
-        let mut batch = GraphBatch::new(&refs, &device);
+    let run_turned = |motion: Option<Motion>, jitter: &[f64], steps: usize| -> Outputs {
+        let mut batch = match turned.get(steps) {
+            Some(views) => GraphBatch::new(&views.iter().collect::<Vec<_>>(), &device),
+            None => GraphBatch::new(&refs, &device),
+        };
         if let Some(m) = motion {
             let moved: Vec<f32> = positions
                 .iter()
@@ -358,6 +401,7 @@ pub fn check_equivariance(
             actions: host(out.actions),
         }
     };
+    let run_moved = |motion: Option<Motion>, jitter: &[f64]| run_turned(motion, jitter, 0);
     let run = |motion: Option<Motion>| run_moved(motion, &[]);
     let base = run(None);
     let mut rng = stream(options.seed, Purpose::EquivarianceCheck, 0, 0);
@@ -385,12 +429,15 @@ pub fn check_equivariance(
     let centre = if relative { point(10.0) } else { [0.0, 0.0] };
     let mut checks = Vec::new();
     for g in group.elements() {
+        let Some(steps) = camera_steps(g) else {
+            continue;
+        };
         let motion = Motion {
             matrix: group.matrix(g),
             centre,
             shift: [0.0, 0.0],
         };
-        let moved = run(Some(motion));
+        let moved = run_turned(Some(motion), &[], steps);
         checks.push(compare_element(&types, g, &base, &moved));
     }
     if relative {
@@ -407,7 +454,7 @@ pub fn check_equivariance(
             checks.push(check);
         }
     }
-    if config.head() == PolicyHead::Continuous {
+    if config.head() == PolicyHead::Continuous && cameras.is_none() {
         for &degrees in &options.angles {
             let matrix = rotation(degrees);
             let moved = run(Some(Motion {

@@ -7,6 +7,7 @@ use burn::tensor::Device;
 use e2plan_worlds::discretise::cell_of;
 use e2plan_worlds::metric::{Budget, EvalReport, evaluate};
 use e2plan_worlds::{ActionField, Sample};
+use serde::{Deserialize, Serialize};
 
 use crate::Result;
 use crate::batch::GraphBatch;
@@ -127,8 +128,126 @@ pub fn score(
     seed: u64,
     device: &Device,
 ) -> Result<EvalReport> {
+    score_with(config, model, samples, seed, device, Walls::Block)
+}
+
+/// Whether walls stop the agent in the rollouts of [`score_with`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Walls {
+    /// A move onto an obstacle node leaves the agent where it is (the metric of every number
+    /// e2plan reports).
+    #[default]
+    Block,
+    /// Obstacle nodes can be entered, as in the authors' release of the visual tasks, whose
+    /// rollout consults the predicted map (for comparison only; the graph's edges are kept).
+    Ignore,
+}
+
+/// [`score`] with a choice of whether walls block the rollouts.
+///
+/// # Errors
+/// As [`score`].
+pub fn score_with(
+    config: &PlannerConfig,
+    model: &Planner,
+    samples: &[Sample],
+    seed: u64,
+    device: &Device,
+    walls: Walls,
+) -> Result<EvalReport> {
     let inputs = config.prepare(samples, seed)?;
     let fields = predict(model, config.head(), &inputs, 32, device);
     let fields = config.fields_on(samples, fields);
-    Ok(evaluate(samples, &fields, seed, Budget::TwiceNodes)?)
+    Ok(match walls {
+        Walls::Block => evaluate(samples, &fields, seed, Budget::TwiceNodes)?,
+        Walls::Ignore => {
+            let open: Vec<Sample> = samples.iter().map(Sample::with_walls_ignored).collect();
+            evaluate(&open, &fields, seed, Budget::TwiceNodes)?
+        }
+    })
+}
+
+/// How well a visual planner's mapper predicted occupancy (a node is predicted occupied
+/// where its logit is positive), counted over every node of the graphs. Nodes that were not
+/// rendered (walls) are seen by the mapper as one black image, which reveals that they are
+/// walls: `rendered_accuracy` counts the rendered (free) nodes alone, where the mapper has to
+/// recognise free space from the images.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapReport {
+    /// Nodes counted.
+    pub nodes: usize,
+    /// Correct predictions over all nodes.
+    pub accuracy: f64,
+    /// Of the nodes predicted occupied, the fraction that are (1 when none is predicted).
+    pub precision: f64,
+    /// Of the occupied nodes, the fraction predicted so (1 when none is occupied).
+    pub recall: f64,
+    /// The harmonic mean of precision and recall.
+    pub f1: f64,
+    /// Correct predictions over the rendered nodes (all free).
+    pub rendered_accuracy: f64,
+}
+
+/// The mapper's occupancy scores on `samples`, or `None` for a planner without a mapper.
+///
+/// # Errors
+/// As [`PlannerConfig::prepare`].
+pub fn map_scores(
+    config: &PlannerConfig,
+    model: &Planner,
+    samples: &[Sample],
+    device: &Device,
+) -> Result<Option<MapReport>> {
+    let Planner::Visual(visual) = model else {
+        return Ok(None);
+    };
+    let inputs = config.prepare(samples, 0)?;
+    let visual = visual.valid();
+    let (mut tp, mut fp, mut fn_, mut tn) = (0usize, 0usize, 0usize, 0usize);
+    let (mut rendered, mut rendered_right) = (0usize, 0usize);
+    for chunk in inputs.chunks(32) {
+        let refs: Vec<&Sample> = chunk.iter().collect();
+        let batch = GraphBatch::new(&refs, device);
+        let logits: Vec<f32> = visual
+            .occupancy_logits(&batch)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 logits");
+        let mut at = 0;
+        for s in chunk {
+            let g = s.graph();
+            for i in 0..g.num_nodes() {
+                let said = logits[at + i] > 0.0;
+                let is = g.is_obstacle(i);
+                match (said, is) {
+                    (true, true) => tp += 1,
+                    (true, false) => fp += 1,
+                    (false, true) => fn_ += 1,
+                    (false, false) => tn += 1,
+                }
+                if s.views().and_then(|v| v.rows()[i]).is_some() {
+                    rendered += 1;
+                    rendered_right += usize::from(said == is);
+                }
+            }
+            at += g.num_nodes();
+        }
+    }
+    let ratio = |a: usize, b: usize| if b == 0 { 1.0 } else { a as f64 / b as f64 };
+    let (precision, recall) = (ratio(tp, tp + fp), ratio(tp, tp + fn_));
+    let nodes = tp + fp + fn_ + tn;
+    Ok(Some(MapReport {
+        nodes,
+        accuracy: ratio(tp + tn, nodes),
+        precision,
+        recall,
+        f1: if precision + recall > 0.0 {
+            2.0 * precision * recall / (precision + recall)
+        } else {
+            0.0
+        },
+        rendered_accuracy: ratio(rendered_right, rendered),
+    }))
 }

@@ -60,13 +60,16 @@ mod planners;
 mod train;
 
 pub use backend::Backend;
-pub use batch::{Aggregation, EdgeIndex, GraphBatch};
+pub use batch::{Aggregation, BatchViews, EdgeIndex, GraphBatch};
 pub use check::{
     Check, CheckOptions, EquivarianceReport, Mode, Transform, calibrate_batch_norm,
     check_equivariance,
 };
 pub use error::{Error, Result};
-pub use inference::{Plan, action_fields, plan, predict, score};
+pub use inference::{
+    MapReport, Plan, Walls, action_fields, map_scores, plan, predict, score, score_with,
+};
+pub use nn::boxed::Boxed;
 pub use nn::{
     Affine, AffineLayer, BatchNormed, DenseMlp, EdgeMlp, EluMlp, EquivariantBias,
     EquivariantConv2d, EquivariantLinear, FieldBatchNorm, GatConv, GcnConv, GraphConv, GraphMapper,
@@ -85,6 +88,7 @@ pub use planners::value_iteration::{
     PlannerOutput, Stage, value_iteration, value_iteration_pooled,
 };
 pub use planners::vin::{Vin, VinConfig};
+pub use planners::visual::{MapperKind, OccupancyMapper, VisualConfig, VisualPlanner, map_loss};
 pub use planners::{MAX_GROUP_ORDER, Model, Planner, PlannerConfig, PolicyHead, check_group_order};
 pub use train::checkpoint::{load_weights, save_weights};
 pub use train::preset::{ModelChoice, Preset, Variant};

@@ -115,6 +115,7 @@ fn run_files_survive_damage() {
         data_fingerprint: Some("ab".repeat(32)),
         backend: Backend::Cpu,
         precise_bn: 0,
+        views: None,
     };
     let run = Run::create(&run_dir, config.clone()).unwrap();
     drop(run);

@@ -152,6 +152,14 @@ impl Graph {
         self.obstacles[i]
     }
 
+    /// The same graph with no obstacle: every node can be entered (the edges are kept).
+    pub fn without_obstacles(&self) -> Graph {
+        Graph {
+            obstacles: vec![false; self.obstacles.len()],
+            ..self.clone()
+        }
+    }
+
     /// The nodes `j` with an edge `(i, j)`, ascending (the self-loop included if present).
     pub fn successors(&self, i: usize) -> impl ExactSizeIterator<Item = usize> + '_ {
         let (a, b) = (self.offsets[i] as usize, self.offsets[i + 1] as usize);

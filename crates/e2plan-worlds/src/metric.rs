@@ -383,6 +383,29 @@ mod tests {
     }
 
     #[test]
+    fn a_rollout_that_ignores_walls_walks_through_them_and_the_default_does_not() {
+        let mut walls = vec![false; 9];
+        walls[1] = true; // (0,1), between the start (0,0) and the goal (0,2)
+        let maze = Maze::new(3, walls, (0, 2)).unwrap();
+        let g = maze.to_graph();
+        let sol = solve(
+            &g,
+            ObstacleRule::Symmetric,
+            &mut crate::seed::stream(0, crate::seed::Purpose::Batching, 0, 0),
+        );
+        let s = Sample::from_expert(g, &sol, -9.0);
+        // East everywhere: through the wall at (0,1) to the goal at (0,2).
+        let east = ActionField::Discrete(vec![Some(GridAction::East); 9]);
+        let start = 0;
+        assert!(s.valid_starts().contains(&start));
+        assert!(!rollout(&s, &east, start, Budget::TwiceNodes).reached);
+        let open = s.with_walls_ignored();
+        assert!(rollout(&open, &east, start, Budget::TwiceNodes).reached);
+        assert_eq!(open.valid_starts(), s.valid_starts());
+        assert_eq!(open.distance(start), s.distance(start));
+    }
+
+    #[test]
     fn logits_argmax_and_shape_errors() {
         let f = ActionField::from_logits(&[
             0.0,

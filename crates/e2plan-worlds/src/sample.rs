@@ -4,6 +4,8 @@ use crate::error::{Error, Result};
 use crate::expert::ExpertSolution;
 use crate::graph::Graph;
 use crate::grid::GridAction;
+use crate::views::NodeViews;
+use std::sync::Arc;
 
 /// A graph with the expert's answer. Node `i` is *reachable* when it is the goal or has an
 /// expert move; for reachable nodes `values[i] = −(shortest path length)`; elsewhere it holds
@@ -13,6 +15,9 @@ pub struct Sample {
     graph: Graph,
     values: Vec<f32>,
     next: Vec<Option<u32>>,
+    /// The camera views of the nodes, once a views file is attached
+    /// ([`crate::views::Views::attach`]); shared, so cloning a sample does not copy images.
+    views: Option<Arc<NodeViews>>,
 }
 
 impl Sample {
@@ -32,6 +37,7 @@ impl Sample {
             graph,
             values,
             next: solution.next.clone(),
+            views: None,
         }
     }
 
@@ -78,7 +84,67 @@ impl Sample {
             graph,
             values,
             next,
+            views: None,
         })
+    }
+
+    /// The sample with the camera views of its nodes.
+    ///
+    /// # Errors
+    /// As [`Sample::set_views`].
+    pub fn with_views(mut self, views: Arc<NodeViews>) -> Result<Self> {
+        self.set_views(views)?;
+        Ok(self)
+    }
+
+    /// Attaches the camera views of the nodes.
+    ///
+    /// # Errors
+    /// [`Error::Mismatch`] unless `views` has one row per node and images exactly for the
+    /// free nodes (obstacles are walls, which no camera stands in).
+    pub fn set_views(&mut self, views: Arc<NodeViews>) -> Result<()> {
+        let g = &self.graph;
+        if views.rows().len() != g.num_nodes() {
+            return Err(Error::Mismatch(format!(
+                "expected views for {} nodes, found {}",
+                g.num_nodes(),
+                views.rows().len()
+            )));
+        }
+        if let Some(i) = (0..g.num_nodes()).find(|&i| views.rows()[i].is_some() == g.is_obstacle(i))
+        {
+            return Err(Error::Mismatch(format!(
+                "expected images exactly for the free nodes, but node {i} ({}) {}",
+                if g.is_obstacle(i) {
+                    "an obstacle"
+                } else {
+                    "free"
+                },
+                if g.is_obstacle(i) {
+                    "has them"
+                } else {
+                    "has none"
+                }
+            )));
+        }
+        self.views = Some(views);
+        Ok(())
+    }
+
+    /// The camera views of the nodes, if attached.
+    pub fn views(&self) -> Option<&NodeViews> {
+        self.views.as_deref()
+    }
+
+    /// The sample for a rollout that ignores walls (`e2plan eval --rollout-walls ignore`,
+    /// the authors' release's behaviour, for comparison only): obstacle nodes can be entered;
+    /// the edges, the expert's values and moves, and so the starts and the optimal lengths,
+    /// are the sample's own.
+    pub fn with_walls_ignored(&self) -> Self {
+        Self {
+            graph: self.graph.without_obstacles(),
+            ..self.clone()
+        }
     }
 
     /// The graph.

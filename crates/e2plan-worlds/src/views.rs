@@ -9,6 +9,7 @@
 //! | `S/views/GGGGGG` | u8 | `(rendered nodes of graph G, K, H, W, C)` | the K views of each rendered node, HWC |
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -213,6 +214,169 @@ impl Views {
             .reader
             .read::<u8>(&name, &[None, None, None, None, None])?;
         Ok(data)
+    }
+}
+
+impl Views {
+    /// Reads every graph's block and attaches it to the graph's sample in `data` (the layout
+    /// this file was opened against), so that batches of those samples carry their images.
+    ///
+    /// # Errors
+    /// [`Error::File`] when a block is missing or damaged; [`Error::Parameter`] when `data`
+    /// is not the dataset the file was opened against (another number of graphs or nodes).
+    pub fn attach(&mut self, data: &mut Dataset) -> Result<()> {
+        let (k, h, w) = (
+            self.views_per_node(),
+            self.meta.image.height,
+            self.meta.image.width,
+        );
+        if self.meta.image.channels != 3 {
+            return Err(Error::file(
+                &self.path(),
+                format!(
+                    "field `metadata.image.channels`: expected 3 (RGB), found {}",
+                    self.meta.image.channels
+                ),
+            ));
+        }
+        for split in SplitName::ALL {
+            let samples = match split {
+                SplitName::Train => &mut data.train,
+                SplitName::Val => &mut data.val,
+                SplitName::Test => &mut data.test,
+            };
+            let rows = self.rows[split_index(split)].clone();
+            if rows.len() != samples.len() {
+                return Err(Error::parameter(
+                    "dataset",
+                    format!(
+                        "{} graphs in {} (the views' layout)",
+                        rows.len(),
+                        split.name()
+                    ),
+                    samples.len(),
+                ));
+            }
+            for (g, sample) in samples.iter_mut().enumerate() {
+                let block = self.block(split, g)?;
+                let views = NodeViews::new(k, h, w, rows[g].clone(), block)?;
+                sample.set_views(Arc::new(views)).map_err(|e| {
+                    Error::file(&self.path(), format!("{} graph {g}: {e}", split.name()))
+                })?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The camera views of one graph's nodes in memory, as a [`crate::Sample`] carries them:
+/// `K` views of `H × W` RGB bytes (HWC) per rendered node, in node order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NodeViews {
+    cameras: usize,
+    height: usize,
+    width: usize,
+    rows: Vec<Option<u32>>,
+    block: Vec<u8>,
+}
+
+impl NodeViews {
+    /// Views of `cameras` cameras of `height × width` pixels: per node its row in `block`
+    /// (`None`: not rendered), `block` the `(rendered, K, H, W, 3)` bytes.
+    ///
+    /// # Errors
+    /// [`Error::Parameter`] when the rows are not `0, 1, …` over the rendered nodes or
+    /// `block` has another length.
+    pub fn new(
+        cameras: usize,
+        height: usize,
+        width: usize,
+        rows: Vec<Option<u32>>,
+        block: Vec<u8>,
+    ) -> Result<Self> {
+        let mut next = 0u32;
+        for (i, r) in rows.iter().enumerate() {
+            if let Some(r) = *r {
+                if r != next {
+                    return Err(Error::parameter(
+                        "rows",
+                        format!("row {next} at node {i} (rendered nodes in node order)"),
+                        r,
+                    ));
+                }
+                next += 1;
+            }
+        }
+        let want = next as usize * cameras * height * width * 3;
+        if cameras == 0 || block.len() != want {
+            return Err(Error::parameter(
+                "block",
+                format!("{want} bytes ({next} nodes × {cameras} views × {height}×{width}×3)"),
+                block.len(),
+            ));
+        }
+        Ok(Self {
+            cameras,
+            height,
+            width,
+            rows,
+            block,
+        })
+    }
+
+    /// Cameras per node.
+    pub fn cameras(&self) -> usize {
+        self.cameras
+    }
+
+    /// `(height, width)` of every image.
+    pub fn image_size(&self) -> (usize, usize) {
+        (self.height, self.width)
+    }
+
+    /// Per node, its row among the rendered nodes (`None`: not rendered).
+    pub fn rows(&self) -> &[Option<u32>] {
+        &self.rows
+    }
+
+    /// Rendered nodes.
+    pub fn rendered(&self) -> usize {
+        self.rows.iter().filter(|r| r.is_some()).count()
+    }
+
+    /// All the images, `(rendered, K, H, W, 3)` bytes.
+    pub fn bytes(&self) -> &[u8] {
+        &self.block
+    }
+
+    /// Node `i`'s `K` views (`K · H · W · 3` bytes), `None` when it was not rendered.
+    pub fn node(&self, i: usize) -> Option<&[u8]> {
+        let per = self.cameras * self.height * self.width * 3;
+        let r = self.rows.get(i).copied().flatten()? as usize;
+        Some(&self.block[r * per..(r + 1) * per])
+    }
+
+    /// The views with every node's cameras turned by `steps` camera steps: what view `k`
+    /// saw, view `k + steps` sees (mod `K`) — the views of the world turned by
+    /// `steps · 360°/K` counter-clockwise.
+    pub fn shifted(&self, steps: usize) -> Self {
+        let k = self.cameras;
+        let view = self.height * self.width * 3;
+        let mut block = vec![0u8; self.block.len()];
+        for (node, out) in self
+            .block
+            .chunks_exact(k * view)
+            .zip(block.chunks_exact_mut(k * view))
+        {
+            for v in 0..k {
+                let to = (v + steps) % k;
+                out[to * view..(to + 1) * view].copy_from_slice(&node[v * view..(v + 1) * view]);
+            }
+        }
+        Self {
+            block,
+            ..self.clone()
+        }
     }
 }
 

@@ -282,3 +282,62 @@ fn semantic_layouts_split_by_maze_and_round_trip_with_their_objects() {
         std::fs::read(&again).unwrap()
     );
 }
+
+#[test]
+fn attached_views_follow_their_nodes_and_turn_by_camera_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v.npz");
+    let mut data = graph_layout(4);
+    write_views(&data, &path, None);
+    let mut views = Views::open(&path, &data).unwrap();
+    views.attach(&mut data).unwrap();
+    let s = &data.val[0];
+    let v = s.views().expect("attached");
+    assert_eq!((v.cameras(), v.image_size()), (4, (2, 3)));
+    let free: Vec<usize> = (0..s.graph().num_nodes())
+        .filter(|&i| !s.graph().is_obstacle(i))
+        .collect();
+    assert_eq!(v.rendered(), free.len());
+    // Pixel bytes of the writer are (node row + view) mod 256: view k of the 3rd free node.
+    let node = v.node(free[2]).unwrap();
+    assert_eq!(node.len(), 4 * 18);
+    for k in 0..4 {
+        assert!(
+            node[k * 18..(k + 1) * 18]
+                .iter()
+                .all(|&b| b as usize == 2 + k)
+        );
+    }
+    let obstacle = (0..s.graph().num_nodes()).find(|&i| s.graph().is_obstacle(i));
+    assert!(obstacle.is_some_and(|i| v.node(i).is_none()));
+    // One camera step: what view k saw, view k + 1 sees.
+    let turned = v.shifted(1);
+    let node = turned.node(free[2]).unwrap();
+    for k in 0..4 {
+        assert!(
+            node[k * 18..(k + 1) * 18]
+                .iter()
+                .all(|&b| b as usize == 2 + (k + 3) % 4)
+        );
+    }
+    assert_eq!(v.shifted(4), *v);
+}
+
+#[test]
+fn views_that_do_not_fit_their_sample_are_refused() {
+    use e2plan_worlds::NodeViews;
+    use std::sync::Arc;
+    assert!(NodeViews::new(4, 2, 3, vec![Some(0), None, Some(2)], vec![0; 2 * 72]).is_err());
+    assert!(NodeViews::new(4, 2, 3, vec![Some(0), None, Some(1)], vec![0; 72]).is_err());
+    let data = graph_layout(5);
+    let s = data.test[0].clone();
+    let n = s.graph().num_nodes();
+    // Images for every node, walls included: refused.
+    let rows: Vec<Option<u32>> = (0..n as u32).map(Some).collect();
+    let all = NodeViews::new(1, 2, 3, rows, vec![0; n * 18]).unwrap();
+    let e = s.clone().with_views(Arc::new(all)).unwrap_err().to_string();
+    assert!(e.contains("free nodes"), "{e}");
+    let short = NodeViews::new(1, 2, 3, vec![None; n - 1], Vec::new()).unwrap();
+    let e = s.with_views(Arc::new(short)).unwrap_err().to_string();
+    assert!(e.contains(&format!("{n} nodes")), "{e}");
+}

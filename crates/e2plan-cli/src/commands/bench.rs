@@ -56,6 +56,12 @@ pub struct BenchArgs {
     /// batch of this many views: forward, and forward + backward, per view and in GFLOP/s.
     #[arg(long, value_name = "VIEWS")]
     pub encoder: Option<usize>,
+    /// Time visual training steps instead of the Graph World table: per model (its default
+    /// mapper), a batch of 32 Miniworld-grid 15×15 mazes and, for the graph planners, of 32
+    /// Miniworld-Graph 256 graphs, four 32×32 views in every free node (synthetic pixels:
+    /// the step's cost does not depend on them).
+    #[arg(long)]
+    pub visual: bool,
     /// Sym-MP-VIN's policy layer: equivariant (default) or plain (not equivariant).
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
@@ -257,6 +263,9 @@ pub fn run(args: &BenchArgs) -> CliResult {
     if let Some(views) = args.encoder {
         encoder_rates(views, args.reps, threads, args.json)?;
     }
+    if args.visual {
+        return visual_steps(args, threads);
+    }
     if !args.json {
         say!(
             "e2plan bench: preset {}, device {}, Graph World batches of 32 graphs, median of {} runs, {} threads",
@@ -392,6 +401,121 @@ pub fn run(args: &BenchArgs) -> CliResult {
                         slow / fast
                     );
                 }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Four views of 32×32 pixels for every free node of `sample`, bytes from a fixed hash.
+fn synthetic_views(sample: Sample) -> CliResult<Sample> {
+    use e2plan_planners::IMAGE_SIDE;
+    use e2plan_worlds::NodeViews;
+    let g = sample.graph();
+    let mut rows = Vec::with_capacity(g.num_nodes());
+    let mut next = 0u32;
+    for i in 0..g.num_nodes() {
+        rows.push((!g.is_obstacle(i)).then_some(next));
+        next += u32::from(!g.is_obstacle(i));
+    }
+    let bytes = next as usize * 4 * IMAGE_SIDE * IMAGE_SIDE * 3;
+    let block = (0..bytes)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
+    let views = NodeViews::new(4, IMAGE_SIDE, IMAGE_SIDE, rows, block)?;
+    Ok(sample.with_views(std::sync::Arc::new(views))?)
+}
+
+/// `bench --visual`: a visual planner's training step (encoder, mapper, planner, both
+/// losses, RMSprop) on batches of 32 Miniworld mazes and graphs.
+fn visual_steps(args: &BenchArgs, threads: usize) -> CliResult {
+    use e2plan_planners::VisualConfig;
+    use e2plan_worlds::{GridWorldConfig, MiniworldGraphConfig, SplitSizes};
+    let sizes = SplitSizes {
+        train: 32,
+        val: 0,
+        test: 0,
+    };
+    let worlds = [
+        (
+            "miniworld-grid 15×15",
+            generate::miniworld_grid(&GridWorldConfig { size: 15 }, sizes, 0, &|_| {})?,
+        ),
+        (
+            "miniworld-graph 256",
+            generate::miniworld_graph(&MiniworldGraphConfig::default(), sizes, 0, &|_| {})?,
+        ),
+    ];
+    if !args.json {
+        say!(
+            "e2plan bench --visual: preset {}, batches of 32, four 32×32 views per free node, median of {} runs, {} threads",
+            args.preset,
+            args.reps,
+            threads
+        );
+    }
+    let device = args.device.training_device()?;
+    for (world, data) in worlds {
+        let grid = data.meta.grid_size.is_some();
+        let samples: Vec<Sample> = data
+            .train
+            .into_iter()
+            .map(synthetic_views)
+            .collect::<CliResult<_>>()?;
+        let views: usize = samples
+            .iter()
+            .map(|s| s.views().map_or(0, |v| v.rendered() * v.cameras()))
+            .sum();
+        for &model in &args.models {
+            if model.on_grid() && !grid {
+                continue; // VIN's cells of a graph have no views
+            }
+            let head = if grid {
+                PolicyHead::Discrete
+            } else {
+                PolicyHead::Continuous
+            };
+            let choice = ModelChoice {
+                grid: model.on_grid().then_some((15, false)),
+                group: match model {
+                    Model::SymMpVin => Some(args.group.unwrap_or(Group::dihedral(8)?)),
+                    Model::SymVin => Some(args.group.unwrap_or(Group::dihedral(4)?)),
+                    _ => None,
+                },
+                ..ModelChoice::new(model, head)
+            };
+            let cfg = PlannerConfig::Visual(VisualConfig::new(args.preset.planner(&choice)?));
+            let inputs = cfg.prepare(&samples, 0)?;
+            let refs: Vec<&Sample> = inputs.iter().collect();
+            let nodes: u64 = samples.iter().map(|s| s.graph().num_nodes() as u64).sum();
+            let edges: u64 = samples.iter().map(|s| s.graph().num_edges() as u64).sum();
+            ensure_fits(
+                cfg.step_bytes(32, nodes, edges),
+                format!("a visual {model} step at the {} preset", args.preset),
+            )?;
+            let mut trainer = Trainer::new(cfg.init(&device)?, args.preset.optimizer(), head);
+            let batch = GraphBatch::new(&refs, &device);
+            let mut parts = Vec::new();
+            let step = median_seconds(args.reps, || parts.push(trainer.step_timed(&batch).1));
+            let part = |f: fn(&StepTimes) -> f64| median(parts[1..].iter().map(f).collect());
+            let (forward, backward) = (part(|t| t.forward), part(|t| t.backward));
+            let mapper = cfg.visual().map_or("-", |v| v.mapper.name());
+            if args.json {
+                say!(
+                    "{}",
+                    serde_json::json!({
+                        "visual": world, "model": model, "mapper": mapper, "preset": args.preset,
+                        "graphs": 32, "views": views, "train_step_s": step, "forward_s": forward,
+                        "backward_s": backward, "threads": threads,
+                    })
+                );
+            } else {
+                say!(
+                    "{world:<22} {model:<10} {mapper:<5} mapper, {views} views: step {:.2} s (forward {:.2} s, backward {:.2} s)",
+                    step,
+                    forward,
+                    backward
+                );
             }
         }
     }

@@ -1,19 +1,21 @@
 //! `e2plan check-equivariance`: the equivariance checker (`docs/equivariance.md`) on a fresh
 //! or trained planner.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::Args;
 use e2plan_planners::burn::tensor::Device;
 use e2plan_planners::{
-    CheckOptions, EquivarianceReport, Mode, Model, ModelChoice, PolicyHead, PolicyKind, Preset,
-    Run, Transform, Variant, calibrate_batch_norm, check_equivariance,
+    CheckOptions, EquivarianceReport, MapperKind, Mode, Model, ModelChoice, PlannerConfig,
+    PolicyHead, PolicyKind, Preset, Run, Transform, Variant, VisualConfig, calibrate_batch_norm,
+    check_equivariance,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::{
     Dataset, GraphWorldConfig, GridWorldConfig, Sample, SplitName, SplitSizes, WorldKind, generate,
 };
 
+use crate::commands::train::attach_views;
 use crate::files::ensure_fits;
 use crate::{CliError, CliResult};
 
@@ -75,11 +77,33 @@ pub struct CheckArgs {
     /// equivariant: the checker then shows the actions failing).
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
+    /// The views file of the layout --data names (default with --run: the run's own, for a
+    /// visual run): the planner is checked from its images, under the rotations by whole
+    /// camera steps (positions turned, every node's views shifted) and translations.
+    #[arg(long)]
+    pub views: Option<PathBuf>,
+    /// With --views and fresh weights: the mapper (default: lift for sym-mp-vin, plain for
+    /// the others).
+    #[arg(long, value_enum, requires = "views")]
+    pub mapper: Option<MapperKind>,
 }
 
-fn samples(args: &CheckArgs, head: PolicyHead) -> CliResult<Vec<Sample>> {
-    if let Some(path) = &args.data {
-        let data = Dataset::read(path)?;
+fn samples(
+    args: &CheckArgs,
+    head: PolicyHead,
+    data: Option<&Path>,
+    views: Option<&Path>,
+) -> CliResult<Vec<Sample>> {
+    if views.is_some() && data.is_none() {
+        return Err(CliError(
+            "--views: expected --data, the layout the views were rendered from, found none".into(),
+        ));
+    }
+    if let Some(path) = data {
+        let mut data = Dataset::read(path)?;
+        if let Some(views) = views {
+            attach_views(views, &mut data)?;
+        }
         let test: Vec<Sample> = data.test.into_iter().take(args.graphs).collect();
         if test.is_empty() {
             return Err(CliError(format!(
@@ -146,10 +170,29 @@ pub fn run(args: &CheckArgs) -> CliResult {
             if let Some(policy) = args.policy {
                 config.set_policy(policy)?;
             }
+            if args.views.is_some() {
+                let mut visual = VisualConfig::new(config);
+                if let Some(mapper) = args.mapper {
+                    visual.mapper = mapper;
+                }
+                visual.check()?;
+                config = PlannerConfig::Visual(visual);
+            }
             (config, None)
         }
     };
-    let graphs = samples(args, config.head())?;
+    let run_views = run
+        .as_ref()
+        .and_then(|r| r.config.views.clone())
+        .filter(|_| config.visual().is_some());
+    let views = args.views.clone().or(run_views);
+    let data = args.data.clone().or_else(|| {
+        views
+            .is_some()
+            .then(|| run.as_ref().map(|r| r.config.data.clone()))
+            .flatten()
+    });
+    let graphs = samples(args, config.head(), data.as_deref(), views.as_deref())?;
     let nodes: u64 = graphs.iter().map(|s| s.graph().num_nodes() as u64).sum();
     let edges: u64 = graphs.iter().map(|s| s.graph().num_edges() as u64).sum();
     ensure_fits(

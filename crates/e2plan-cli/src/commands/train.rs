@@ -4,13 +4,13 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use e2plan_planners::{
-    Aggregation, Backend, EpochMetrics, Model, ModelChoice, PolicyHead, PolicyKind, Preset, Run,
-    RunConfig, Variant,
+    Aggregation, Backend, EpochMetrics, MapperKind, Model, ModelChoice, PlannerConfig, PolicyHead,
+    PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::grid::MAX_SIZE;
-use e2plan_worlds::{Dataset, EvalReport, WorldKind};
+use e2plan_worlds::{Dataset, EvalReport, Views, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::files::ensure_fits;
@@ -72,6 +72,20 @@ pub struct TrainArgs {
     /// Value-iteration steps K (default: the preset's, 20; the paper uses 40 on 27×27 mazes).
     #[arg(long, conflicts_with = "resume")]
     pub k: Option<usize>,
+    /// The views file of a Miniworld layout (`scripts/miniworld_render.py`): the planner
+    /// navigates from images, behind an image encoder and a mapper that predicts the
+    /// occupancy it plans on (a resumed run reads the run's own unless given).
+    #[arg(long)]
+    pub views: Option<PathBuf>,
+    /// With --views: the mapper — plain (graph planners), lift (Sym-MP-VIN: equivariant) or
+    /// grid (VIN, SymVIN). Default: grid for the grid planners, lift for Sym-MP-VIN, plain
+    /// otherwise.
+    #[arg(long, value_enum, requires = "views", conflicts_with = "resume")]
+    pub mapper: Option<MapperKind>,
+    /// With --views: λ, the weight of the mapper's occupancy loss beside the planner's
+    /// (the paper's 1).
+    #[arg(long, requires = "views", conflicts_with = "resume")]
+    pub map_weight: Option<f32>,
 }
 
 impl TrainArgs {
@@ -94,6 +108,9 @@ impl TrainArgs {
             precise_bn: 0,
             policy: None,
             k: None,
+            views: None,
+            mapper: None,
+            map_weight: None,
         }
     }
 
@@ -199,21 +216,27 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
         if let Some(e) = args.epochs {
             run.config.epochs = e;
         }
-        let data = Dataset::read(args.data.as_deref().unwrap_or(&run.config.data))?;
+        let mut data = Dataset::read(args.data.as_deref().unwrap_or(&run.config.data))?;
+        if let Some(views) = args.views.as_ref().or(run.config.views.as_ref()) {
+            attach_views(views, &mut data)?;
+        }
         (run, data)
     } else {
         let data_path = args
             .data
             .clone()
             .ok_or_else(|| CliError("--data expected a dataset file, found none".into()))?;
-        let data = Dataset::read(&data_path)?;
+        let mut data = Dataset::read(&data_path)?;
+        if let Some(views) = &args.views {
+            attach_views(views, &mut data)?;
+        }
         if data.meta.layout.as_ref().map(|l| l.kind)
             == Some(e2plan_worlds::LayoutKind::MiniworldSemantic)
         {
             // Its goal must be found in the images: training on the goal flag would be
             // another task.
             return Err(CliError(format!(
-                "{}: expected a dataset with a goal input, found a miniworld-semantic layout, whose goal is given only by images (training from views is not in e2plan yet, docs/visual.md)",
+                "{}: expected a dataset with a goal input, found a miniworld-semantic layout, whose goal is given only by images (the semantic task's training is not in e2plan yet, docs/visual.md)",
                 data_path.display()
             )));
         }
@@ -330,6 +353,30 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
     if let Some(k) = args.k {
         planner.set_k(k);
     }
+    if args.views.is_some() {
+        let mut visual = VisualConfig::new(planner);
+        if let Some(mapper) = args.mapper {
+            visual.mapper = mapper;
+        }
+        if let Some(w) = args.map_weight {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(CliError(format!(
+                    "--map-weight: expected a finite weight ≥ 0, found {w}"
+                )));
+            }
+            visual.map_weight = w;
+        }
+        visual.cameras = data
+            .train
+            .first()
+            .and_then(|s| s.views())
+            .map_or(visual.cameras, |v| v.cameras());
+        visual.check()?;
+        planner = PlannerConfig::Visual(visual);
+        // Views of the wrong shape are refused before the run directory exists.
+        planner.prepare(&data.train, args.seed)?;
+        planner.prepare(&data.val, args.seed)?;
+    }
     Ok(RunConfig {
         preset: args.preset,
         planner,
@@ -340,7 +387,22 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
         data_fingerprint: Some(data.fingerprint()),
         backend: args.device,
         precise_bn: args.precise_bn,
+        views: args
+            .views
+            .as_ref()
+            .map(|v| std::path::absolute(v).unwrap_or(v.to_owned())),
     })
+}
+
+/// Opens the views file `path` against `data` (its layout) and attaches every graph's images
+/// to its sample.
+///
+/// # Errors
+/// The views reader's one-line refusals (another layout, shapes, rendered ⇔ free).
+pub fn attach_views(path: &Path, data: &mut Dataset) -> CliResult {
+    let mut views = Views::open(path, data)?;
+    views.attach(data)?;
+    Ok(())
 }
 
 /// Refuses a planner whose training step on a batch of the dataset's largest training graphs

@@ -4,6 +4,7 @@
 //! [`burn::module::Module`]; the heavy per-edge work runs on the kernels of `kernels`.
 
 pub(crate) mod batch_norm;
+pub(crate) mod boxed;
 pub(crate) mod equivariant;
 pub(crate) mod graph_conv;
 pub(crate) mod init;

@@ -8,13 +8,14 @@ pub(crate) mod sym_mp_vin;
 pub(crate) mod sym_vin;
 pub(crate) mod value_iteration;
 pub(crate) mod vin;
+pub(crate) mod visual;
 
 use std::borrow::Cow;
 use std::fmt;
 use std::str::FromStr;
 
 use burn::module::Module;
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::Group;
 use e2plan_worlds::discretise::{discretise, grid_policy_on_graph};
 use e2plan_worlds::seed::{Purpose, stream};
@@ -30,6 +31,7 @@ use sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
 use sym_vin::{SymVin, SymVinConfig};
 use value_iteration::PlannerOutput;
 use vin::{Vin, VinConfig};
+use visual::{VisualConfig, VisualPlanner};
 
 /// The largest group order the equivariant layers are built for (D16, C32; the paper uses D8,
 /// of order 16). Their bases are solved as dense systems of `|G|²` unknowns per pair of
@@ -166,6 +168,8 @@ pub enum PlannerConfig {
     SymMpVin(SymMpVinConfig),
     /// SymVIN on grids.
     SymVin(SymVinConfig),
+    /// Any of the others behind an image encoder and a mapper (the visual tasks).
+    Visual(VisualConfig),
 }
 
 /// A planner.
@@ -183,6 +187,8 @@ pub enum Planner {
     SymMpVin(SymMpVin),
     /// SymVIN.
     SymVin(SymVin),
+    /// A planner behind an image encoder and a mapper.
+    Visual(VisualPlanner),
 }
 
 impl PlannerConfig {
@@ -214,6 +220,7 @@ impl PlannerConfig {
             Self::SymVin(c) => {
                 Planner::SymVin(c.init(device).map_err(symmetry(Model::SymVin, c.group))?)
             }
+            Self::Visual(c) => Planner::Visual(c.init(device)?),
         })
     }
 
@@ -226,6 +233,23 @@ impl PlannerConfig {
             Self::Vin(_) => Model::Vin,
             Self::SymMpVin(_) => Model::SymMpVin,
             Self::SymVin(_) => Model::SymVin,
+            Self::Visual(c) => c.planner.model(),
+        }
+    }
+
+    /// The visual configuration, for a planner behind a mapper.
+    pub fn visual(&self) -> Option<&VisualConfig> {
+        match self {
+            Self::Visual(c) => Some(c),
+            _ => None,
+        }
+    }
+
+    /// The planner itself: behind the mapper for a visual one, else `self`.
+    pub fn base(&self) -> &PlannerConfig {
+        match self {
+            Self::Visual(c) => &c.planner,
+            other => other,
         }
     }
 
@@ -280,6 +304,15 @@ impl PlannerConfig {
                 let width = q.saturating_mul(g).max(c.l_h as u64);
                 f32s((c.k.saturating_add(3) as u64).saturating_mul(cells.saturating_mul(width * 4)))
             }
+            // The encoder keeps about 3·(32·8·8 + 64·4·4 + 256) floats per view for its
+            // backward pass, and the images themselves (3·32·32 floats).
+            Self::Visual(c) => {
+                let views = nodes.saturating_mul(c.cameras as u64);
+                let per_view = 3 * (32 * 64 + 64 * 16 + 256) + 3 * 32 * 32;
+                c.planner
+                    .step_bytes(graphs, nodes, edges)
+                    .saturating_add(f32s(views.saturating_mul(per_view)))
+            }
         }
     }
 
@@ -307,6 +340,10 @@ impl PlannerConfig {
             }
             Self::SymVin(c) => c.group.to_string(),
             Self::GnnVin(_) | Self::Vin(_) => "-".into(),
+            Self::Visual(c) => match c.planner.variant_label().as_str() {
+                "-" => format!("{}-mapper", c.mapper.name()),
+                inner => format!("{inner}+{}-mapper", c.mapper.name()),
+            },
         }
     }
 
@@ -317,6 +354,7 @@ impl PlannerConfig {
             Self::GnnVin(c) => c.head,
             Self::Vin(_) | Self::SymVin(_) => PolicyHead::Discrete,
             Self::SymMpVin(c) => c.head,
+            Self::Visual(c) => c.planner.head(),
         }
     }
 
@@ -328,6 +366,7 @@ impl PlannerConfig {
             Self::Vin(c) => c.k,
             Self::SymMpVin(c) => c.k,
             Self::SymVin(c) => c.k,
+            Self::Visual(c) => c.planner.k(),
         }
     }
 
@@ -339,6 +378,7 @@ impl PlannerConfig {
             Self::Vin(c) => c.k = k,
             Self::SymMpVin(c) => c.k = k,
             Self::SymVin(c) => c.k = k,
+            Self::Visual(c) => c.planner.set_k(k),
         }
     }
 
@@ -353,6 +393,7 @@ impl PlannerConfig {
         match self {
             Self::Vin(c) => c.grid_size = m,
             Self::SymVin(c) => c.grid_size = m,
+            Self::Visual(c) => return c.planner.set_grid_size(m),
             other => {
                 return Err(Error::setting(
                     "grid",
@@ -374,6 +415,7 @@ impl PlannerConfig {
                 c.policy = Some(kind);
                 Ok(())
             }
+            Self::Visual(c) => c.planner.set_policy(kind),
             other => Err(Error::setting(
                 "policy",
                 "--model sym-mp-vin, the one planner with a choice of policy layer",
@@ -389,6 +431,33 @@ impl PlannerConfig {
     /// # Errors
     /// [`Error::Data`] when VIN or SymVIN is given something other than its `m×m` grids.
     pub fn prepare<'a>(&self, samples: &'a [Sample], seed: u64) -> Result<Cow<'a, [Sample]>> {
+        if let Self::Visual(c) = self {
+            c.check()?;
+            let side = crate::nn::IMAGE_SIDE;
+            for (i, s) in samples.iter().enumerate() {
+                let found = match s.views() {
+                    None => "has none".to_owned(),
+                    Some(v) if v.cameras() == c.cameras && v.image_size() == (side, side) => {
+                        continue;
+                    }
+                    Some(v) => format!(
+                        "has {} views of {}×{} pixels",
+                        v.cameras(),
+                        v.image_size().0,
+                        v.image_size().1
+                    ),
+                };
+                return Err(Error::Data {
+                    model: self.model(),
+                    expected: format!(
+                        "graphs with {} camera views of {side}×{side} pixels per free node (the layout's views file, `--views`)",
+                        c.cameras
+                    ),
+                    graph: i,
+                    found,
+                });
+            }
+        }
         let Some((m, onto_grid)) = self.grid() else {
             return Ok(Cow::Borrowed(samples));
         };
@@ -444,6 +513,7 @@ impl PlannerConfig {
         match self {
             Self::Vin(c) => Some((c.grid_size, c.discretise)),
             Self::SymVin(c) => Some((c.grid_size, c.discretise)),
+            Self::Visual(c) => c.planner.grid(),
             _ => None,
         }
     }
@@ -455,6 +525,7 @@ impl BatchNormed for Planner {
         match self {
             Self::MpVin(m) => m.batch_norms_mut(),
             Self::SymMpVin(m) => m.batch_norms_mut(),
+            Self::Visual(m) => m.planner_mut().batch_norms_mut(),
             Self::GnnVin(_) | Self::Vin(_) | Self::SymVin(_) => Vec::new(),
         }
     }
@@ -480,7 +551,7 @@ impl Planner {
     ) -> Result<()> {
         if let Some(m) = grid {
             config.set_grid_size(m)?;
-            match self {
+            match self.base_mut() {
                 Self::Vin(p) => p.set_grid_size(m),
                 Self::SymVin(p) => p.set_grid_size(m),
                 _ => {}
@@ -491,15 +562,52 @@ impl Planner {
                 return Err(Error::setting("k", "at least one value-iteration step", 0));
             }
             config.set_k(k);
-            match self {
+            match self.base_mut() {
                 Self::MpVin(p) => p.set_k(k),
                 Self::GnnVin(p) => p.set_k(k),
                 Self::Vin(p) => p.set_k(k),
                 Self::SymMpVin(p) => p.set_k(k),
                 Self::SymVin(p) => p.set_k(k),
+                // A visual planner's own planner is never visual (refused by its config).
+                Self::Visual(_) => {}
             }
         }
         Ok(())
+    }
+
+    /// The planner itself: behind the mapper for a visual one, else `self`.
+    pub fn base(&self) -> &Planner {
+        match self {
+            Self::Visual(v) => v.planner(),
+            other => other,
+        }
+    }
+
+    fn base_mut(&mut self) -> &mut Planner {
+        match self {
+            Self::Visual(v) => v.planner_mut(),
+            other => other,
+        }
+    }
+
+    /// The weight of the map loss: `λ` for a visual planner, 0 for the others.
+    pub fn map_weight(&self) -> f32 {
+        match self {
+            Self::Visual(v) => v.map_weight(),
+            _ => 0.0,
+        }
+    }
+
+    /// Plans, and for a visual planner also returns the occupancy logits `[num_nodes]` its
+    /// mapper predicted from the views.
+    pub fn forward_mapped(&self, batch: &GraphBatch) -> (PlannerOutput, Option<Tensor<1>>) {
+        match self {
+            Self::Visual(v) => {
+                let (out, logits) = v.forward_mapped(batch);
+                (out, Some(logits))
+            }
+            other => (other.forward(batch), None),
+        }
     }
 
     /// Plans on a batch (of prepared samples: [`PlannerConfig::prepare`]).
@@ -516,6 +624,7 @@ impl Planner {
             Self::Vin(m) => m.forward(batch),
             Self::SymMpVin(m) => m.forward(batch),
             Self::SymVin(m) => m.forward(batch),
+            Self::Visual(m) => m.forward_mapped(batch).0,
         }
     }
 

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::GraphBatch;
 use crate::planners::value_iteration::PlannerOutput;
+use crate::planners::visual::map_loss;
 use crate::planners::{Planner, PolicyHead};
 use crate::{Error, Result};
 
@@ -161,7 +162,8 @@ impl Trainer {
         }
     }
 
-    /// One step: forward, masked loss, backward, global clipping, RMSprop. Returns the loss.
+    /// One step: forward, masked loss (for a visual planner plus `λ ·` the map loss),
+    /// backward, global clipping, RMSprop. Returns the loss.
     pub fn step(&mut self, batch: &GraphBatch) -> f32 {
         self.step_timed(batch).0
     }
@@ -169,8 +171,11 @@ impl Trainer {
     /// [`Trainer::step`], with the wall time of its parts (for `e2plan bench --breakdown`).
     pub fn step_timed(&mut self, batch: &GraphBatch) -> (f32, StepTimes) {
         let start = Instant::now();
-        let out = self.model.forward(batch);
-        let loss = imitation_loss(&out, batch, self.head);
+        let (out, occupancy) = self.model.forward_mapped(batch);
+        let mut loss = imitation_loss(&out, batch, self.head);
+        if let Some(logits) = occupancy {
+            loss = loss + map_loss(logits, batch) * self.model.map_weight();
+        }
         let value = loss.clone().into_scalar::<f32>();
         let forward = start.elapsed().as_secs_f64();
         let mut grads = GradientsParams::from_grads(loss.backward(), &self.model);

@@ -36,7 +36,7 @@ use super::checkpoint::{load_verified, load_weights, prefix, sha256, weights_byt
 use super::preset::Preset;
 use super::{OptimizerSettings, Trainer};
 use crate::backend::Backend;
-use crate::inference::score;
+use crate::inference::{map_scores, score};
 use crate::nn::{calibration_batches, copy_batch_norm_statistics, recalibrate_batch_norm};
 use crate::planners::{Planner, PlannerConfig};
 use crate::{Error, Result};
@@ -70,6 +70,10 @@ pub struct RunConfig {
     /// of training; runs written before this field have it off).
     #[serde(default)]
     pub precise_bn: usize,
+    /// The views file of the layout trained on (a visual planner's images; absent for the
+    /// others).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub views: Option<PathBuf>,
 }
 
 /// Progress of a run (`state.json`), replaced after every epoch: the commit of that epoch.
@@ -477,10 +481,11 @@ impl Run {
         }
         let best = self.best_model(&eval_device)?;
         let test = score(&cfg.planner, &best, &data.test, cfg.seed, &eval_device)?;
-        write_json(
-            &self.dir.join("test.json"),
-            &serde_json::json!({ "best_epoch": state.best_epoch, "test": test }),
-        )?;
+        let mut summary = serde_json::json!({ "best_epoch": state.best_epoch, "test": test });
+        if let Some(map) = map_scores(&cfg.planner, &best, &data.test, &eval_device)? {
+            summary["map"] = serde_json::to_value(map).expect("numbers serialise");
+        }
+        write_json(&self.dir.join("test.json"), &summary)?;
         Ok(test)
     }
 

@@ -1,0 +1,269 @@
+//! Navigation from images (the paper's §V-C; `docs/visual.md`): a [`VisualPlanner`] is an
+//! image encoder shared by every camera of every node, a mapper that turns each node's views
+//! into one occupancy logit, and any planner, which reads the predicted occupancy
+//! `sigmoid(logit)` in place of the true obstacle flag. Trained end to end with the planner's
+//! imitation loss plus `λ ·` the mapper's binary cross-entropy against the true occupancy.
+//!
+//! The rollout and every metric still use the dataset's own graph — its true walls and
+//! edges —, never the predicted map.
+
+use burn::module::Module;
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::value_iteration::PlannerOutput;
+use super::{Planner, PlannerConfig};
+use crate::batch::GraphBatch;
+use crate::nn::boxed::Boxed;
+use crate::nn::{GraphMapper, GridMapper, ImageEncoder, LiftMapper, MAPPER_HIDDEN, VIEW_FEATURES};
+use crate::{Error, Result};
+
+/// Which mapper turns a node's views into its occupancy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum MapperKind {
+    /// The views' features concatenated → an MLP (graph planners; not invariant to turning
+    /// the robot).
+    Plain,
+    /// The views' features as `C_K`-regular fields lifted to `G` → an invariant head
+    /// (Sym-MP-VIN: the whole planner stays `G`-equivariant).
+    Lift,
+    /// Per grid cell, the features as channels → two convolutions (VIN and SymVIN on
+    /// Miniworld grids).
+    Grid,
+}
+
+impl MapperKind {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Plain => "plain",
+            Self::Lift => "lift",
+            Self::Grid => "grid",
+        }
+    }
+
+    /// The mapper a planner takes unless told otherwise: the grid mapper for the grid
+    /// planners, the lift for Sym-MP-VIN, the plain one for the others.
+    pub fn default_for(planner: &PlannerConfig) -> Self {
+        match planner {
+            PlannerConfig::Vin(_) | PlannerConfig::SymVin(_) => Self::Grid,
+            PlannerConfig::SymMpVin(_) => Self::Lift,
+            _ => Self::Plain,
+        }
+    }
+}
+
+/// A visual planner's configuration: the mapper, the cameras per node, the weight `λ` of the
+/// map loss, and the planner.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct VisualConfig {
+    /// The mapper.
+    pub mapper: MapperKind,
+    /// Cameras per node (4 for Miniworld: N, W, S, E).
+    pub cameras: usize,
+    /// `λ`, the weight of the map loss (the paper's 1).
+    pub map_weight: f32,
+    /// The planner that reads the predicted map.
+    pub planner: Box<PlannerConfig>,
+}
+
+impl VisualConfig {
+    /// A visual form of `planner` with its default mapper, 4 cameras and `λ = 1`.
+    pub fn new(planner: PlannerConfig) -> Self {
+        Self {
+            mapper: MapperKind::default_for(&planner),
+            cameras: 4,
+            map_weight: 1.0,
+            planner: Box::new(planner),
+        }
+    }
+
+    /// Refuses combinations that cannot be built: a planner that is itself visual, the grid
+    /// mapper off the grid planners (or on VIN's discretised graphs, whose cells have no
+    /// views), the plain or lift mapper for a grid planner, and the lift without a group
+    /// that holds the cameras' rotations.
+    ///
+    /// # Errors
+    /// [`Error::Setting`] naming `mapper` (or `model`) with what was expected.
+    pub fn check(&self) -> Result<()> {
+        let planner = &*self.planner;
+        if matches!(planner, PlannerConfig::Visual(_)) {
+            return Err(Error::setting(
+                "model",
+                "a planner to put behind the mapper",
+                "a visual planner",
+            ));
+        }
+        if self.cameras == 0 {
+            return Err(Error::setting("cameras", "at least one camera", 0));
+        }
+        let name = planner.name();
+        match (self.mapper, planner.grid()) {
+            (MapperKind::Grid, Some((_, false))) => Ok(()),
+            (MapperKind::Grid, Some((m, true))) => Err(Error::setting(
+                "mapper",
+                format!(
+                    "Miniworld grid layouts for {name} with views (its {m}×{m} cells of a discretised graph have no camera views)"
+                ),
+                "graph data",
+            )),
+            (MapperKind::Grid, None) => Err(Error::setting(
+                "mapper",
+                "plain or lift for a graph planner (grid is VIN's and SymVIN's)",
+                format!("grid for {name}"),
+            )),
+            (_, Some(_)) => Err(Error::setting(
+                "mapper",
+                format!("grid for {name}, which plans on a grid"),
+                self.mapper.name(),
+            )),
+            (MapperKind::Lift, None) => match planner {
+                PlannerConfig::SymMpVin(c)
+                    if c.group.rotation_order().is_multiple_of(self.cameras) =>
+                {
+                    Ok(())
+                }
+                PlannerConfig::SymMpVin(c) => Err(Error::setting(
+                    "mapper",
+                    format!(
+                        "a group whose rotations hold the cameras' C{} for the lift",
+                        self.cameras
+                    ),
+                    c.group,
+                )),
+                _ => Err(Error::setting(
+                    "mapper",
+                    "plain for a planner without a symmetry group (the lift feeds Sym-MP-VIN)",
+                    format!("lift for {name}"),
+                )),
+            },
+            (MapperKind::Plain, None) => Ok(()),
+        }
+    }
+
+    /// Builds the visual planner with fresh weights.
+    ///
+    /// # Errors
+    /// As [`VisualConfig::check`] and [`PlannerConfig::init`].
+    pub fn init(&self, device: &Device) -> Result<VisualPlanner> {
+        self.check()?;
+        let planner = self.planner.init(device)?;
+        let k = self.cameras;
+        let mapper = match (self.mapper, &*self.planner) {
+            (MapperKind::Plain, _) => OccupancyMapper::Plain(GraphMapper::new(k, device)),
+            (MapperKind::Grid, _) => OccupancyMapper::Grid(GridMapper::new(k, device)),
+            (MapperKind::Lift, PlannerConfig::SymMpVin(c)) => {
+                let fields = crate::nn::regular_fields(MAPPER_HIDDEN, c.group);
+                OccupancyMapper::Lift(LiftMapper::new(k, c.group, fields, device).map_err(
+                    |source| Error::Symmetry {
+                        model: self.planner.model(),
+                        group: c.group,
+                        source,
+                    },
+                )?)
+            }
+            (MapperKind::Lift, _) => unreachable!("refused by check"),
+        };
+        Ok(VisualPlanner {
+            encoder: ImageEncoder::new(device),
+            occupancy: mapper,
+            planner: Boxed::new(planner),
+            map_weight: self.map_weight,
+        })
+    }
+}
+
+/// The mapper of a [`VisualPlanner`].
+#[derive(Module, Debug)]
+pub enum OccupancyMapper {
+    /// [`GraphMapper`].
+    Plain(GraphMapper),
+    /// [`LiftMapper`].
+    Lift(LiftMapper),
+    /// [`GridMapper`].
+    Grid(GridMapper),
+}
+
+/// Encoder, mapper and planner (see the module's documentation).
+#[derive(Module, Debug)]
+pub struct VisualPlanner {
+    encoder: ImageEncoder,
+    occupancy: OccupancyMapper,
+    planner: Boxed<Planner>,
+    map_weight: f32,
+}
+
+impl VisualPlanner {
+    /// The planner behind the mapper.
+    pub fn planner(&self) -> &Planner {
+        &self.planner
+    }
+
+    /// The planner behind the mapper, to change (retargeting `K`, batch norms).
+    pub fn planner_mut(&mut self) -> &mut Planner {
+        &mut self.planner
+    }
+
+    /// `λ`, the weight of the map loss.
+    pub fn map_weight(&self) -> f32 {
+        self.map_weight
+    }
+
+    /// The occupancy logit of every node of the batch, from its views.
+    ///
+    /// # Shapes
+    /// `[num_nodes]`.
+    ///
+    /// # Panics
+    /// If the batch has no views (its samples were not given a views file): the command line
+    /// and [`crate::Run`] attach them before they build a batch for a visual planner.
+    pub fn occupancy_logits(&self, batch: &GraphBatch) -> Tensor<1> {
+        let views = batch
+            .views
+            .as_ref()
+            .expect("a visual planner needs batches whose samples carry views");
+        let n = batch.num_nodes();
+        let k = views.cameras;
+        let features = self
+            .encoder
+            .forward(views.images.clone())
+            .select(0, views.rows.clone())
+            .reshape([n, k, VIEW_FEATURES]);
+        match &self.occupancy {
+            OccupancyMapper::Plain(m) => m.forward(features),
+            OccupancyMapper::Lift(m) => m.forward(features),
+            OccupancyMapper::Grid(m) => {
+                let graphs = batch.node_offsets.len() - 1;
+                let cells = n / graphs.max(1);
+                let side = (cells as f64).sqrt().round() as usize;
+                assert_eq!(side * side * graphs, n, "square grids of one size");
+                let maps = features
+                    .reshape([graphs, side, side, k * VIEW_FEATURES])
+                    .permute([0, 3, 1, 2]);
+                m.forward(maps).reshape([n])
+            }
+        }
+    }
+
+    /// Plans from the views: the output and the occupancy logits `[num_nodes]`.
+    pub fn forward_mapped(&self, batch: &GraphBatch) -> (PlannerOutput, Tensor<1>) {
+        let logits = self.occupancy_logits(batch);
+        let n = batch.num_nodes();
+        let goal = batch.features.clone().narrow(1, 0, 1);
+        let occupied = sigmoid(logits.clone()).reshape([n, 1]);
+        let mapped = batch.with_features(Tensor::cat(vec![goal, occupied], 1));
+        (self.planner.forward(&mapped), logits)
+    }
+}
+
+/// The mapper's loss: binary cross-entropy of the logits against the true occupancy (the
+/// batch's obstacle flags), the mean over every node.
+pub fn map_loss(logits: Tensor<1>, batch: &GraphBatch) -> Tensor<1> {
+    let n = batch.num_nodes();
+    let truth = batch.features.clone().narrow(1, 1, 1).reshape([n]);
+    let bce = burn::tensor::activation::softplus(logits.clone(), 1.0) - logits * truth;
+    bce.mean()
+}

@@ -1,0 +1,269 @@
+//! Planners that navigate from images: one training step on synthetic views for every
+//! mapper, gradients that reach the image encoder through both losses, and a score that
+//! is always taken on the dataset's true walls, whatever the mapper predicts.
+
+mod common;
+
+use std::sync::Arc;
+
+use burn::module::{ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+use e2plan_planners::{
+    GraphBatch, MapperKind, Model, ModelChoice, OptimizerSettings, Planner, PlannerConfig,
+    PolicyHead, Preset, Trainer, VisualConfig, imitation_loss, map_loss, map_scores, predict,
+    score,
+};
+use e2plan_symmetry::Group;
+use e2plan_worlds::metric::{Budget, evaluate};
+use e2plan_worlds::{GridWorldConfig, NodeViews, Sample, SplitSizes, generate};
+
+const SIDE: usize = 9;
+
+/// Miniworld-grid mazes of side 9 whose free cells carry four 32×32 views each: every
+/// view a flat colour that depends on the cell and the camera (a stand-in for a renderer).
+fn mazes(count: usize) -> Vec<Sample> {
+    let sizes = SplitSizes {
+        train: count,
+        val: 0,
+        test: 0,
+    };
+    let data = generate::miniworld_grid(&GridWorldConfig { size: SIDE }, sizes, 3, &|_| {})
+        .expect("mazes");
+    data.train
+        .into_iter()
+        .map(|s| {
+            let g = s.graph();
+            let mut rows = Vec::new();
+            let mut block = Vec::new();
+            let mut next = 0u32;
+            for i in 0..g.num_nodes() {
+                if g.is_obstacle(i) {
+                    rows.push(None);
+                    continue;
+                }
+                rows.push(Some(next));
+                next += 1;
+                for camera in 0..4 {
+                    let shade = ((i * 37 + camera * 61) % 251) as u8;
+                    for _ in 0..32 * 32 {
+                        block.extend([shade, 255 - shade, (camera * 60) as u8]);
+                    }
+                }
+            }
+            let views = NodeViews::new(4, 32, 32, rows, block).expect("views");
+            s.with_views(Arc::new(views))
+                .expect("views of the free cells")
+        })
+        .collect()
+}
+
+fn visual(model: Model, mapper: MapperKind) -> PlannerConfig {
+    let mut choice = ModelChoice::new(model, PolicyHead::Discrete);
+    if model.on_grid() {
+        choice.grid = Some((SIDE, false));
+    }
+    if matches!(model, Model::SymMpVin | Model::SymVin) {
+        choice.group = Some(Group::dihedral(4).unwrap());
+    }
+    let mut planner = Preset::Cpu.planner(&choice).expect("a preset planner");
+    planner.set_k(3);
+    let mut config = VisualConfig::new(planner);
+    config.mapper = mapper;
+    config.check().expect("a valid combination");
+    PlannerConfig::Visual(config)
+}
+
+fn settings() -> OptimizerSettings {
+    OptimizerSettings {
+        batch_size: 2,
+        ..Preset::Cpu.optimizer()
+    }
+}
+
+#[test]
+fn one_training_step_on_synthetic_views_with_every_mapper() {
+    let _guard = common::serial();
+    let samples = mazes(2);
+    let device = Device::flex().autodiff();
+    device.seed(0);
+    for (model, mapper) in [
+        (Model::MpVin, MapperKind::Plain),
+        (Model::SymMpVin, MapperKind::Lift),
+        (Model::SymMpVin, MapperKind::Plain),
+        (Model::GcnVin, MapperKind::Plain),
+        (Model::Vin, MapperKind::Grid),
+        (Model::SymVin, MapperKind::Grid),
+    ] {
+        let config = visual(model, mapper);
+        let mut trainer = Trainer::new(config.init(&device).unwrap(), settings(), config.head());
+        let loss = trainer.epoch(&samples, 0, 1, &device);
+        assert!(
+            loss.is_finite(),
+            "{model} with the {mapper:?} mapper: {loss}"
+        );
+        let maps = map_scores(&config, &trainer.model, &samples, &Device::flex())
+            .unwrap()
+            .expect("a visual planner has a map");
+        assert_eq!(maps.nodes, 2 * SIDE * SIDE);
+        assert!((0.0..=1.0).contains(&maps.accuracy));
+    }
+}
+
+#[test]
+fn combinations_that_cannot_be_built_are_refused() {
+    let choice = |model: Model| {
+        let head = if model.on_grid() {
+            PolicyHead::Discrete
+        } else {
+            PolicyHead::Continuous
+        };
+        let mut c = ModelChoice::new(model, head);
+        c.grid = Some((SIDE, false));
+        c.group = Some(Group::cyclic(6).unwrap());
+        Preset::Cpu.planner(&c).unwrap()
+    };
+    let with = |planner, mapper| VisualConfig {
+        mapper,
+        ..VisualConfig::new(planner)
+    };
+    for (planner, mapper, says) in [
+        (choice(Model::MpVin), MapperKind::Lift, "plain"),
+        (choice(Model::MpVin), MapperKind::Grid, "plain or lift"),
+        (choice(Model::Vin), MapperKind::Plain, "grid"),
+        (choice(Model::SymMpVin), MapperKind::Lift, "C4"),
+    ] {
+        let err = with(planner, mapper).check().unwrap_err().to_string();
+        assert!(err.contains(says), "{err}");
+    }
+    let mut graph_vin = ModelChoice::new(Model::Vin, PolicyHead::Discrete);
+    graph_vin.grid = Some((SIDE, true));
+    let err = VisualConfig::new(Preset::Cpu.planner(&graph_vin).unwrap())
+        .check()
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no camera views"), "{err}");
+}
+
+/// Whether any parameter under the encoder's first convolution has a nonzero gradient.
+fn encoder_learns(planner: &Planner, grads: &GradientsParams) -> bool {
+    struct Find<'a> {
+        path: Vec<String>,
+        grads: &'a GradientsParams,
+        found: bool,
+    }
+    impl ModuleVisitor for Find<'_> {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let inside =
+                self.path.iter().any(|p| p == "encoder") && self.path.iter().any(|p| p == "conv1");
+            if inside && let Some(g) = self.grads.get::<D>(param.id) {
+                self.found |= g.abs().sum().into_scalar::<f32>() > 0.0;
+            }
+        }
+    }
+    let mut find = Find {
+        path: Vec::new(),
+        grads,
+        found: false,
+    };
+    burn::module::Module::visit(planner, &mut find);
+    find.found
+}
+
+#[test]
+fn gradients_reach_the_encoder_through_both_losses() {
+    let _guard = common::serial();
+    let samples = mazes(2);
+    let device = Device::flex().autodiff();
+    device.seed(1);
+    let config = visual(Model::MpVin, MapperKind::Plain);
+    let planner = config.init(&device).unwrap();
+    let refs: Vec<&Sample> = samples.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    assert!(batch.views.is_some());
+    let (out, _) = planner.forward_mapped(&batch);
+    let planning = imitation_loss(&out, &batch, PolicyHead::Discrete);
+    let grads = GradientsParams::from_grads(planning.backward(), &planner);
+    assert!(
+        encoder_learns(&planner, &grads),
+        "the planner's loss does not reach the encoder"
+    );
+    // burn's tape is consumed by a backward pass: the second loss gets its own forward.
+    let (_, logits) = planner.forward_mapped(&batch);
+    let mapping = map_loss(logits.expect("a visual planner's logits"), &batch);
+    let grads = GradientsParams::from_grads(mapping.backward(), &planner);
+    assert!(
+        encoder_learns(&planner, &grads),
+        "the map loss does not reach the encoder"
+    );
+}
+
+#[test]
+fn the_score_is_taken_on_the_true_walls_whatever_the_mapper_says() {
+    let _guard = common::serial();
+    let samples = mazes(3);
+    let device = Device::flex();
+    device.seed(2);
+    let config = visual(Model::MpVin, MapperKind::Plain);
+    let planner = config.init(&device).unwrap();
+    // The untrained mapper calls some walls free ...
+    let maps = map_scores(&config, &planner, &samples, &device)
+        .unwrap()
+        .unwrap();
+    assert!(maps.recall < 1.0, "every wall predicted: {maps:?}");
+    // ... and yet the rollouts run on the dataset's graphs, whose walls block.
+    let fields = predict(&planner, PolicyHead::Discrete, &samples, 32, &device);
+    let on_true_walls = evaluate(&samples, &fields, 0, Budget::TwiceNodes).unwrap();
+    assert_eq!(
+        score(&config, &planner, &samples, 0, &device).unwrap(),
+        on_true_walls
+    );
+    // Without views a visual planner has nothing to read: refused, not guessed.
+    let bare: Vec<Sample> = mazes(1)
+        .into_iter()
+        .map(|s| Sample::new(s.graph().clone(), s.values().to_vec(), s.next().to_vec()).unwrap())
+        .collect();
+    let err = score(&config, &planner, &bare, 0, &device)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("views"), "{err}");
+}
+
+#[test]
+fn from_images_the_lift_keeps_sym_mp_vin_equivariant_and_the_plain_mapper_does_not() {
+    use e2plan_planners::{CheckOptions, Mode, calibrate_batch_norm, check_equivariance};
+    let _guard = common::serial();
+    let samples = mazes(2);
+    let device = Device::flex().autodiff();
+    device.seed(4);
+    let group = Group::dihedral(4).unwrap();
+    let options = CheckOptions {
+        translations: 2,
+        ..CheckOptions::default()
+    };
+    for (mapper, equivariant) in [(MapperKind::Lift, true), (MapperKind::Plain, false)] {
+        let config = visual(Model::SymMpVin, mapper);
+        let planner = calibrate_batch_norm(&config.init(&device).unwrap(), &samples, 10);
+        let report =
+            check_equivariance(&config, &planner, &samples, group, Mode::Eval, &options).unwrap();
+        // The rotations by whole camera steps (4 of D4's 8 elements) and the translations.
+        let elements = report
+            .checks
+            .iter()
+            .filter(|c| matches!(c.transform, e2plan_planners::Transform::Element { .. }))
+            .count();
+        assert_eq!(elements, 4);
+        assert_eq!(
+            report.passes(1e-4),
+            equivariant,
+            "{mapper:?}: {:?}",
+            report.worst()
+        );
+    }
+}
