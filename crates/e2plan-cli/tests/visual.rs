@@ -128,7 +128,7 @@ fn layouts_are_generated_inspected_with_their_views_and_drawn() {
 }
 
 #[test]
-fn semantic_layouts_are_generated_rendered_from_views_only_and_refused_for_goal_training() {
+fn semantic_layouts_are_generated_and_refused_without_their_views() {
     let f = Fixture::new();
     ok(
         &[
@@ -172,6 +172,15 @@ fn semantic_layouts_are_generated_rendered_from_views_only_and_refused_for_goal_
         ],
         f.path(),
         &["s.npz", "miniworld-semantic", "images"],
+    );
+    assert!(!f.file("run").exists());
+    views_of_side(&f, "s.npz", "sv.npz", 32);
+    fails(
+        &[
+            "train", "--model", "mp-vin", "--data", "s.npz", "--views", "sv.npz", "--out", "run",
+        ],
+        f.path(),
+        &["s.npz", "level b", "one-hot"],
     );
     assert!(!f.file("run").exists());
     fails(
@@ -292,5 +301,69 @@ fn planners_train_and_are_scored_from_views_with_their_map() {
         ],
         f.path(),
         &["mv.npz", "layout_id"],
+    );
+}
+
+#[test]
+fn the_semantic_task_trains_from_its_views_with_its_success_radius() {
+    let f = Fixture::new();
+    ok(
+        &[
+            "generate",
+            "miniworld-semantic",
+            "--size",
+            "11",
+            "--nodes",
+            "40",
+            "--graphs-per-maze",
+            "2",
+            "--train",
+            "1",
+            "--val",
+            "1",
+            "--test",
+            "1",
+            "--out",
+            "s.npz",
+        ],
+        f.path(),
+    );
+    views_of_side(&f, "s.npz", "sv.npz", 32);
+    ok(
+        &[
+            "train",
+            "--data",
+            "s.npz",
+            "--views",
+            "sv.npz",
+            "--model",
+            "sym-mp-vin",
+            "--group",
+            "c4",
+            "--epochs",
+            "1",
+            "--k",
+            "3",
+            "--out",
+            "run",
+        ],
+        f.path(),
+    );
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run/config.json")).unwrap()).unwrap();
+    assert_eq!(
+        config["planner"]["task"],
+        serde_json::json!({"kind": "goal", "success_radius": 1.0})
+    );
+    let test: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("run/test.json")).unwrap()).unwrap();
+    assert!(
+        test.get("map").is_none(),
+        "no map in the semantic task: {test}"
+    );
+    let text = ok(&["eval", "--run", "run", "--data", "s.npz"], f.path());
+    assert!(
+        text.contains("success_rate") && !text.contains("map_"),
+        "{text}"
     );
 }

@@ -5,7 +5,7 @@
 use burn::module::Module;
 use burn::tensor::Device;
 use e2plan_worlds::discretise::cell_of;
-use e2plan_worlds::metric::{Budget, EvalReport, evaluate};
+use e2plan_worlds::metric::{Budget, EvalReport, evaluate_within};
 use e2plan_worlds::{ActionField, Sample};
 use serde::{Deserialize, Serialize};
 
@@ -114,7 +114,8 @@ pub fn plan(
     Ok(Plan { actions, values })
 }
 
-/// The paper's metric for `model` on `samples` (`docs/worlds.md`, *Metric*), always by
+/// The paper's metric for `model` on `samples` (`docs/worlds.md`, *Metric*; for the semantic
+/// task with its success radius), always by
 /// rollouts on the samples' own graphs (for VIN on graphs: through the discretisation), with
 /// random starts from `seed`.
 ///
@@ -160,11 +161,12 @@ pub fn score_with(
     let inputs = config.prepare(samples, seed)?;
     let fields = predict(model, config.head(), &inputs, 32, device);
     let fields = config.fields_on(samples, fields);
+    let radius = config.visual().map_or(0.0, |v| v.success_radius());
     Ok(match walls {
-        Walls::Block => evaluate(samples, &fields, seed, Budget::TwiceNodes)?,
+        Walls::Block => evaluate_within(samples, &fields, seed, Budget::TwiceNodes, radius)?,
         Walls::Ignore => {
             let open: Vec<Sample> = samples.iter().map(Sample::with_walls_ignored).collect();
-            evaluate(&open, &fields, seed, Budget::TwiceNodes)?
+            evaluate_within(&open, &fields, seed, Budget::TwiceNodes, radius)?
         }
     })
 }
@@ -203,6 +205,9 @@ pub fn map_scores(
     let Planner::Visual(visual) = model else {
         return Ok(None);
     };
+    if visual.finds_goal() {
+        return Ok(None); // the semantic task has no map
+    }
     let inputs = config.prepare(samples, 0)?;
     let visual = visual.valid();
     let (mut tp, mut fp, mut fn_, mut tn) = (0usize, 0usize, 0usize, 0usize);

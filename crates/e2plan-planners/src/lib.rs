@@ -88,7 +88,9 @@ pub use planners::value_iteration::{
     PlannerOutput, Stage, value_iteration, value_iteration_pooled,
 };
 pub use planners::vin::{Vin, VinConfig};
-pub use planners::visual::{MapperKind, OccupancyMapper, VisualConfig, VisualPlanner, map_loss};
+pub use planners::visual::{
+    MapperKind, OccupancyMapper, VisualConfig, VisualPlanner, VisualTask, map_loss,
+};
 pub use planners::{MAX_GROUP_ORDER, Model, Planner, PlannerConfig, PolicyHead, check_group_order};
 pub use train::checkpoint::{load_weights, save_weights};
 pub use train::preset::{ModelChoice, Preset, Variant};

@@ -30,7 +30,11 @@ fn mazes(count: usize) -> Vec<Sample> {
     };
     let data = generate::miniworld_grid(&GridWorldConfig { size: SIDE }, sizes, 3, &|_| {})
         .expect("mazes");
-    data.train
+    with_synthetic_views(data.train)
+}
+
+fn with_synthetic_views(samples: Vec<Sample>) -> Vec<Sample> {
+    samples
         .into_iter()
         .map(|s| {
             let g = s.graph();
@@ -266,4 +270,76 @@ fn from_images_the_lift_keeps_sym_mp_vin_equivariant_and_the_plain_mapper_does_n
             report.worst()
         );
     }
+}
+
+#[test]
+fn the_semantic_task_finds_its_goal_in_the_images_and_scores_within_its_radius() {
+    use e2plan_planners::VisualTask;
+    use e2plan_worlds::MiniworldSemanticConfig;
+    use e2plan_worlds::metric::evaluate_within;
+    let _guard = common::serial();
+    let config = MiniworldSemanticConfig {
+        maze_size: 11,
+        nodes: 40,
+        graphs_per_maze: 2,
+        ..Default::default()
+    };
+    let sizes = SplitSizes {
+        train: 1,
+        val: 0,
+        test: 0,
+    };
+    let data = generate::miniworld_semantic(&config, sizes, 0, &|_| {}).unwrap();
+    let samples = with_synthetic_views(data.train);
+    let device = Device::flex().autodiff();
+    device.seed(5);
+    let mut choice = ModelChoice::new(Model::MpVin, PolicyHead::Continuous);
+    choice.group = None;
+    let mut planner = Preset::Cpu.planner(&choice).unwrap();
+    planner.set_k(3);
+    let mut visual = VisualConfig::new(planner);
+    visual.task = VisualTask::Goal {
+        success_radius: 1.0,
+    };
+    let config = PlannerConfig::Visual(visual);
+    let mut trainer = Trainer::new(config.init(&device).unwrap(), settings(), config.head());
+    assert_eq!(trainer.model.map_weight(), 0.0, "no map to learn");
+    assert!(trainer.epoch(&samples, 0, 1, &device).is_finite());
+    let eval = Device::flex();
+    assert!(
+        map_scores(&config, &trainer.model, &samples, &eval)
+            .unwrap()
+            .is_none()
+    );
+    // The goal flag of the data is never read: the planner gives the same actions with it
+    // moved to another node.
+    let moved: Vec<Sample> = samples
+        .iter()
+        .map(|s| {
+            let g = s.graph();
+            let other = (g.goal() + 1) % g.num_nodes();
+            let graph = e2plan_worlds::Graph::new(
+                g.positions().to_vec(),
+                (0..g.num_nodes())
+                    .flat_map(|i| g.successors(i).map(move |j| [i as u32, j as u32]))
+                    .collect(),
+                other as u32,
+                vec![false; g.num_nodes()],
+            )
+            .unwrap();
+            let mut t =
+                Sample::new(graph, vec![0.0; g.num_nodes()], vec![None; g.num_nodes()]).unwrap();
+            t.set_views(Arc::new(s.views().unwrap().clone())).unwrap();
+            t
+        })
+        .collect();
+    let a = predict(&trainer.model, PolicyHead::Continuous, &samples, 8, &eval);
+    let b = predict(&trainer.model, PolicyHead::Continuous, &moved, 8, &eval);
+    assert_eq!(a, b);
+    // Scored with the success radius.
+    let within = evaluate_within(&samples, &a, 0, Budget::TwiceNodes, 1.0).unwrap();
+    assert_eq!(
+        score(&config, &trainer.model, &samples, 0, &eval).unwrap(),
+        within
+    );
 }

@@ -150,12 +150,77 @@ fn budget_moves(sample: &Sample, start: usize, budget: Budget) -> usize {
 
 /// Rolls the policy out from `start`.
 pub fn rollout(sample: &Sample, actions: &ActionField, start: usize, budget: Budget) -> Rollout {
+    let arrival = Arrival::new(sample, 0.0);
+    rollout_to(sample, actions, start, budget, &arrival)
+}
+
+/// Where a rollout succeeds: the goal, or (a success radius `r > 0`, the semantic task) any
+/// node whose path length to the goal is at most `r`.
+struct Arrival {
+    inside: Vec<bool>,
+    /// Per node, the shortest path length into the set (for SPL).
+    distance: Vec<Option<f64>>,
+}
+
+impl Arrival {
+    fn new(sample: &Sample, radius: f64) -> Self {
+        let g = sample.graph();
+        let n = g.num_nodes();
+        if radius <= 0.0 {
+            let mut inside = vec![false; n];
+            inside[g.goal()] = true;
+            return Self {
+                inside,
+                distance: (0..n).map(|i| sample.distance(i)).collect(),
+            };
+        }
+        let inside: Vec<bool> = (0..n)
+            .map(|i| sample.distance(i).is_some_and(|d| d <= radius))
+            .collect();
+        // Dijkstra from the whole set over the reversed moves.
+        let mut predecessors = vec![Vec::new(); n];
+        for i in 0..n {
+            for j in g.successors(i) {
+                if j != i && !g.is_obstacle(j) {
+                    predecessors[j].push(i);
+                }
+            }
+        }
+        let mut distance: Vec<Option<f64>> = inside.iter().map(|&a| a.then_some(0.0)).collect();
+        let mut heap: std::collections::BinaryHeap<(std::cmp::Reverse<u64>, usize)> = (0..n)
+            .filter(|&i| inside[i])
+            .map(|i| (std::cmp::Reverse(0), i))
+            .collect();
+        while let Some((std::cmp::Reverse(bits), j)) = heap.pop() {
+            let dj = f64::from_bits(bits);
+            if distance[j].is_some_and(|d| d < dj) {
+                continue;
+            }
+            for &i in &predecessors[j] {
+                let via = dj + g.edge_length(i, j);
+                if distance[i].is_none_or(|d| via < d) {
+                    distance[i] = Some(via);
+                    heap.push((std::cmp::Reverse(via.to_bits()), i));
+                }
+            }
+        }
+        Self { inside, distance }
+    }
+}
+
+fn rollout_to(
+    sample: &Sample,
+    actions: &ActionField,
+    start: usize,
+    budget: Budget,
+    arrival: &Arrival,
+) -> Rollout {
     let graph = sample.graph();
     let limit = budget_moves(sample, start, budget);
     let mut visited = vec![false; graph.num_nodes()];
     let (mut at, mut moves, mut length) = (start, 0, 0.0);
     visited[at] = true;
-    while at != graph.goal() && moves < limit {
+    while !arrival.inside[at] && moves < limit {
         let to = step(graph, at, actions.vector(at));
         if visited[to] {
             break; // a stay or a loop: a memoryless policy never gets out
@@ -166,22 +231,24 @@ pub fn rollout(sample: &Sample, actions: &ActionField, start: usize, budget: Bud
         moves += 1;
     }
     Rollout {
-        reached: at == graph.goal(),
+        reached: arrival.inside[at],
         moves,
         path_length: length,
     }
 }
 
-/// Moves to the goal from every node under the policy's successor map (`None`: never).
-fn hitting_times(graph: &Graph, actions: &ActionField) -> Vec<Option<usize>> {
+/// Moves into the arrival set from every node under the policy's successor map (`None`:
+/// never).
+fn hitting_times(graph: &Graph, actions: &ActionField, arrival: &Arrival) -> Vec<Option<usize>> {
     let n = graph.num_nodes();
     let succ: Vec<usize> = (0..n).map(|i| step(graph, i, actions.vector(i))).collect();
     // 0 = unknown, 1 = on the current walk, 2 = done.
     let mut state = vec![0u8; n];
     let mut time: Vec<Option<usize>> = vec![None; n];
-    let goal = graph.goal();
-    state[goal] = 2;
-    time[goal] = Some(0);
+    for i in (0..n).filter(|&i| arrival.inside[i]) {
+        state[i] = 2;
+        time[i] = Some(0);
+    }
     let mut walk = Vec::new();
     for s in 0..n {
         walk.clear();
@@ -250,6 +317,23 @@ pub fn evaluate(
     seed: u64,
     budget: Budget,
 ) -> Result<EvalReport> {
+    evaluate_within(samples, actions, seed, budget, 0.0)
+}
+
+/// [`evaluate`] with a success radius: a rollout succeeds on entering any node whose path
+/// length to the goal is at most `radius` (the semantic task's 1.0; 0 = the goal alone, the
+/// paper's metric elsewhere). Starts are the valid starts outside that set; SPL's optimal
+/// length is the shortest path into the set.
+///
+/// # Errors
+/// As [`evaluate`].
+pub fn evaluate_within(
+    samples: &[Sample],
+    actions: &[ActionField],
+    seed: u64,
+    budget: Budget,
+    radius: f64,
+) -> Result<EvalReport> {
     if samples.len() != actions.len() {
         return Err(Error::Mismatch(format!(
             "expected one action field per graph ({}), found {}",
@@ -276,9 +360,11 @@ pub fn evaluate(
                 field.len()
             )));
         }
-        let starts = sample.valid_starts();
+        let arrival = Arrival::new(sample, radius);
+        let mut starts = sample.valid_starts();
         r.labelled_nodes += starts.len();
         agree += starts.iter().filter(|&&i| agrees(sample, field, i)).count();
+        starts.retain(|&i| !arrival.inside[i]);
         if starts.is_empty() {
             r.graphs_without_start += 1;
             continue;
@@ -286,13 +372,13 @@ pub fn evaluate(
         r.graphs += 1;
         let mut rng = stream(seed, Purpose::RolloutStart, index as u64, 0);
         let start = starts[rng.random_range(0..starts.len())];
-        let out = rollout(sample, field, start, budget);
+        let out = rollout_to(sample, field, start, budget, &arrival);
         if out.reached {
             successes += 1;
-            let best = sample.distance(start).unwrap_or(0.0);
+            let best = arrival.distance[start].unwrap_or(0.0);
             r.spl += best / out.path_length.max(best);
         }
-        let times = hitting_times(sample.graph(), field);
+        let times = hitting_times(sample.graph(), field, &arrival);
         r.starts += starts.len();
         all_successes += starts
             .iter()
@@ -327,6 +413,44 @@ mod tests {
             &mut stream(0, Purpose::Import, 0, 0),
         );
         Sample::from_expert(g, &s, -9.0)
+    }
+
+    #[test]
+    fn a_success_radius_counts_arrival_near_the_goal() {
+        // Goal (0,0). A policy that walks South from (0,2) to (2,2), never to the goal.
+        let s = corridor();
+        let mut moves = vec![None; 9];
+        moves[2] = Some(GridAction::South); // (0,2) → (1,2)
+        moves[5] = Some(GridAction::South); // (1,2) → (2,2)
+        let field = ActionField::Discrete(moves);
+        let one = std::slice::from_ref(&s);
+        let fields = [field];
+        let strict = evaluate(one, &fields, 0, Budget::TwiceNodes).unwrap();
+        assert_eq!(
+            strict,
+            evaluate_within(one, &fields, 0, Budget::TwiceNodes, 0.0).unwrap()
+        );
+        assert_eq!(strict.success_rate_all_starts, 0.0);
+        // Within 3.5 of the goal: everything but (2,2), at 4, the one start; it stays.
+        let r = evaluate_within(one, &fields, 0, Budget::TwiceNodes, 3.5).unwrap();
+        assert_eq!((r.starts, r.success_rate_all_starts), (1, 0.0));
+        // Within 1.5: the goal, (0,1) and (1,0); six starts. Going West from (0,2) arrives at
+        // (0,1) in one move, the shortest path into the set; the others stay.
+        let r = evaluate_within(one, &[fields_west()], 0, Budget::TwiceNodes, 1.5).unwrap();
+        assert_eq!(r.starts, 6);
+        assert!((r.success_rate_all_starts - 1.0 / 6.0).abs() < 1e-12);
+        let arrival = Arrival::new(&s, 1.5);
+        let from_corner = rollout_to(&s, &fields_west(), 2, Budget::TwiceNodes, &arrival);
+        assert!(from_corner.reached);
+        assert_eq!(from_corner.moves, 1);
+        assert_eq!(arrival.distance[2], Some(1.0));
+        assert_eq!(arrival.distance[8], Some(3.0));
+    }
+
+    fn fields_west() -> ActionField {
+        let mut west = vec![None; 9];
+        west[2] = Some(GridAction::West);
+        ActionField::Discrete(west)
     }
 
     #[test]

@@ -5,12 +5,12 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use e2plan_planners::{
     Aggregation, Backend, EpochMetrics, MapperKind, Model, ModelChoice, PlannerConfig, PolicyHead,
-    PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig,
+    PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig, VisualTask,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::grid::MAX_SIZE;
-use e2plan_worlds::{Dataset, EvalReport, Views, WorldKind};
+use e2plan_worlds::{Dataset, EvalReport, SemanticLevel, Views, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::files::ensure_fits;
@@ -230,15 +230,21 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
         if let Some(views) = &args.views {
             attach_views(views, &mut data)?;
         }
-        if data.meta.layout.as_ref().map(|l| l.kind)
-            == Some(e2plan_worlds::LayoutKind::MiniworldSemantic)
-        {
+        if let Generator::MiniworldSemantic(c) = &data.meta.generator {
             // Its goal must be found in the images: training on the goal flag would be
             // another task.
-            return Err(CliError(format!(
-                "{}: expected a dataset with a goal input, found a miniworld-semantic layout, whose goal is given only by images (the semantic task's training is not in e2plan yet, docs/visual.md)",
-                data_path.display()
-            )));
+            if args.views.is_none() {
+                return Err(CliError(format!(
+                    "{}: expected --views with a miniworld-semantic layout, whose goal is given only by images, found none",
+                    data_path.display()
+                )));
+            }
+            if c.level == SemanticLevel::B {
+                return Err(CliError(format!(
+                    "{}: expected a level-a semantic layout, found level b (its one-hot target input is not in e2plan yet, docs/visual.md)",
+                    data_path.display()
+                )));
+            }
         }
         let config = new_config(args, &data, &data_path)?;
         fits_one_step(&config, &data)?;
@@ -371,6 +377,11 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
             .first()
             .and_then(|s| s.views())
             .map_or(visual.cameras, |v| v.cameras());
+        if let Generator::MiniworldSemantic(c) = &data.meta.generator {
+            visual.task = VisualTask::Goal {
+                success_radius: f64::from(c.success_radius),
+            };
+        }
         visual.check()?;
         planner = PlannerConfig::Visual(visual);
         // Views of the wrong shape are refused before the run directory exists.

@@ -56,6 +56,23 @@ impl MapperKind {
     }
 }
 
+/// What the mapper reads from the images.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum VisualTask {
+    /// Occupancy (Miniworld grids and graphs): the logit replaces the obstacle flag, and is
+    /// trained also by the map loss against the true occupancy.
+    #[default]
+    Occupancy,
+    /// The goal (the semantic task): the logit replaces the goal flag, which the data
+    /// withhold, and is trained by the planner's loss alone; there are no obstacle nodes.
+    /// Success is entering a node within `success_radius` of path length of the goal.
+    Goal {
+        /// The success radius.
+        success_radius: f64,
+    },
+}
+
 /// A visual planner's configuration: the mapper, the cameras per node, the weight `λ` of the
 /// map loss, and the planner.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -68,6 +85,9 @@ pub struct VisualConfig {
     pub map_weight: f32,
     /// The planner that reads the predicted map.
     pub planner: Box<PlannerConfig>,
+    /// What the mapper predicts (runs written before the semantic task: occupancy).
+    #[serde(default)]
+    pub task: VisualTask,
 }
 
 impl VisualConfig {
@@ -78,6 +98,15 @@ impl VisualConfig {
             cameras: 4,
             map_weight: 1.0,
             planner: Box::new(planner),
+            task: VisualTask::Occupancy,
+        }
+    }
+
+    /// The success radius of the metric (0: the goal node itself).
+    pub fn success_radius(&self) -> f64 {
+        match self.task {
+            VisualTask::Occupancy => 0.0,
+            VisualTask::Goal { success_radius } => success_radius,
         }
     }
 
@@ -171,7 +200,11 @@ impl VisualConfig {
             encoder: ImageEncoder::new(device),
             occupancy: mapper,
             planner: Boxed::new(planner),
-            map_weight: self.map_weight,
+            map_weight: match self.task {
+                VisualTask::Occupancy => self.map_weight,
+                VisualTask::Goal { .. } => 0.0,
+            },
+            finds_goal: matches!(self.task, VisualTask::Goal { .. }),
         })
     }
 }
@@ -194,6 +227,7 @@ pub struct VisualPlanner {
     occupancy: OccupancyMapper,
     planner: Boxed<Planner>,
     map_weight: f32,
+    finds_goal: bool,
 }
 
 impl VisualPlanner {
@@ -207,12 +241,18 @@ impl VisualPlanner {
         &mut self.planner
     }
 
-    /// `λ`, the weight of the map loss.
+    /// `λ`, the weight of the map loss (0 for the semantic task, which has no map).
     pub fn map_weight(&self) -> f32 {
         self.map_weight
     }
 
-    /// The occupancy logit of every node of the batch, from its views.
+    /// Whether the logit is the goal's (the semantic task) rather than occupancy.
+    pub fn finds_goal(&self) -> bool {
+        self.finds_goal
+    }
+
+    /// The mapper's logit of every node of the batch (occupancy, or the goal), from its
+    /// views.
     ///
     /// # Shapes
     /// `[num_nodes]`.
@@ -248,14 +288,20 @@ impl VisualPlanner {
         }
     }
 
-    /// Plans from the views: the output and the occupancy logits `[num_nodes]`.
+    /// Plans from the views: the output and the mapper's logits `[num_nodes]` — occupancy,
+    /// read in place of the obstacle flag (the goal flag is the data's), or for the semantic
+    /// task the goal, read in place of the goal flag (no node is an obstacle).
     pub fn forward_mapped(&self, batch: &GraphBatch) -> (PlannerOutput, Tensor<1>) {
         let logits = self.occupancy_logits(batch);
         let n = batch.num_nodes();
-        let goal = batch.features.clone().narrow(1, 0, 1);
-        let occupied = sigmoid(logits.clone()).reshape([n, 1]);
-        let mapped = batch.with_features(Tensor::cat(vec![goal, occupied], 1));
-        (self.planner.forward(&mapped), logits)
+        let predicted = sigmoid(logits.clone()).reshape([n, 1]);
+        let features = if self.finds_goal {
+            Tensor::cat(vec![predicted.clone(), predicted.zeros_like()], 1)
+        } else {
+            let goal = batch.features.clone().narrow(1, 0, 1);
+            Tensor::cat(vec![goal, predicted], 1)
+        };
+        (self.planner.forward(&batch.with_features(features)), logits)
     }
 }
 

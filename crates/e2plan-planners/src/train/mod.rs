@@ -173,7 +173,7 @@ impl Trainer {
         let start = Instant::now();
         let (out, occupancy) = self.model.forward_mapped(batch);
         let mut loss = imitation_loss(&out, batch, self.head);
-        if let Some(logits) = occupancy {
+        if let Some(logits) = occupancy.filter(|_| self.model.map_weight() > 0.0) {
             loss = loss + map_loss(logits, batch) * self.model.map_weight();
         }
         let value = loss.clone().into_scalar::<f32>();
