@@ -304,11 +304,17 @@ impl PlannerConfig {
                 let width = q.saturating_mul(g).max(c.l_h as u64);
                 f32s((c.k.saturating_add(3) as u64).saturating_mul(cells.saturating_mul(width * 4)))
             }
-            // The encoder keeps about 3·(32·8·8 + 64·4·4 + 256) floats per view for its
-            // backward pass, and the images themselves (3·32·32 floats).
+            // Per view the encoder holds the image (3·32·32 floats), each convolution's
+            // unfolded input (64·300, 16·800, 1·1024) and its output with the batch norm's
+            // and ReLU's copies (3·(32·64 + 64·16 + 256)), and as much again in gradients.
+            // (A cpu-preset MP-VIN step on 32 Miniworld-Graph 256 graphs, 20 600 views, ran
+            // at 10 GB resident with its dataset's images.)
+            // About two nodes in three are free and rendered in the Miniworld layouts (62 %
+            // of the cells of 15×15 mazes, 63 % of Miniworld-Graph's nodes).
             Self::Visual(c) => {
-                let views = nodes.saturating_mul(c.cameras as u64);
-                let per_view = 3 * (32 * 64 + 64 * 16 + 256) + 3 * 32 * 32;
+                let views = nodes.saturating_mul(c.cameras as u64).saturating_mul(2) / 3;
+                let unfolded = 64 * 300 + 16 * 800 + 1024;
+                let per_view = 2 * (3 * 32 * 32 + unfolded + 3 * (32 * 64 + 64 * 16 + 256));
                 c.planner
                     .step_bytes(graphs, nodes, edges)
                     .saturating_add(f32s(views.saturating_mul(per_view)))
