@@ -127,32 +127,35 @@ fn layouts_are_generated_inspected_with_their_views_and_drawn() {
     );
 }
 
+/// A small semantic layout `s.npz` (11×11 mazes, 40 nodes, 2 graphs per maze; `train`
+/// mazes, 1 for validation and 1 for test) with `extra` flags.
+fn semantic_layout(f: &Fixture, train: &str, extra: &[&str]) {
+    let mut args = vec![
+        "generate",
+        "miniworld-semantic",
+        "--size",
+        "11",
+        "--nodes",
+        "40",
+        "--graphs-per-maze",
+        "2",
+        "--train",
+        train,
+        "--val",
+        "1",
+        "--test",
+        "1",
+        "--out",
+        "s.npz",
+    ];
+    args.extend(extra);
+    ok(&args, f.path());
+}
+
 #[test]
 fn semantic_layouts_are_generated_and_refused_without_their_views() {
     let f = Fixture::new();
-    ok(
-        &[
-            "generate",
-            "miniworld-semantic",
-            "--size",
-            "11",
-            "--nodes",
-            "40",
-            "--graphs-per-maze",
-            "2",
-            "--train",
-            "2",
-            "--val",
-            "1",
-            "--test",
-            "1",
-            "--level",
-            "b",
-            "--out",
-            "s.npz",
-        ],
-        f.path(),
-    );
+    semantic_layout(&f, "2", &["--level", "b"]);
     let v: serde_json::Value =
         serde_json::from_str(&ok(&["inspect", "s.npz", "--json"], f.path())).unwrap();
     assert_eq!(v["metadata"]["layout"]["kind"], "miniworld-semantic");
@@ -307,27 +310,7 @@ fn planners_train_and_are_scored_from_views_with_their_map() {
 #[test]
 fn the_semantic_task_trains_from_its_views_with_its_success_radius() {
     let f = Fixture::new();
-    ok(
-        &[
-            "generate",
-            "miniworld-semantic",
-            "--size",
-            "11",
-            "--nodes",
-            "40",
-            "--graphs-per-maze",
-            "2",
-            "--train",
-            "1",
-            "--val",
-            "1",
-            "--test",
-            "1",
-            "--out",
-            "s.npz",
-        ],
-        f.path(),
-    );
+    semantic_layout(&f, "1", &[]);
     views_of_side(&f, "s.npz", "sv.npz", 32);
     ok(
         &[
