@@ -12,24 +12,17 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::nn::{BatchNorm, BatchNormConfig, Linear};
+use burn::nn::{BatchNorm, Linear};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use super::equivariant::{EquivariantLinear, Lift};
 use super::init::{conv2d, linear};
-use super::vision::VIEW_FEATURES;
+use super::vision::{VIEW_FEATURES, batch_norm};
 
 /// Hidden width of the mappers (the paper's 32).
 pub const MAPPER_HIDDEN: usize = 32;
-
-fn batch_norm(c: usize, device: &Device) -> BatchNorm {
-    BatchNormConfig::new(c)
-        .with_epsilon(1e-5)
-        .with_momentum(0.1)
-        .init(device)
-}
 
 /// The plain graph mapper: `[nodes, K, 256]` → `[nodes]` occupancy logits.
 #[derive(Module, Debug)]

@@ -52,7 +52,9 @@ fn conv(
     conv
 }
 
-fn batch_norm(c: usize, device: &Device) -> BatchNorm {
+/// burn's batch norm with PyTorch's ε (1e-5) and momentum (0.1), as the encoder and the
+/// mappers use it.
+pub(crate) fn batch_norm(c: usize, device: &Device) -> BatchNorm {
     BatchNormConfig::new(c)
         .with_epsilon(1e-5)
         .with_momentum(0.1)
