@@ -350,3 +350,121 @@ fn the_semantic_task_trains_from_its_views_with_its_success_radius() {
         "{text}"
     );
 }
+
+/// `e2plan repro` on a visual experiment: a method from views and its known-map control,
+/// scored with the walls blocking and ignored, the map beside; the layout's views are those
+/// the test writes where the harness renders them (the renderer itself runs in `.ci/run`).
+#[test]
+fn the_harness_trains_and_scores_visual_experiments() {
+    let f = Fixture::new();
+    f.write(
+        "tiny-visual.toml",
+        r#"
+name = "tiny-visual"
+title = "Tiny visual"
+section = "§V-C"
+
+[datasets.m]
+world = "miniworld-grid"
+size = 11
+seed = 4
+
+[budgets.smoke]
+seeds = 1
+preset = "cpu"
+epochs = 1
+train = 3
+val = 1
+test = 2
+[budgets.cpu]
+seeds = 1
+preset = "cpu"
+epochs = 1
+train = 3
+val = 1
+test = 2
+[budgets.paper]
+seeds = 1
+preset = "paper"
+epochs = 1
+train = 3
+val = 1
+test = 2
+
+[[methods]]
+name = "VIN"
+model = "vin"
+views = true
+
+[[methods]]
+name = "VIN, known map"
+model = "vin"
+
+[[columns]]
+name = "Miniworld grid 11×11"
+train = "m"
+walls_ignored = true
+"#,
+    );
+    let stem = "miniworld-grid-11-seed4-3-1-2";
+    std::fs::create_dir_all(f.file("o/data")).unwrap();
+    layout(&f, "miniworld-grid", &format!("o/data/{stem}.npz"));
+    views_of_side(
+        &f,
+        &format!("o/data/{stem}.npz"),
+        &format!("o/data/{stem}-views.npz"),
+        32,
+    );
+    let repro = [
+        "repro",
+        "tiny-visual.toml",
+        "--budget",
+        "smoke",
+        "--out",
+        "o",
+    ];
+    ok(&repro, f.path());
+    let md = std::fs::read_to_string(f.file("o/results.md")).unwrap();
+    assert!(
+        md.contains("| success, walls ignored % | map accuracy, rendered nodes % | map F1 % |"),
+        "{md}"
+    );
+    let row = |name: &str| {
+        md.lines()
+            .find(|l| l.starts_with(&format!("| {name} |")))
+            .unwrap_or_else(|| panic!("no row {name} in {md}"))
+            .split('|')
+            .map(|c| c.trim().to_owned())
+            .collect::<Vec<_>>()
+    };
+    let (visual, known) = (row("VIN"), row("VIN, known map"));
+    for cell in &visual[2..9] {
+        assert!(cell.parse::<f64>().is_ok(), "a number expected: {visual:?}");
+    }
+    assert_eq!(&known[7..9], ["–", "–"], "no map without views: {known:?}");
+    assert!(known[6].parse::<f64>().is_ok(), "{known:?}");
+    let run = f.file(&format!("o/runs/{stem}/vin-views-grid-cpu-e1-s0"));
+    let ignored: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join(format!("eval-{stem}-walls-ignore.json"))).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(ignored["rollout_walls"], "ignore");
+    assert!(ignored["map"]["rendered_accuracy"].is_number());
+    // Done is done: the second invocation trains and scores nothing.
+    let again = ok(&repro, f.path());
+    assert!(!again.contains("started"), "{again}");
+    // A layout without its views and a renderer that cannot start: one line, nothing lost.
+    std::fs::remove_file(f.file(&format!("o/data/{stem}-views.npz"))).unwrap();
+    let mut no_python = repro.to_vec();
+    no_python.extend(["--python", "/nonexistent/python3"]);
+    fails(
+        &no_python,
+        f.path(),
+        &[
+            "/nonexistent/python3",
+            "cannot start the renderer's Python",
+            "miniworld==2.1.0",
+        ],
+    );
+    assert!(f.file("o/results.md").exists());
+}

@@ -158,15 +158,46 @@ pub fn score_with(
     device: &Device,
     walls: Walls,
 ) -> Result<EvalReport> {
+    let fields = choose_actions(config, model, samples, seed, device)?;
+    score_actions(config, samples, &fields, seed, walls)
+}
+
+/// The moves `model` chooses on every node of `samples`, on each sample's own graph (for VIN
+/// on graphs: through the discretisation) — what [`score_with`] rolls out; several scorings
+/// of one model on the same samples share them.
+///
+/// # Errors
+/// As [`PlannerConfig::prepare`].
+pub fn choose_actions(
+    config: &PlannerConfig,
+    model: &Planner,
+    samples: &[Sample],
+    seed: u64,
+    device: &Device,
+) -> Result<Vec<ActionField>> {
     let inputs = config.prepare(samples, seed)?;
     let fields = predict(model, config.head(), &inputs, 32, device);
-    let fields = config.fields_on(samples, fields);
+    Ok(config.fields_on(samples, fields))
+}
+
+/// The paper's metric of the moves `fields` ([`choose_actions`]) on `samples`, random starts
+/// from `seed`, the walls blocking or not, with the success radius of `config`'s task.
+///
+/// # Errors
+/// [`crate::Error::Worlds`] when the metric refuses the fields.
+pub fn score_actions(
+    config: &PlannerConfig,
+    samples: &[Sample],
+    fields: &[ActionField],
+    seed: u64,
+    walls: Walls,
+) -> Result<EvalReport> {
     let radius = config.visual().map_or(0.0, |v| v.success_radius());
     Ok(match walls {
-        Walls::Block => evaluate_within(samples, &fields, seed, Budget::TwiceNodes, radius)?,
+        Walls::Block => evaluate_within(samples, fields, seed, Budget::TwiceNodes, radius)?,
         Walls::Ignore => {
             let open: Vec<Sample> = samples.iter().map(Sample::with_walls_ignored).collect();
-            evaluate_within(&open, &fields, seed, Budget::TwiceNodes, radius)?
+            evaluate_within(&open, fields, seed, Budget::TwiceNodes, radius)?
         }
     })
 }

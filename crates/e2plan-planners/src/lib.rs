@@ -67,7 +67,8 @@ pub use check::{
 };
 pub use error::{Error, Result};
 pub use inference::{
-    MapReport, Plan, Walls, action_fields, map_scores, plan, predict, score, score_with,
+    MapReport, Plan, Walls, action_fields, choose_actions, map_scores, plan, predict, score,
+    score_actions, score_with,
 };
 pub use nn::boxed::Boxed;
 pub use nn::{

@@ -8,10 +8,11 @@ use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
 
-use e2plan_planners::{Aggregation, Model, PolicyKind, Preset, Variant};
+use e2plan_planners::{Aggregation, MapperKind, Model, PolicyKind, Preset, Variant};
 use e2plan_symmetry::Group;
 use e2plan_worlds::{
-    GraphWorldConfig, GridWorldConfig, LabelRule, ObstacleRule, SplitSizes, WorldKind,
+    GraphWorldConfig, GridWorldConfig, LabelRule, MiniworldGraphConfig, MiniworldSemanticConfig,
+    ObstacleRule, SemanticLevel, SplitSizes,
 };
 use serde::{Deserialize, Serialize};
 
@@ -100,23 +101,64 @@ pub struct Experiment {
     pub columns: Vec<ColumnSpec>,
 }
 
+/// The generator of a dataset (`e2plan generate NAME`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum World {
+    /// Grid World mazes.
+    GridWorld,
+    /// Graph World kNN graphs.
+    GraphWorld,
+    /// Grid World mazes as a Miniworld layout: rendered into views for the visual task.
+    MiniworldGrid,
+    /// Random graphs in mazes as a Miniworld layout (Miniworld-Graph).
+    MiniworldGraph,
+    /// Semantic-goal graphs in mazes with objects (level a: one target category).
+    MiniworldSemantic,
+}
+
+impl World {
+    /// The kebab-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::GridWorld => "grid-world",
+            Self::GraphWorld => "graph-world",
+            Self::MiniworldGrid => "miniworld-grid",
+            Self::MiniworldGraph => "miniworld-graph",
+            Self::MiniworldSemantic => "miniworld-semantic",
+        }
+    }
+
+    /// Whether its datasets are Miniworld layouts, rendered into a views file.
+    pub fn is_layout(self) -> bool {
+        !matches!(self, Self::GridWorld | Self::GraphWorld)
+    }
+}
+
 /// A dataset: a generator, its parameters and seed. The split sizes are the budget's unless
 /// the dataset fixes some (a data-efficiency dataset its training split; a test-only dataset
-/// `train = 0`).
+/// `train = 0`). A Miniworld layout is also rendered into its views file.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetSpec {
-    /// `grid-world` or `graph-world`.
-    pub world: WorldKind,
-    /// Grid World: the maze side.
+    /// `grid-world`, `graph-world`, `miniworld-grid`, `miniworld-graph` or
+    /// `miniworld-semantic`.
+    pub world: World,
+    /// Grid World and the Miniworld layouts: the maze side (default 15 for the layouts).
     #[serde(default)]
     pub size: Option<usize>,
-    /// Graph World: nodes per graph.
+    /// Graph World and the graph layouts: nodes (positions) per graph.
     #[serde(default)]
     pub nodes: Option<usize>,
-    /// Graph World: nearest neighbours (default 10).
+    /// Graph World and the graph layouts: nearest neighbours (default 10).
     #[serde(default)]
     pub k: Option<usize>,
+    /// Miniworld-Semantic: graphs per maze (default 20); its split sizes count mazes.
+    #[serde(default)]
+    pub graphs_per_maze: Option<usize>,
+    /// Miniworld-Semantic: distractor objects per maze (default 3).
+    #[serde(default)]
+    pub distractors: Option<usize>,
     /// Graph World: side of the square (default 15).
     #[serde(default)]
     pub extent: Option<f32>,
@@ -162,6 +204,12 @@ pub enum WorldConfig {
     Grid(GridWorldConfig),
     /// Graph World graphs.
     Graph(GraphWorldConfig),
+    /// Grid World mazes as a Miniworld layout.
+    MiniworldGrid(GridWorldConfig),
+    /// Miniworld-Graph.
+    MiniworldGraph(MiniworldGraphConfig),
+    /// Miniworld-Semantic (split sizes count mazes).
+    MiniworldSemantic(MiniworldSemanticConfig),
 }
 
 impl Generation {
@@ -185,6 +233,14 @@ impl Generation {
                     c.obstacle_rule.name()
                 )
             }
+            WorldConfig::MiniworldGrid(c) => format!("miniworld-grid-{}", c.size),
+            WorldConfig::MiniworldGraph(c) => {
+                format!("miniworld-graph-{}-n{}-k{}", c.maze_size, c.nodes, c.k)
+            }
+            WorldConfig::MiniworldSemantic(c) => format!(
+                "miniworld-semantic-{}-n{}-k{}-g{}-d{}",
+                c.maze_size, c.nodes, c.k, c.graphs_per_maze, c.distractors
+            ),
         };
         format!("{world}-seed{}-{}-{}-{}", self.seed, s.train, s.val, s.test)
     }
@@ -195,8 +251,36 @@ impl Generation {
     /// The generator's message.
     pub fn validate(&self) -> std::result::Result<(), e2plan_worlds::Error> {
         match &self.world {
-            WorldConfig::Grid(c) => c.validate(),
+            WorldConfig::Grid(c) | WorldConfig::MiniworldGrid(c) => c.validate(),
             WorldConfig::Graph(c) => c.validate(),
+            WorldConfig::MiniworldGraph(c) => c.validate(),
+            WorldConfig::MiniworldSemantic(c) => c.validate(),
+        }
+    }
+
+    /// Whether the dataset is a Miniworld layout, rendered into a views file.
+    pub fn is_layout(&self) -> bool {
+        !matches!(self.world, WorldConfig::Grid(_) | WorldConfig::Graph(_))
+    }
+
+    /// The split sizes as the tables write them: `1000/200/200`, or for a semantic layout
+    /// `24/4/7 mazes × 20`.
+    pub fn sizes_label(&self) -> String {
+        let s = self.sizes;
+        match &self.world {
+            WorldConfig::MiniworldSemantic(c) => format!(
+                "{}/{}/{} mazes × {}",
+                s.train, s.val, s.test, c.graphs_per_maze
+            ),
+            _ => format!("{}/{}/{}", s.train, s.val, s.test),
+        }
+    }
+
+    /// Graphs in the training split (a semantic layout's sizes count mazes).
+    pub fn train_graphs(&self) -> usize {
+        match &self.world {
+            WorldConfig::MiniworldSemantic(c) => self.sizes.train * c.graphs_per_maze,
+            _ => self.sizes.train,
         }
     }
 
@@ -204,16 +288,20 @@ impl Generation {
     /// `⌈S⌉` of the graph's square.
     pub fn grid_side(&self) -> usize {
         match &self.world {
-            WorldConfig::Grid(c) => c.size,
+            WorldConfig::Grid(c) | WorldConfig::MiniworldGrid(c) => c.size,
             WorldConfig::Graph(c) => c.extent.ceil() as usize,
+            WorldConfig::MiniworldGraph(c) => c.maze_size,
+            WorldConfig::MiniworldSemantic(c) => c.maze_size,
         }
     }
 
-    /// Nodes per graph (for a maze, its cells).
+    /// Nodes per graph (for a maze, its cells; for a semantic layout, the positions drawn).
     pub fn nodes(&self) -> usize {
         match &self.world {
-            WorldConfig::Grid(c) => c.size * c.size,
+            WorldConfig::Grid(c) | WorldConfig::MiniworldGrid(c) => c.size * c.size,
             WorldConfig::Graph(c) => c.nodes,
+            WorldConfig::MiniworldGraph(c) => c.nodes,
+            WorldConfig::MiniworldSemantic(c) => c.nodes,
         }
     }
 }
@@ -285,6 +373,17 @@ pub struct MethodSpec {
     /// `--policy` (Sym-MP-VIN; default equivariant).
     #[serde(default)]
     pub policy: Option<PolicyKind>,
+    /// Navigate from the layout's rendered views (`--views`) instead of the known map: an
+    /// image encoder and a mapper predict the occupancy the planner plans on.
+    #[serde(default)]
+    pub views: bool,
+    /// With `views`: `--mapper` (default: grid for VIN and SymVIN, lift for Sym-MP-VIN,
+    /// plain otherwise).
+    #[serde(default)]
+    pub mapper: Option<MapperKind>,
+    /// With `views`: `--map-weight` λ of the occupancy loss (default 1, the paper's).
+    #[serde(default)]
+    pub map_weight: Option<f32>,
 }
 
 impl MethodSpec {
@@ -304,7 +403,19 @@ impl MethodSpec {
         if let Some(p) = self.policy {
             parts.push(format!("{p:?}-policy").to_lowercase());
         }
+        if self.views {
+            parts.push(format!("views-{}", self.mapper().name()));
+        }
+        if let Some(w) = self.map_weight {
+            parts.push(format!("lambda{w}"));
+        }
         parts.join("-")
+    }
+
+    /// The mapper of a method that navigates from views: the file's, or the model's default.
+    pub fn mapper(&self) -> MapperKind {
+        self.mapper
+            .unwrap_or_else(|| MapperKind::default_for(self.model))
     }
 }
 
@@ -334,6 +445,10 @@ pub struct ColumnSpec {
     /// Only these methods (by name); all when absent.
     #[serde(default)]
     pub methods: Option<Vec<String>>,
+    /// Also score with the walls not blocking (`--rollout-walls ignore`, the authors' rollout
+    /// of the visual tasks), for comparison beside the true-walls number.
+    #[serde(default)]
+    pub walls_ignored: bool,
 }
 
 impl ColumnSpec {
@@ -458,6 +573,32 @@ impl Experiment {
                     ));
                 }
             }
+            let worlds = [c.train.as_str(), c.test_key()].map(|k| self.datasets[k].world);
+            for m in &self.methods {
+                if c.methods.as_ref().is_some_and(|o| !o.contains(&m.name)) {
+                    continue;
+                }
+                if m.views && !worlds.iter().all(|w| w.is_layout()) {
+                    return fail(format!(
+                        "columns[{i}] ({}): method `{}` navigates from views, expected miniworld datasets, found {}",
+                        c.name,
+                        m.name,
+                        worlds.map(World::name).join(" and ")
+                    ));
+                }
+                if !m.views && worlds.contains(&World::MiniworldSemantic) {
+                    return fail(format!(
+                        "columns[{i}] ({}): method `{}`: expected views = true on a miniworld-semantic dataset (its goal is given only by images), found none",
+                        c.name, m.name
+                    ));
+                }
+            }
+            if c.walls_ignored && !worlds.iter().all(|w| w.is_layout()) {
+                return fail(format!(
+                    "columns[{i}].walls_ignored: expected miniworld datasets (the authors' rollout of the visual tasks), found {}",
+                    worlds.map(World::name).join(" and ")
+                ));
+            }
         }
         for (key, d) in &self.datasets {
             if let Err(message) = check_dataset(d) {
@@ -536,17 +677,40 @@ impl Experiment {
 impl DatasetSpec {
     /// The dataset at `budget`'s split sizes (those the dataset fixes kept).
     pub fn resolve(&self, name: Budget, budget: &BudgetSpec) -> Generation {
+        let side = self.size.unwrap_or(15);
         let world = match self.world {
-            WorldKind::GridWorld => WorldConfig::Grid(GridWorldConfig {
+            World::GridWorld => WorldConfig::Grid(GridWorldConfig {
                 size: self.size.unwrap_or(0),
             }),
-            WorldKind::GraphWorld => WorldConfig::Graph(GraphWorldConfig {
+            World::GraphWorld => WorldConfig::Graph(GraphWorldConfig {
                 nodes: self.nodes.unwrap_or(0),
                 k: self.k.unwrap_or(10),
                 extent: self.extent.unwrap_or(15.0),
                 obstacle_rule: self.obstacle_rule.unwrap_or_default(),
                 label_rule: self.label_rule.unwrap_or_default(),
             }),
+            World::MiniworldGrid => WorldConfig::MiniworldGrid(GridWorldConfig { size: side }),
+            World::MiniworldGraph => {
+                let d = MiniworldGraphConfig::default();
+                WorldConfig::MiniworldGraph(MiniworldGraphConfig {
+                    maze_size: side,
+                    nodes: self.nodes.unwrap_or(d.nodes),
+                    k: self.k.unwrap_or(d.k),
+                    ..d
+                })
+            }
+            World::MiniworldSemantic => {
+                let d = MiniworldSemanticConfig::default();
+                WorldConfig::MiniworldSemantic(MiniworldSemanticConfig {
+                    maze_size: side,
+                    nodes: self.nodes.unwrap_or(d.nodes),
+                    k: self.k.unwrap_or(d.k),
+                    graphs_per_maze: self.graphs_per_maze.unwrap_or(d.graphs_per_maze),
+                    distractors: self.distractors.unwrap_or(d.distractors),
+                    level: SemanticLevel::A,
+                    ..d
+                })
+            }
         };
         Generation {
             world,
@@ -611,39 +775,57 @@ fn check_method(m: &MethodSpec) -> std::result::Result<(), String> {
     if let Some(v) = m.variant {
         v.positions(m.model).map_err(|e| e.to_string())?;
     }
+    if !m.views && (m.mapper.is_some() || m.map_weight.is_some()) {
+        return Err(
+            "mapper, map_weight: expected them only with views = true, found them without".into(),
+        );
+    }
+    if let Some(w) = m.map_weight
+        && !(w.is_finite() && w >= 0.0)
+    {
+        return Err(format!(
+            "map_weight: expected a finite weight ≥ 0, found {w}"
+        ));
+    }
     Ok(())
 }
 
 /// The parameters a dataset's world needs, and refuses.
 fn check_dataset(d: &DatasetSpec) -> std::result::Result<(), String> {
-    let graph_fields = [
+    let given = [
+        ("size", d.size.is_some()),
         ("nodes", d.nodes.is_some()),
         ("k", d.k.is_some()),
         ("extent", d.extent.is_some()),
         ("obstacle_rule", d.obstacle_rule.is_some()),
         ("label_rule", d.label_rule.is_some()),
+        ("graphs_per_maze", d.graphs_per_maze.is_some()),
+        ("distractors", d.distractors.is_some()),
     ];
-    match d.world {
-        WorldKind::GridWorld => {
-            if d.size.is_none() {
-                return Err("size: expected the maze side for grid-world, found none".into());
-            }
-            if let Some((field, _)) = graph_fields.iter().find(|(_, given)| *given) {
-                return Err(format!(
-                    "{field}: expected no graph-world parameter for grid-world, found one"
-                ));
-            }
-        }
-        WorldKind::GraphWorld => {
-            if d.nodes.is_none() {
-                return Err(
-                    "nodes: expected the nodes per graph for graph-world, found none".into(),
-                );
-            }
-            if d.size.is_some() {
-                return Err("size: expected no maze side for graph-world, found one".into());
-            }
-        }
+    let (allowed, required): (&[&str], Option<(&str, &str)>) = match d.world {
+        World::GridWorld => (&["size"], Some(("size", "the maze side"))),
+        World::GraphWorld => (
+            &["nodes", "k", "extent", "obstacle_rule", "label_rule"],
+            Some(("nodes", "the nodes per graph")),
+        ),
+        World::MiniworldGrid => (&["size"], None),
+        World::MiniworldGraph => (&["size", "nodes", "k"], None),
+        World::MiniworldSemantic => (
+            &["size", "nodes", "k", "graphs_per_maze", "distractors"],
+            None,
+        ),
+    };
+    let world = d.world.name();
+    if let Some((field, what)) = required
+        && !given.iter().any(|(f, g)| *f == field && *g)
+    {
+        return Err(format!("{field}: expected {what} for {world}, found none"));
+    }
+    if let Some((field, _)) = given.iter().find(|(f, g)| *g && !allowed.contains(f)) {
+        return Err(format!(
+            "{field}: expected only {} for {world}, found {field}",
+            allowed.join(", ")
+        ));
     }
     Ok(())
 }
@@ -745,6 +927,25 @@ train = "g"
                 "datasets.g at the smoke budget",
             ),
             (
+                MINIMAL.replace("variant = \"r2\"", "variant = \"r2\"\nviews = true"),
+                "method `MP-VIN R²` navigates from views, expected miniworld datasets, found graph-world and graph-world",
+            ),
+            (
+                MINIMAL.replace("variant = \"r2\"", "variant = \"r2\"\nmapper = \"lift\""),
+                "mapper, map_weight: expected them only with views = true",
+            ),
+            (
+                MINIMAL.replace("train = \"g\"", "train = \"g\"\nwalls_ignored = true"),
+                "columns[0].walls_ignored: expected miniworld datasets",
+            ),
+            (
+                MINIMAL.replace(
+                    "world = \"graph-world\"",
+                    "world = \"miniworld-graph\"\ngraphs_per_maze = 3",
+                ),
+                "datasets.g: extent: expected only size, nodes, k for miniworld-graph, found extent",
+            ),
+            (
                 MINIMAL.replace("seeds = 1", "seeds = 0"),
                 "budgets.smoke: expected at least one seed",
             ),
@@ -775,6 +976,35 @@ train = "g"
             assert!(err.starts_with("tiny.toml: "), "{err}");
             assert!(err.contains(expected), "expected `{expected}` in: {err}");
         }
+    }
+
+    #[test]
+    fn layouts_name_their_bytes_and_methods_from_views_name_their_mapper() {
+        let e = Experiment::load("table1-miniworld-grid15").unwrap();
+        let cpu = e.budgets.get(Budget::Cpu);
+        let g = e.datasets["mwgrid15"].resolve(Budget::Cpu, cpu);
+        assert_eq!(g.stem(), "miniworld-grid-15-seed0-200-50-100");
+        assert!(g.is_layout());
+        let slugs: Vec<String> = e.methods.iter().map(MethodSpec::slug).collect();
+        assert!(slugs.contains(&"vin-views-grid".to_owned()), "{slugs:?}");
+        assert!(slugs.contains(&"sym-mp-vin-r2-d8-views-lift".to_owned()));
+        assert!(slugs.contains(&"sym-mp-vin-r2-d8-views-plain".to_owned()));
+        assert!(
+            slugs.contains(&"sym-mp-vin-r2-d8".to_owned()),
+            "the known-map control"
+        );
+        let s = Experiment::load("semantic").unwrap();
+        let g = s.datasets["semantic"].resolve(Budget::Cpu, s.budgets.get(Budget::Cpu));
+        assert_eq!(
+            g.stem(),
+            "miniworld-semantic-15-n128-k10-g20-d3-seed0-24-4-7"
+        );
+        assert_eq!(
+            g.train_graphs(),
+            24 * 20,
+            "a semantic layout's sizes count mazes"
+        );
+        assert_eq!(g.sizes_label(), "24/4/7 mazes × 20");
     }
 
     #[test]

@@ -8,7 +8,7 @@
 
 use std::path::PathBuf;
 
-use e2plan_planners::Preset;
+use e2plan_planners::{Preset, Walls};
 
 use crate::experiment::{Budget, Experiment, Generation, MethodSpec};
 
@@ -19,6 +19,8 @@ pub struct DatasetJob {
     pub file: PathBuf,
     /// What to generate.
     pub generation: Generation,
+    /// A Miniworld layout's views file, `data/<stem>-views.npz`, rendered from it.
+    pub views: Option<PathBuf>,
 }
 
 /// A run to train, and what to score with it.
@@ -40,6 +42,8 @@ pub struct RunJob {
     pub data: PathBuf,
     /// The training data's generation (for the run's size and the grid side of VIN).
     pub generation: Generation,
+    /// The views the planner navigates from (a method with `views`).
+    pub views: Option<PathBuf>,
     /// The evaluations of the best checkpoint.
     pub evals: Vec<EvalJob>,
 }
@@ -55,6 +59,10 @@ pub struct EvalJob {
     pub generation: Generation,
     /// Value-iteration steps K (`None`: the trained planner's).
     pub k: Option<usize>,
+    /// The dataset's views, for a run that navigates from views.
+    pub views: Option<PathBuf>,
+    /// Whether walls block the rollouts.
+    pub walls: Walls,
 }
 
 /// The seed of every rollout start of an evaluation: the same starts for every run.
@@ -75,6 +83,8 @@ pub struct Cell {
     pub run: PathBuf,
     /// The evaluation file in it.
     pub eval: String,
+    /// The evaluation with the walls not blocking, when the column asks for it.
+    pub eval_walls_ignored: Option<String>,
 }
 
 /// Everything some experiments ask for at one budget.
@@ -104,21 +114,28 @@ impl Plan {
             for column in e.columns_of(budget) {
                 let train = e.datasets[&column.train].resolve(budget, spec);
                 let test = e.datasets[column.test_key()].resolve(budget, spec);
-                let train_file = plan.dataset(&train);
-                let test_file = plan.dataset(&test);
+                let (train_file, train_views) = plan.dataset(&train);
+                let (test_file, test_views) = plan.dataset(&test);
                 let k_test = column.k_test.or(column.k);
-                let eval = EvalJob {
-                    file_name: match k_test {
-                        Some(k) => format!("eval-{}-k{k}.json", test.stem()),
-                        None => format!("eval-{}.json", test.stem()),
-                    },
-                    data: test_file,
-                    generation: test,
-                    k: k_test,
+                let eval_file = |walls: Walls| {
+                    let k = k_test.map(|k| format!("-k{k}")).unwrap_or_default();
+                    let walls = match walls {
+                        Walls::Block => "",
+                        Walls::Ignore => "-walls-ignore",
+                    };
+                    format!("eval-{}{k}{walls}.json", test.stem())
                 };
                 let k_train = column.k.map(|k| format!("-k{k}")).unwrap_or_default();
                 for method in e.methods_of(column, budget) {
                     for seed in 0..seeds {
+                        let eval = |walls| EvalJob {
+                            file_name: eval_file(walls),
+                            data: test_file.clone(),
+                            generation: test.clone(),
+                            k: k_test,
+                            views: test_views.clone().filter(|_| method.views),
+                            walls,
+                        };
                         let run = RunJob {
                             dir: PathBuf::from("runs").join(train.stem()).join(format!(
                                 "{}-{}-e{}{k_train}-s{seed}",
@@ -133,17 +150,25 @@ impl Plan {
                             seed,
                             data: train_file.clone(),
                             generation: train.clone(),
+                            views: train_views.clone().filter(|_| method.views),
                             evals: Vec::new(),
                         };
                         let dir = run.dir.clone();
-                        plan.run(run, eval.clone());
+                        let mut evals = vec![eval(Walls::Block)];
+                        if column.walls_ignored {
+                            evals.push(eval(Walls::Ignore));
+                        }
+                        plan.run(run, evals);
                         plan.cells.push(Cell {
                             experiment: e.name.clone(),
                             method: method.name.clone(),
                             column: column.name.clone(),
                             seed,
                             run: dir,
-                            eval: eval.file_name.clone(),
+                            eval: eval_file(Walls::Block),
+                            eval_walls_ignored: column
+                                .walls_ignored
+                                .then(|| eval_file(Walls::Ignore)),
                         });
                     }
                 }
@@ -152,20 +177,26 @@ impl Plan {
         plan
     }
 
-    /// The file of `generation`, added to the datasets once.
-    fn dataset(&mut self, generation: &Generation) -> PathBuf {
-        let file = PathBuf::from("data").join(format!("{}.npz", generation.stem()));
+    /// The file of `generation` and, for a layout, its views file, added to the datasets
+    /// once.
+    fn dataset(&mut self, generation: &Generation) -> (PathBuf, Option<PathBuf>) {
+        let stem = generation.stem();
+        let file = PathBuf::from("data").join(format!("{stem}.npz"));
+        let views = generation
+            .is_layout()
+            .then(|| PathBuf::from("data").join(format!("{stem}-views.npz")));
         if !self.datasets.iter().any(|d| d.file == file) {
             self.datasets.push(DatasetJob {
                 file: file.clone(),
                 generation: generation.clone(),
+                views: views.clone(),
             });
         }
-        file
+        (file, views)
     }
 
-    /// Adds `run` (once) with `eval` (once).
-    fn run(&mut self, run: RunJob, eval: EvalJob) {
+    /// Adds `run` (once) with each of `evals` (once).
+    fn run(&mut self, run: RunJob, evals: Vec<EvalJob>) {
         let index = match self.runs.iter().position(|r| r.dir == run.dir) {
             Some(i) => i,
             None => {
@@ -173,9 +204,11 @@ impl Plan {
                 self.runs.len() - 1
             }
         };
-        let evals = &mut self.runs[index].evals;
-        if !evals.iter().any(|e| e.file_name == eval.file_name) {
-            evals.push(eval);
+        let existing = &mut self.runs[index].evals;
+        for eval in evals {
+            if !existing.iter().any(|e| e.file_name == eval.file_name) {
+                existing.push(eval);
+            }
         }
     }
 }
@@ -204,6 +237,31 @@ mod tests {
         let plan = Plan::new(&[table], Budget::Smoke, None);
         assert_eq!(plan.cells.len(), 2);
         assert!(plan.cells.iter().all(|c| c.seed == 0));
+    }
+
+    #[test]
+    fn a_visual_experiment_renders_its_layout_and_scores_views_runs_twice() {
+        let e = Experiment::load("table1-miniworld-grid15").unwrap();
+        let plan = Plan::new(std::slice::from_ref(&e), Budget::Cpu, Some(1));
+        assert_eq!(plan.datasets.len(), 1);
+        let views = plan.datasets[0]
+            .views
+            .clone()
+            .expect("a layout is rendered");
+        assert_eq!(
+            views,
+            PathBuf::from("data/miniworld-grid-15-seed0-200-50-100-views.npz")
+        );
+        assert_eq!(plan.runs.len(), e.methods.len());
+        for run in &plan.runs {
+            let from_views = run.method.views;
+            assert_eq!(run.views.is_some(), from_views, "{}", run.dir.display());
+            let walls: Vec<Walls> = run.evals.iter().map(|v| v.walls).collect();
+            assert_eq!(walls, [Walls::Block, Walls::Ignore]);
+            assert!(run.evals.iter().all(|v| v.views.is_some() == from_views));
+            assert!(run.evals[1].file_name.ends_with("-walls-ignore.json"));
+        }
+        assert!(plan.cells.iter().all(|c| c.eval_walls_ignored.is_some()));
     }
 
     #[test]

@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use e2plan_planners::Run;
+use e2plan_planners::{MapReport, Run, Walls};
 use e2plan_worlds::EvalReport;
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +45,15 @@ pub struct ResultRow {
     pub spl: f64,
     /// Agreement of the chosen moves with the expert's, in %.
     pub action_agreement: f64,
+    /// Test success from the same starts with the walls not blocking (the authors' rollout
+    /// of the visual tasks), in %, when the column asks for it.
+    pub success_walls_ignored: Option<f64>,
+    /// A visual planner's predicted occupancy: accuracy over the test nodes, in %.
+    pub map_accuracy: Option<f64>,
+    /// … over the rendered (free) nodes alone, in %.
+    pub map_accuracy_rendered: Option<f64>,
+    /// … F1 of the obstacle class, in %.
+    pub map_f1: Option<f64>,
     /// The epoch of the checkpoint scored (chosen by validation success).
     pub best_epoch: usize,
     /// The commits of the e2plan that trained it (several if it was resumed by another).
@@ -65,7 +74,7 @@ pub struct RunSummary {
     /// Whether training finished (`test.json` is there).
     pub trained: bool,
     /// The evaluation reports present, by file name.
-    pub evals: BTreeMap<String, EvalReport>,
+    pub evals: BTreeMap<String, EvalFile>,
 }
 
 impl RunSummary {
@@ -116,11 +125,17 @@ pub struct EvalFile {
     pub k: usize,
     /// The checkpoint's epoch.
     pub epoch: usize,
+    /// Whether walls blocked the rollouts.
+    #[serde(default)]
+    pub rollout_walls: Walls,
     /// The metrics.
     pub report: EvalReport,
+    /// A visual planner's predicted occupancy against the true walls.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<MapReport>,
 }
 
-fn read_report(path: &Path) -> Result<EvalReport> {
+fn read_report(path: &Path) -> Result<EvalFile> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::file(path, e.to_string()))?;
     let file: EvalFile = serde_json::from_str(&text)
         .map_err(|e| Error::file(path, format!("expected an evaluation report: {e}")))?;
@@ -133,7 +148,7 @@ fn read_report(path: &Path) -> Result<EvalReport> {
             ),
         ));
     }
-    Ok(file.report)
+    Ok(file)
 }
 
 /// The rows of every cell of `plan` whose run is trained and scored, read from `out`, and the
@@ -163,17 +178,29 @@ pub fn collect(plan: &Plan, out: &Path) -> Result<(Vec<ResultRow>, Vec<Cell>)> {
             summaries.insert(job.dir.as_path(), (summary, run));
         }
         let (summary, run) = &summaries[job.dir.as_path()];
-        let (Some(report), Some(run)) = (summary.evals.get(&cell.eval), run) else {
+        let (Some(file), Some(run)) = (summary.evals.get(&cell.eval), run) else {
             missing.push(cell.clone());
             continue;
         };
+        let ignored = match &cell.eval_walls_ignored {
+            Some(name) => match summary.evals.get(name) {
+                Some(f) => Some(100.0 * f.report.success_rate),
+                None => {
+                    missing.push(cell.clone());
+                    continue;
+                }
+            },
+            None => None,
+        };
+        let report = &file.report;
+        let map = |f: fn(&MapReport) -> f64| file.map.as_ref().map(|m| 100.0 * f(m));
         let metrics = run.metrics();
         let state = run
             .state()
             .map_err(|e| Error::file(&dir, e.to_string()))?
             .ok_or_else(|| Error::file(&dir, "expected state.json beside test.json, found none"))?;
         let batch = run.config.optimizer.batch_size.max(1);
-        let steps_per_epoch = job.generation.sizes.train.div_ceil(batch);
+        let steps_per_epoch = job.generation.train_graphs().div_ceil(batch);
         let provenance = Provenance::read(&dir)?;
         rows.push(ResultRow {
             experiment: cell.experiment.clone(),
@@ -188,6 +215,10 @@ pub fn collect(plan: &Plan, out: &Path) -> Result<(Vec<ResultRow>, Vec<Cell>)> {
             success_all_starts: 100.0 * report.success_rate_all_starts,
             spl: report.spl,
             action_agreement: 100.0 * report.action_agreement,
+            success_walls_ignored: ignored,
+            map_accuracy: map(|m| m.accuracy),
+            map_accuracy_rendered: map(|m| m.rendered_accuracy),
+            map_f1: map(|m| m.f1),
             best_epoch: state.best_epoch,
             commit: provenance.commits(),
             machine: provenance.machines(),
@@ -266,14 +297,41 @@ fn summary(rows: &[&ResultRow], planned: usize, f: fn(&ResultRow) -> f64, digits
     if rows.is_empty() {
         return format!("– (0 of {planned} seeds)");
     }
-    let (m, s) = mean_std(&rows.iter().map(|r| f(r)).collect::<Vec<_>>());
-    let value = if rows.len() > 1 {
+    mean_std_cell(
+        &rows.iter().map(|r| f(r)).collect::<Vec<_>>(),
+        planned,
+        digits,
+    )
+}
+
+/// A figure some rows have (the map of a visual planner, the walls-ignored success).
+type OptionalFigure = fn(&ResultRow) -> Option<f64>;
+
+/// [`summary`] of an optional figure over the rows that have it; `–` when none has.
+fn optional_summary(
+    rows: &[&ResultRow],
+    planned: usize,
+    f: OptionalFigure,
+    digits: usize,
+) -> String {
+    let values: Vec<f64> = rows.iter().filter_map(|r| f(r)).collect();
+    if values.is_empty() {
+        return "–".into();
+    }
+    mean_std_cell(&values, planned, digits)
+}
+
+/// `mean ± std` of one or more values (the mean alone for one), with the count of seeds when
+/// it falls short of `planned`.
+fn mean_std_cell(values: &[f64], planned: usize, digits: usize) -> String {
+    let (m, s) = mean_std(values);
+    let value = if values.len() > 1 {
         format!("{m:.digits$} ± {s:.digits$}")
     } else {
         format!("{m:.digits$}")
     };
-    if rows.len() < planned {
-        format!("{value} ({} of {planned} seeds)", rows.len())
+    if values.len() < planned {
+        format!("{value} ({} of {planned} seeds)", values.len())
     } else {
         value
     }
@@ -391,10 +449,7 @@ impl Report<'_> {
         let columns: Vec<_> = e.columns_of(budget).collect();
         let sizes: Vec<String> = columns
             .iter()
-            .map(|c| {
-                let s = e.datasets[&c.train].resolve(budget, spec).sizes;
-                format!("{}/{}/{}", s.train, s.val, s.test)
-            })
+            .map(|c| e.datasets[&c.train].resolve(budget, spec).sizes_label())
             .collect();
         let steps = span(rows.iter().map(|r| r.steps.to_string()).collect());
         let _ = writeln!(
@@ -449,13 +504,27 @@ impl Report<'_> {
     ) {
         let paper = column.paper.as_deref().and_then(|k| self.paper.column(k));
         let paper_head = paper.map_or(String::new(), |p| format!(" the paper ({}) |", p.budget));
+        let visual = e.methods_of(column, budget).any(|m| m.views);
+        // Optional columns: the authors' rollout, and the mappers' occupancy.
+        let mut extra: Vec<(&str, OptionalFigure)> = Vec::new();
+        if column.walls_ignored {
+            extra.push(("success, walls ignored %", |r| r.success_walls_ignored));
+        }
+        if visual {
+            extra.push(("map accuracy, rendered nodes %", |r| {
+                r.map_accuracy_rendered
+            }));
+            extra.push(("map F1 %", |r| r.map_f1));
+        }
+        let extra_head: String = extra.iter().map(|(h, _)| format!(" {h} |")).collect();
         let _ = writeln!(
             md,
-            "| method | test success % | all starts % | SPL | action agreement % | best epoch | wall time per run |{paper_head}"
+            "| method | test success % | all starts % | SPL | action agreement % |{extra_head} best epoch | wall time per run |{paper_head}"
         );
         let _ = writeln!(
             md,
-            "|---|---|---|---|---|---|---|{}",
+            "|---|---|---|---|---|{}---|---|{}",
+            "---|".repeat(extra.len()),
             if paper.is_some() { "---|" } else { "" }
         );
         for m in e.methods_of(column, budget) {
@@ -463,9 +532,13 @@ impl Report<'_> {
             let paper_cell = paper.map_or(String::new(), |p| {
                 format!(" {} |", p.cell(&m.name).unwrap_or_else(|| "–".into()))
             });
+            let extra_cells: String = extra
+                .iter()
+                .map(|(_, f)| format!(" {} |", optional_summary(&rows, planned, *f, 2)))
+                .collect();
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} | {} | {} |{paper_cell}",
+                "| {} | {} | {} | {} | {} |{extra_cells} {} | {} |{paper_cell}",
                 m.name,
                 summary(&rows, planned, |r| r.success, 2),
                 summary(&rows, planned, |r| r.success_all_starts, 2),
@@ -481,12 +554,31 @@ impl Report<'_> {
         if let Some(c) = self.ceilings.get(&stem) {
             let _ = writeln!(
                 md,
-                "| *the expert's own labels (ceiling)* | {:.2} | {:.2} | {:.3} | {:.2} | – | – |{}",
+                "| *the expert's own labels (ceiling)* | {:.2} | {:.2} | {:.3} | {:.2} |{} – | – |{}",
                 100.0 * c.success_rate,
                 100.0 * c.success_rate_all_starts,
                 c.spl,
                 100.0 * c.action_agreement,
+                " – |".repeat(extra.len()),
                 if paper.is_some() { " – |" } else { "" }
+            );
+        }
+        if visual {
+            let _ = writeln!(
+                md,
+                "\nThe map columns score the mapper's predicted occupancy against the true walls. \
+                 Wall cells are not rendered, so a mapper sees them as one black image, which \
+                 reveals them (inherent in the paper's design): the rendered nodes are the free \
+                 ones, where the images must be read. Rollouts and every success number use the \
+                 true walls and edges, never the prediction."
+            );
+        }
+        if column.walls_ignored {
+            let _ = writeln!(
+                md,
+                "\n\"Walls ignored\" lets the agents enter obstacle nodes, as the authors' release \
+                 of the visual tasks does — for comparison with the paper only; \"test success\" \
+                 is the metric with walls blocking."
             );
         }
         if let Some(p) = paper {
@@ -756,8 +848,7 @@ pub fn curves(plan: &Plan, out: &Path, experiment: &str, column: &str) -> Vec<Cu
                     let run = Run::open(&out.join(&job.dir)).ok()?;
                     let per_epoch = job
                         .generation
-                        .sizes
-                        .train
+                        .train_graphs()
                         .div_ceil(run.config.optimizer.batch_size.max(1));
                     Some((run.metrics(), per_epoch))
                 })

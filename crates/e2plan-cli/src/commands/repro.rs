@@ -11,7 +11,10 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use clap::Args;
-use e2plan_planners::{Backend, Run, RunConfig, score};
+use e2plan_planners::{
+    Backend, MapReport, MapperKind, PlannerConfig, Run, RunConfig, Walls, choose_actions,
+    map_scores, score_actions,
+};
 use e2plan_repro::experiment::WorldConfig;
 use e2plan_repro::plan::EVAL_SEED;
 use e2plan_repro::results::{self, EvalFile, Report};
@@ -19,12 +22,13 @@ use e2plan_repro::{
     Budget, DatasetJob, Experiment, PaperNumbers, Plan, Provenance, RunJob, RunSummary,
 };
 use e2plan_worlds::atomic::write_atomically;
-use e2plan_worlds::metric::{Budget as MoveBudget, evaluate};
+use e2plan_worlds::dataset::Generator;
+use e2plan_worlds::metric::{Budget as MoveBudget, evaluate_within};
 use e2plan_worlds::{ActionField, Dataset, EvalReport, WorldKind, generate};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use super::train::{TrainArgs, fits_one_step, new_config, train};
+use super::train::{TrainArgs, attach_views, fits_one_step, new_config, train};
 use crate::charts::{draw_bars, draw_lines, draw_method_curves};
 use crate::plot::write_picture;
 use crate::{CliError, CliResult};
@@ -61,6 +65,10 @@ pub struct ReproArgs {
     /// List the built-in experiments and exit.
     #[arg(long)]
     pub list: bool,
+    /// The Python that renders the Miniworld layouts' views (`pip install miniworld==2.1.0`;
+    /// default: $E2PLAN_PYTHON, else python3).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
 }
 
 /// What a child process trains and scores: one run of the plan, with absolute paths.
@@ -88,6 +96,15 @@ pub struct JobSpec {
     pub k: Option<usize>,
     /// `--seed`.
     pub seed: u64,
+    /// `--views`.
+    #[serde(default)]
+    pub views: Option<PathBuf>,
+    /// `--mapper`.
+    #[serde(default)]
+    pub mapper: Option<MapperKind>,
+    /// `--map-weight`.
+    #[serde(default)]
+    pub map_weight: Option<f32>,
     /// The evaluations of the best checkpoint.
     pub evals: Vec<EvalSpec>,
 }
@@ -103,6 +120,12 @@ pub struct EvalSpec {
     pub k: Option<usize>,
     /// The grid side VIN and SymVIN plan on for this dataset.
     pub grid_side: usize,
+    /// The dataset's views, for a run that navigates from views.
+    #[serde(default)]
+    pub views: Option<PathBuf>,
+    /// Whether walls block the rollouts.
+    #[serde(default)]
+    pub walls: Walls,
 }
 
 impl JobSpec {
@@ -120,6 +143,9 @@ impl JobSpec {
             epochs: job.epochs,
             k: job.k,
             seed: job.seed,
+            views: job.views.as_ref().map(|v| out.join(v)),
+            mapper: m.views.then(|| m.mapper()),
+            map_weight: m.map_weight,
             evals: job
                 .evals
                 .iter()
@@ -128,6 +154,8 @@ impl JobSpec {
                     data: out.join(&e.data),
                     k: e.k,
                     grid_side: e.generation.grid_side(),
+                    views: e.views.as_ref().map(|v| out.join(v)),
+                    walls: e.walls,
                 })
                 .collect(),
         }
@@ -144,6 +172,9 @@ impl JobSpec {
         a.epochs = Some(self.epochs);
         a.k = self.k;
         a.seed = self.seed;
+        a.views = self.views.clone();
+        a.mapper = self.mapper;
+        a.map_weight = self.map_weight;
         a
     }
 }
@@ -187,7 +218,7 @@ pub fn run(args: &ReproArgs) -> CliResult {
     })?;
     let mut failed = Vec::new();
     if !args.report_only {
-        let datasets = prepare_datasets(out, &plan)?;
+        let datasets = prepare_datasets(out, &plan, args)?;
         let pending = pending_runs(out, &plan, &datasets)?;
         drop(datasets);
         failed = execute(&pending, args.jobs)?;
@@ -209,9 +240,13 @@ pub fn run(args: &ReproArgs) -> CliResult {
     }
 }
 
-/// Generates the datasets the plan needs (or checks those already there) and writes their
-/// expert ceilings; returns them, by file.
-fn prepare_datasets(out: &Path, plan: &Plan) -> CliResult<BTreeMap<PathBuf, Dataset>> {
+/// Generates the datasets the plan needs (or checks those already there), renders the views
+/// of the Miniworld layouts, and writes the expert ceilings; returns the datasets, by file.
+fn prepare_datasets(
+    out: &Path,
+    plan: &Plan,
+    args: &ReproArgs,
+) -> CliResult<BTreeMap<PathBuf, Dataset>> {
     let mut all = BTreeMap::new();
     for job in &plan.datasets {
         let path = out.join(&job.file);
@@ -222,36 +257,110 @@ fn prepare_datasets(out: &Path, plan: &Plan) -> CliResult<BTreeMap<PathBuf, Data
         } else {
             say!("generating {}", job.file.display());
             let g = &job.generation;
+            let (sizes, seed, none) = (g.sizes, g.seed, &|_| {});
             let d = match &g.world {
-                WorldConfig::Grid(c) => generate::grid_world(c, g.sizes, g.seed, &|_| {})?,
-                WorldConfig::Graph(c) => generate::graph_world(c, g.sizes, g.seed, &|_| {})?,
+                WorldConfig::Grid(c) => generate::grid_world(c, sizes, seed, none)?,
+                WorldConfig::Graph(c) => generate::graph_world(c, sizes, seed, none)?,
+                WorldConfig::MiniworldGrid(c) => generate::miniworld_grid(c, sizes, seed, none)?,
+                WorldConfig::MiniworldGraph(c) => generate::miniworld_graph(c, sizes, seed, none)?,
+                WorldConfig::MiniworldSemantic(c) => {
+                    generate::miniworld_semantic(c, sizes, seed, none)?
+                }
             };
             make_parent(&path)?;
             d.write(&path)?;
             d
         };
+        if let Some(views) = &job.views {
+            render_views(out, &job.file, views, args)?;
+        }
         write_ceiling(out, job, &data)?;
         all.insert(job.file.clone(), data);
     }
     Ok(all)
 }
 
+/// The renderer of the Miniworld layouts, compiled in so that the harness renders with the
+/// script of its own commit.
+const RENDERER: &str = include_str!("../../../../scripts/miniworld_render.py");
+
+/// Renders `layout`'s views into `views` (both relative to `out`) unless the file is there:
+/// the repository's `scripts/miniworld_render.py`, run by `--python` (headless), one worker
+/// per job, its output in `<views>.log`.
+fn render_views(out: &Path, layout: &Path, views: &Path, args: &ReproArgs) -> CliResult {
+    let target = out.join(views);
+    if target.exists() {
+        return Ok(());
+    }
+    say!("rendering {}", views.display());
+    let script = out.join("data").join("miniworld_render.py");
+    write_text(&script, RENDERER)?;
+    let python = args
+        .python
+        .clone()
+        .or_else(|| std::env::var_os("E2PLAN_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("python3"));
+    let log_path = target.with_extension("log");
+    let log = File::create(&log_path).map_err(|e| {
+        CliError(format!(
+            "{}: cannot create the log: {e}",
+            log_path.display()
+        ))
+    })?;
+    let err = log
+        .try_clone()
+        .map_err(|e| CliError(format!("{}: {e}", log_path.display())))?;
+    let mut command = Command::new(&python);
+    command
+        .arg(&script)
+        .arg(out.join(layout))
+        .arg("--out")
+        .arg(&target)
+        .arg("--workers")
+        .arg(args.jobs.to_string())
+        .stdin(Stdio::null())
+        .stdout(log)
+        .stderr(err);
+    if std::env::var_os("PYGLET_HEADLESS").is_none() {
+        command.env("PYGLET_HEADLESS", "true");
+    }
+    let status = command.status().map_err(|e| {
+        CliError(format!(
+            "{}: cannot start the renderer's Python: {e} (install it with `pip install miniworld==2.1.0` and name it with --python; docs/visual.md)",
+            python.display()
+        ))
+    })?;
+    if !status.success() || !target.exists() {
+        return Err(CliError(format!(
+            "{}: the renderer failed ({status}): {} (it needs `pip install miniworld==2.1.0` in the Python of --python; the whole output is in {})",
+            layout.display(),
+            last_line(&log_path),
+            log_path.display()
+        )));
+    }
+    Ok(())
+}
+
 /// Refuses a dataset file that is not what the experiment would generate.
 fn check_dataset(path: &Path, d: &Dataset, job: &DatasetJob) -> CliResult {
     let g = &job.generation;
+    let layout = d.meta.layout.as_ref().map(|l| l.kind);
     let generator_matches = match (&g.world, &d.meta.generator) {
-        (WorldConfig::Grid(c), e2plan_worlds::dataset::Generator::GridWorld(f)) => c == f,
-        (WorldConfig::Graph(c), e2plan_worlds::dataset::Generator::GraphWorld(f)) => c == f,
+        (WorldConfig::Grid(c), Generator::GridWorld(f)) => c == f && layout.is_none(),
+        (WorldConfig::MiniworldGrid(c), Generator::GridWorld(f)) => {
+            c == f && layout == Some(e2plan_worlds::LayoutKind::MiniworldGrid)
+        }
+        (WorldConfig::Graph(c), Generator::GraphWorld(f)) => c == f,
+        (WorldConfig::MiniworldGraph(c), Generator::MiniworldGraph(f)) => c == f,
+        (WorldConfig::MiniworldSemantic(c), Generator::MiniworldSemantic(f)) => c == f,
         _ => false,
     };
     if !generator_matches || d.meta.seed != Some(g.seed) || d.meta.splits != g.sizes {
         return Err(CliError(format!(
-            "{}: expected the dataset its name describes (generator, seed {}, {}/{}/{} graphs), found other metadata; remove the file to regenerate it",
+            "{}: expected the dataset its name describes (generator, seed {}, {} graphs), found other metadata; remove the file to regenerate it",
             path.display(),
             g.seed,
-            g.sizes.train,
-            g.sizes.val,
-            g.sizes.test
+            g.sizes_label()
         )));
     }
     Ok(())
@@ -271,7 +380,17 @@ fn write_ceiling(out: &Path, job: &DatasetJob, data: &Dataset) -> CliResult {
             WorldKind::GraphWorld => ActionField::expert_continuous,
         })
         .collect();
-    let report = evaluate(&data.test, &fields, EVAL_SEED, MoveBudget::TwiceNodes)?;
+    let radius = match &data.meta.generator {
+        Generator::MiniworldSemantic(c) => f64::from(c.success_radius),
+        _ => 0.0,
+    };
+    let report = evaluate_within(
+        &data.test,
+        &fields,
+        EVAL_SEED,
+        MoveBudget::TwiceNodes,
+        radius,
+    )?;
     write_json(&path, &report)
 }
 
@@ -299,9 +418,20 @@ fn pending_runs(
     datasets: &BTreeMap<PathBuf, Dataset>,
 ) -> CliResult<Vec<Pending>> {
     let mut pending = Vec::new();
+    let mut with_views: BTreeMap<&Path, Dataset> = BTreeMap::new();
     for job in &plan.runs {
         let spec = JobSpec::new(out, job);
-        let data = &datasets[&job.data];
+        let data = match &job.views {
+            None => &datasets[&job.data],
+            Some(views) => {
+                if !with_views.contains_key(views.as_path()) {
+                    let mut d = datasets[&job.data].clone();
+                    attach_views(&out.join(views), &mut d)?;
+                    with_views.insert(views, d);
+                }
+                &with_views[views.as_path()]
+            }
+        };
         let expected = new_config(&spec.train_args(), data, &spec.data)?;
         let summary = RunSummary::read(&spec.dir, job)?;
         if spec.dir.join("config.json").exists() {
@@ -523,7 +653,8 @@ fn epochs_done(dir: &Path) -> usize {
 fn test_line(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("test.json"))
         .ok()
-        .and_then(|t| serde_json::from_str::<EvalReport>(&t).ok())
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| serde_json::from_value::<EvalReport>(v.get("test")?.clone()).ok())
         .map(|r| format!(": test success {:.2} %", 100.0 * r.success_rate))
         .unwrap_or_default()
 }
@@ -681,6 +812,13 @@ fn write_text(path: &Path, text: &str) -> CliResult {
     Ok(())
 }
 
+/// What a set of moves was chosen on — the test data, K, the grid side and the views —
+/// and the map read on the way.
+type Scored = (
+    (PathBuf, Option<usize>, Option<usize>, Option<PathBuf>),
+    Option<MapReport>,
+);
+
 /// `e2plan repro-job JOB`: trains (or resumes) one run of a plan and scores it; the parent
 /// `e2plan repro` starts it.
 pub fn run_job(spec_path: &Path) -> CliResult {
@@ -707,24 +845,42 @@ pub fn run_job(spec_path: &Path) -> CliResult {
     let run = Run::open(dir)?;
     let device = Backend::Cpu.device()?;
     let epoch = run.state()?.map_or(0, |s| s.best_epoch);
+    // The scorings of one test set at one K differ only in the walls: they share the moves
+    // chosen and the map (one pass of a visual planner's encoder, not one per scoring).
+    let mut chosen: Option<(Scored, PlannerConfig, Dataset, Vec<ActionField>)> = None;
     for eval in &spec.evals {
         let path = dir.join(&eval.file_name);
         if path.exists() {
             continue;
         }
-        let mut config = run.config.planner.clone();
-        let mut model = run.best_model(&device)?;
-        let grid = config.grid().map(|_| eval.grid_side);
-        model.retarget(&mut config, eval.k, grid)?;
-        let data = Dataset::read(&eval.data)?;
-        let report = score(&config, &model, &data.test, EVAL_SEED, &device)?;
+        let grid = run.config.planner.grid().map(|_| eval.grid_side);
+        let key = (eval.data.clone(), eval.k, grid, eval.views.clone());
+        if chosen.as_ref().is_none_or(|((k, _), ..)| *k != key) {
+            let mut config = run.config.planner.clone();
+            let mut model = run.best_model(&device)?;
+            model.retarget(&mut config, eval.k, grid)?;
+            let mut data = Dataset::read(&eval.data)?;
+            if let Some(views) = &eval.views {
+                attach_views(views, &mut data)?;
+            }
+            let fields = choose_actions(&config, &model, &data.test, EVAL_SEED, &device)?;
+            let map = map_scores(&config, &model, &data.test, &device)?;
+            chosen = Some(((key, map), config, data, fields));
+        }
+        let ((_, map), config, data, fields) = chosen.as_ref().expect("chosen above");
+        let map = *map;
+        let report = score_actions(config, &data.test, fields, EVAL_SEED, eval.walls)?;
         say!(
-            "{}: test success {:.2} % (all starts {:.2} %), SPL {:.3}, K = {}",
+            "{}: test success {:.2} % (all starts {:.2} %), SPL {:.3}, K = {}{}",
             eval.file_name,
             100.0 * report.success_rate,
             100.0 * report.success_rate_all_starts,
             report.spl,
-            config.k()
+            config.k(),
+            map.map_or(String::new(), |m| format!(
+                ", map accuracy on rendered nodes {:.2} %",
+                100.0 * m.rendered_accuracy
+            ))
         );
         write_json(
             &path,
@@ -734,7 +890,9 @@ pub fn run_job(spec_path: &Path) -> CliResult {
                 rollout_seed: EVAL_SEED,
                 k: config.k(),
                 epoch,
+                rollout_walls: eval.walls,
                 report,
+                map,
             },
         )?;
     }

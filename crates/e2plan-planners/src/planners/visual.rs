@@ -13,7 +13,7 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::value_iteration::PlannerOutput;
-use super::{Planner, PlannerConfig};
+use super::{Model, Planner, PlannerConfig};
 use crate::batch::GraphBatch;
 use crate::nn::boxed::Boxed;
 use crate::nn::{GraphMapper, GridMapper, ImageEncoder, LiftMapper, MAPPER_HIDDEN, VIEW_FEATURES};
@@ -47,10 +47,10 @@ impl MapperKind {
 
     /// The mapper a planner takes unless told otherwise: the grid mapper for the grid
     /// planners, the lift for Sym-MP-VIN, the plain one for the others.
-    pub fn default_for(planner: &PlannerConfig) -> Self {
-        match planner {
-            PlannerConfig::Vin(_) | PlannerConfig::SymVin(_) => Self::Grid,
-            PlannerConfig::SymMpVin(_) => Self::Lift,
+    pub fn default_for(model: Model) -> Self {
+        match model {
+            Model::Vin | Model::SymVin => Self::Grid,
+            Model::SymMpVin => Self::Lift,
             _ => Self::Plain,
         }
     }
@@ -94,7 +94,7 @@ impl VisualConfig {
     /// A visual form of `planner` with its default mapper, 4 cameras and `λ = 1`.
     pub fn new(planner: PlannerConfig) -> Self {
         Self {
-            mapper: MapperKind::default_for(&planner),
+            mapper: MapperKind::default_for(planner.model()),
             cameras: 4,
             map_weight: 1.0,
             planner: Box::new(planner),
