@@ -153,7 +153,7 @@ fn semantic_layout(f: &Fixture, train: &str, extra: &[&str]) {
 }
 
 #[test]
-fn semantic_layouts_are_generated_and_refused_without_their_views() {
+fn semantic_layouts_are_generated_refused_without_their_views_and_level_b_trains() {
     let f = Fixture::new();
     semantic_layout(&f, "2", &["--level", "b"]);
     let v: serde_json::Value =
@@ -177,15 +177,31 @@ fn semantic_layouts_are_generated_and_refused_without_their_views() {
         &["s.npz", "miniworld-semantic", "images"],
     );
     assert!(!f.file("run").exists());
+    // Level b trains from its views with the target category beside them, through the plain
+    // mapper and the lift.
     views_of_side(&f, "s.npz", "sv.npz", 32);
-    fails(
-        &[
-            "train", "--model", "mp-vin", "--data", "s.npz", "--views", "sv.npz", "--out", "run",
-        ],
+    for (model, extra, out) in [
+        ("mp-vin", [].as_slice(), "b-plain"),
+        ("sym-mp-vin", ["--group", "c4"].as_slice(), "b-lift"),
+    ] {
+        let mut args = vec![
+            "train", "--model", model, "--data", "s.npz", "--views", "sv.npz", "--epochs", "1",
+            "--k", "3", "--out", out,
+        ];
+        args.extend(extra);
+        ok(&args, f.path());
+        let config: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(f.file(&format!("{out}/config.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(config["planner"]["targets"], 3, "{out}");
+        assert!(ok(&["eval", "--run", out, "--data", "s.npz"], f.path()).contains("success_rate"));
+    }
+    // The one-hot is invariant, so the lift keeps Sym-MP-VIN equivariant from the images.
+    ok(
+        &["check-equivariance", "--run", "b-lift", "--strict"],
         f.path(),
-        &["s.npz", "level b", "one-hot"],
     );
-    assert!(!f.file("run").exists());
     fails(
         &[
             "generate",

@@ -71,6 +71,9 @@ pub struct BatchViews {
     pub rows: Tensor<1, Int>,
     /// Cameras per node (counter-clockwise).
     pub cameras: usize,
+    /// The target one-hot of every node `[num_nodes, T]`, when the samples name a target
+    /// category (semantic level b).
+    pub targets: Option<Tensor<2>>,
 }
 
 impl BatchViews {
@@ -81,10 +84,22 @@ impl BatchViews {
         let mut bytes = Vec::new();
         let mut rows = Vec::new();
         let mut rendered = 0i64;
+        let of = first.target().map_or(0, |t| t.of);
+        let mut one_hot = Vec::new();
         for s in samples {
             let v = s.views()?;
-            if v.cameras() != cameras || v.image_size() != (h, w) {
+            if v.cameras() != cameras
+                || v.image_size() != (h, w)
+                || v.target().map_or(0, |t| t.of) != of
+            {
                 return None;
+            }
+            if let Some(t) = v.target() {
+                let mut row = vec![0.0f32; of];
+                row[t.index] = 1.0;
+                for _ in v.rows() {
+                    one_hot.extend_from_slice(&row);
+                }
             }
             bytes.extend_from_slice(v.bytes());
             for r in v.rows() {
@@ -107,10 +122,14 @@ impl BatchViews {
         bytes.extend(std::iter::repeat_n(0u8, h * w * 3));
         let images = crate::nn::pixels(&bytes, black as usize + 1, h, w, device);
         let n = rows.len();
+        let nodes = n / cameras;
+        let targets =
+            (of > 0).then(|| Tensor::from_data(TensorData::new(one_hot, [nodes, of]), device));
         Some(Self {
             images,
             rows: Tensor::from_data(TensorData::new(rows, [n]), device),
             cameras,
+            targets,
         })
     }
 }

@@ -159,6 +159,10 @@ pub struct DatasetSpec {
     /// Miniworld-Semantic: distractor objects per maze (default 3).
     #[serde(default)]
     pub distractors: Option<usize>,
+    /// Miniworld-Semantic: `a` (one target category, the paper's) or `b` (a target category
+    /// per graph, given as a one-hot beside the views); default `a`.
+    #[serde(default)]
+    pub level: Option<SemanticLevel>,
     /// Graph World: side of the square (default 15).
     #[serde(default)]
     pub extent: Option<f32>,
@@ -238,8 +242,16 @@ impl Generation {
                 format!("miniworld-graph-{}-n{}-k{}", c.maze_size, c.nodes, c.k)
             }
             WorldConfig::MiniworldSemantic(c) => format!(
-                "miniworld-semantic-{}-n{}-k{}-g{}-d{}",
-                c.maze_size, c.nodes, c.k, c.graphs_per_maze, c.distractors
+                "miniworld-semantic-{}-n{}-k{}-g{}-d{}{}",
+                c.maze_size,
+                c.nodes,
+                c.k,
+                c.graphs_per_maze,
+                c.distractors,
+                match c.level {
+                    SemanticLevel::A => "",
+                    SemanticLevel::B => "-b",
+                }
             ),
         };
         format!("{world}-seed{}-{}-{}-{}", self.seed, s.train, s.val, s.test)
@@ -707,7 +719,7 @@ impl DatasetSpec {
                     k: self.k.unwrap_or(d.k),
                     graphs_per_maze: self.graphs_per_maze.unwrap_or(d.graphs_per_maze),
                     distractors: self.distractors.unwrap_or(d.distractors),
-                    level: SemanticLevel::A,
+                    level: self.level.unwrap_or(SemanticLevel::A),
                     ..d
                 })
             }
@@ -801,6 +813,7 @@ fn check_dataset(d: &DatasetSpec) -> std::result::Result<(), String> {
         ("label_rule", d.label_rule.is_some()),
         ("graphs_per_maze", d.graphs_per_maze.is_some()),
         ("distractors", d.distractors.is_some()),
+        ("level", d.level.is_some()),
     ];
     let (allowed, required): (&[&str], Option<(&str, &str)>) = match d.world {
         World::GridWorld => (&["size"], Some(("size", "the maze side"))),
@@ -811,7 +824,14 @@ fn check_dataset(d: &DatasetSpec) -> std::result::Result<(), String> {
         World::MiniworldGrid => (&["size"], None),
         World::MiniworldGraph => (&["size", "nodes", "k"], None),
         World::MiniworldSemantic => (
-            &["size", "nodes", "k", "graphs_per_maze", "distractors"],
+            &[
+                "size",
+                "nodes",
+                "k",
+                "graphs_per_maze",
+                "distractors",
+                "level",
+            ],
             None,
         ),
     };
@@ -1005,6 +1025,11 @@ train = "g"
             "a semantic layout's sizes count mazes"
         );
         assert_eq!(g.sizes_label(), "24/4/7 mazes × 20");
+        let b = s.datasets["semantic-b"].resolve(Budget::Cpu, s.budgets.get(Budget::Cpu));
+        assert_eq!(
+            b.stem(),
+            "miniworld-semantic-15-n128-k10-g20-d3-b-seed0-24-4-7"
+        );
     }
 
     #[test]

@@ -14,9 +14,10 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::atomic::write_atomically;
-use crate::dataset::{Dataset, SplitName, WorldKind};
+use crate::dataset::{Dataset, Generator, SplitName, WorldKind};
 use crate::error::{Error, Result};
 use crate::npz::{NpzReader, NpzWriter};
+use crate::semantic::{PILLARS, SemanticLevel};
 
 /// The `format` field of every views file.
 pub const VIEWS_FORMAT: &str = "e2plan-views";
@@ -239,6 +240,7 @@ impl Views {
                 ),
             ));
         }
+        let targets = level_b_targets(data)?;
         for split in SplitName::ALL {
             let samples = match split {
                 SplitName::Train => &mut data.train,
@@ -259,7 +261,10 @@ impl Views {
             }
             for (g, sample) in samples.iter_mut().enumerate() {
                 let block = self.block(split, g)?;
-                let views = NodeViews::new(k, h, w, rows[g].clone(), block)?;
+                let mut views = NodeViews::new(k, h, w, rows[g].clone(), block)?;
+                if let Some(&target) = targets[split_index(split)].get(g) {
+                    views = views.with_target(target)?;
+                }
                 sample.set_views(Arc::new(views)).map_err(|e| {
                     Error::file(&self.path(), format!("{} graph {g}: {e}", split.name()))
                 })?;
@@ -267,6 +272,43 @@ impl Views {
         }
         Ok(())
     }
+}
+
+/// Per split, the target of every graph of a level-b semantic dataset (empty otherwise).
+fn level_b_targets(data: &Dataset) -> Result<[Vec<Target>; 3]> {
+    let mut targets: [Vec<Target>; 3] = Default::default();
+    let Generator::MiniworldSemantic(c) = &data.meta.generator else {
+        return Ok(targets);
+    };
+    if c.level != SemanticLevel::B {
+        return Ok(targets);
+    }
+    for split in SplitName::ALL {
+        for g in 0..data.split(split).len() {
+            let scene = data.scene_of(split, g).ok_or_else(|| {
+                Error::parameter(
+                    "scenes",
+                    format!("the scene of {} graph {g} (a level-b target)", split.name()),
+                    "none",
+                )
+            })?;
+            let index = PILLARS
+                .iter()
+                .position(|&p| p == scene.target)
+                .ok_or_else(|| {
+                    Error::parameter(
+                        "target",
+                        format!("one of the target categories {PILLARS:?}"),
+                        scene.target,
+                    )
+                })?;
+            targets[split_index(split)].push(Target {
+                index,
+                of: PILLARS.len(),
+            });
+        }
+    }
+    Ok(targets)
 }
 
 /// The camera views of one graph's nodes in memory, as a [`crate::Sample`] carries them:
@@ -278,6 +320,17 @@ pub struct NodeViews {
     width: usize,
     rows: Vec<Option<u32>>,
     block: Vec<u8>,
+    target: Option<Target>,
+}
+
+/// The target category a semantic graph of level b names (given to every node as a
+/// one-hot beside its views): its index among the `of` categories that can be targets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Target {
+    /// The index of the category among the possible targets.
+    pub index: usize,
+    /// How many categories can be targets (the one-hot's length).
+    pub of: usize,
 }
 
 impl NodeViews {
@@ -321,7 +374,29 @@ impl NodeViews {
             width,
             rows,
             block,
+            target: None,
         })
+    }
+
+    /// The same views with the target category the task names (semantic level b).
+    ///
+    /// # Errors
+    /// [`Error::Parameter`] unless `index < of`.
+    pub fn with_target(mut self, target: Target) -> Result<Self> {
+        if target.index >= target.of {
+            return Err(Error::parameter(
+                "target",
+                format!("an index below {}", target.of),
+                target.index,
+            ));
+        }
+        self.target = Some(target);
+        Ok(self)
+    }
+
+    /// The target category the task names, for semantic level b.
+    pub fn target(&self) -> Option<Target> {
+        self.target
     }
 
     /// Cameras per node.

@@ -281,6 +281,27 @@ fn semantic_layouts_split_by_maze_and_round_trip_with_their_objects() {
         std::fs::read(&path).unwrap(),
         std::fs::read(&again).unwrap()
     );
+    // Level b: attached views name each graph's target, the index of its scene's target
+    // category among the pillars; turning the views keeps it.
+    let mut data = back;
+    let views_path = dir.path().join("sv.npz");
+    write_views(&data, &views_path, None);
+    Views::open(&views_path, &data)
+        .unwrap()
+        .attach(&mut data)
+        .unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    for split in SplitName::ALL {
+        for (g, s) in data.split(split).iter().enumerate() {
+            let target = s.views().unwrap().target().expect("level b names a target");
+            let category = data.scene_of(split, g).unwrap().target;
+            assert_eq!(e2plan_worlds::semantic::PILLARS[target.index], category);
+            assert_eq!(target.of, 3);
+            assert_eq!(s.views().unwrap().shifted(1).target(), Some(target));
+            seen.insert(target.index);
+        }
+    }
+    assert!(seen.len() > 1, "targets vary by graph: {seen:?}");
 }
 
 #[test]
@@ -294,6 +315,7 @@ fn attached_views_follow_their_nodes_and_turn_by_camera_steps() {
     let s = &data.val[0];
     let v = s.views().expect("attached");
     assert_eq!((v.cameras(), v.image_size()), (4, (2, 3)));
+    assert_eq!(v.target(), None, "only semantic level b names a target");
     let free: Vec<usize> = (0..s.graph().num_nodes())
         .filter(|&i| !s.graph().is_obstacle(i))
         .collect();

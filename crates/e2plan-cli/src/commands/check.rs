@@ -33,9 +33,10 @@ pub struct CheckArgs {
     /// sym-mp-vin: r2 (R²⋊G) or g; mp-vin: r2 or no-sym.
     #[arg(long, value_enum, default_value_t = Variant::R2)]
     pub variant: Variant,
-    /// The group to check under (for sym-mp-vin also the planner's group).
-    #[arg(long, default_value = "d8")]
-    pub group: Group,
+    /// The group to check under (for sym-mp-vin also the planner's group; default: a run's
+    /// own group, else D8).
+    #[arg(long)]
+    pub group: Option<Group>,
     /// A trained run to check (default: fresh weights of the chosen preset).
     #[arg(long)]
     pub run: Option<PathBuf>,
@@ -146,9 +147,16 @@ pub fn run(args: &CheckArgs) -> CliResult {
     let device = Device::flex().autodiff();
     device.seed(args.seed);
     // The planner's configuration first: what it would take is checked before it is built.
+    let own_group = |c: &PlannerConfig| match c.visual().map_or(c, |v| &*v.planner) {
+        PlannerConfig::SymMpVin(s) => Some(s.group),
+        _ => None,
+    };
+    let d8 = Group::dihedral(8).expect("D8 exists");
+    let mut group = args.group;
     let (config, run) = match &args.run {
         Some(dir) => {
             let run = Run::open(dir)?;
+            group = group.or_else(|| own_group(&run.config.planner));
             (run.config.planner.clone(), Some(run))
         }
         None => {
@@ -160,7 +168,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
             }
             let choice = ModelChoice {
                 variant: args.variant,
-                group: Some(args.group),
+                group: Some(group.unwrap_or(d8)),
                 ..ModelChoice::new(args.model, args.head)
             };
             let mut config = args.preset.planner(&choice)?;
@@ -181,6 +189,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
             (config, None)
         }
     };
+    let group = group.unwrap_or(d8);
     let run_views = run
         .as_ref()
         .and_then(|r| r.config.views.clone())
@@ -230,7 +239,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
     };
     let mut all_pass = true;
     for &mode in modes {
-        let report = check_equivariance(&config, &model, &graphs, args.group, mode, &options)?;
+        let report = check_equivariance(&config, &model, &graphs, group, mode, &options)?;
         all_pass &= report.passes(args.tolerance);
         if args.json {
             say!("{}", serde_json::to_string(&report)?);
@@ -242,7 +251,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
         return Err(CliError(format!(
             "{}: not equivariant under {} within relative error {:e}",
             config.name(),
-            args.group,
+            group,
             args.tolerance
         )));
     }

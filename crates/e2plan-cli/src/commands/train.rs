@@ -10,7 +10,7 @@ use e2plan_planners::{
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::grid::MAX_SIZE;
-use e2plan_worlds::{Dataset, EvalReport, SemanticLevel, Views, WorldKind};
+use e2plan_worlds::{Dataset, EvalReport, Views, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::files::ensure_fits;
@@ -230,18 +230,12 @@ pub fn train(args: &TrainArgs) -> CliResult<(EvalReport, PathBuf)> {
         if let Some(views) = &args.views {
             attach_views(views, &mut data)?;
         }
-        if let Generator::MiniworldSemantic(c) = &data.meta.generator {
+        if let Generator::MiniworldSemantic(_) = &data.meta.generator {
             // Its goal must be found in the images: training on the goal flag would be
             // another task.
             if args.views.is_none() {
                 return Err(CliError(format!(
                     "{}: expected --views with a miniworld-semantic layout, whose goal is given only by images, found none",
-                    data_path.display()
-                )));
-            }
-            if c.level == SemanticLevel::B {
-                return Err(CliError(format!(
-                    "{}: expected a level-a semantic layout, found level b (its one-hot target input is not in e2plan yet, docs/visual.md)",
                     data_path.display()
                 )));
             }
@@ -381,6 +375,13 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
             visual.task = VisualTask::Goal {
                 success_radius: f64::from(c.success_radius),
             };
+            // Level b names a target category per graph, given beside the views.
+            visual.targets = data
+                .train
+                .first()
+                .and_then(|s| s.views())
+                .and_then(|v| v.target())
+                .map_or(0, |t| t.of);
         }
         visual.check()?;
         planner = PlannerConfig::Visual(visual);

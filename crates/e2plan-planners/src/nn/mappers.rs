@@ -31,24 +31,35 @@ pub struct GraphMapper {
     norm: BatchNorm,
     out: Linear,
     views: usize,
+    targets: usize,
 }
 
 impl GraphMapper {
-    /// A mapper for `views` cameras.
-    pub fn new(views: usize, device: &Device) -> Self {
+    /// A mapper for `views` cameras, and a one-hot of `targets` categories beside them (0:
+    /// none).
+    pub fn new(views: usize, targets: usize, device: &Device) -> Self {
         Self {
-            hidden: linear(views * VIEW_FEATURES, MAPPER_HIDDEN, device),
+            hidden: linear(views * VIEW_FEATURES + targets, MAPPER_HIDDEN, device),
             norm: batch_norm(MAPPER_HIDDEN, device),
             out: linear(MAPPER_HIDDEN, 1, device),
             views,
+            targets,
         }
     }
 
-    /// `[nodes, K, 256]` (views counter-clockwise) → `[nodes]`.
-    pub fn forward(&self, features: Tensor<3>) -> Tensor<1> {
+    /// `[nodes, K, 256]` (views counter-clockwise), and the target one-hot `[nodes, T]` of a
+    /// mapper built with targets → `[nodes]`.
+    ///
+    /// # Panics
+    /// If the mapper was built with targets and none are given.
+    pub fn forward(&self, features: Tensor<3>, targets: Option<Tensor<2>>) -> Tensor<1> {
         let [n, k, c] = features.dims();
-        let x = self.hidden.forward(features.reshape([n, k * c]));
-        let x = relu(self.norm.forward(x));
+        let mut x = features.reshape([n, k * c]);
+        if self.targets > 0 {
+            let t = targets.expect("a mapper built with targets is given them");
+            x = Tensor::cat(vec![x, t], 1);
+        }
+        let x = relu(self.norm.forward(self.hidden.forward(x)));
         self.out.forward(x).reshape([n])
     }
 }
@@ -58,11 +69,15 @@ impl GraphMapper {
 #[derive(Module, Debug)]
 pub struct LiftMapper {
     lift: Lift,
+    /// With targets: `[regular fields ⊕ T trivial fields]` → regular fields, before the head
+    /// (the one-hot is invariant, so the mapper stays so).
+    mix: Option<EquivariantLinear>,
     head: EquivariantLinear,
 }
 
 impl LiftMapper {
-    /// A mapper for `views` cameras lifting to `fields` regular fields of `group`.
+    /// A mapper for `views` cameras lifting to `fields` regular fields of `group`, with a
+    /// one-hot of `targets` categories (trivial fields) mixed in after the lift (0: none).
     ///
     /// # Errors
     /// [`SymmetryError::NotASubgroup`] unless `C_K ≤ G`.
@@ -70,22 +85,42 @@ impl LiftMapper {
         views: usize,
         group: Group,
         fields: usize,
+        targets: usize,
         device: &Device,
     ) -> Result<Self, SymmetryError> {
         let lift = Lift::new(views, VIEW_FEATURES, group, fields, device)?;
         let hidden = FieldType::repeated(&Representation::regular(group), fields);
         let out = FieldType::repeated(&Representation::trivial(group), 1);
+        let mix = if targets > 0 {
+            let given = FieldType::repeated(&Representation::trivial(group), targets);
+            Some(EquivariantLinear::new(
+                &hidden.concat(&given)?,
+                &hidden,
+                device,
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
             lift,
+            mix,
             head: EquivariantLinear::new(&hidden, &out, device)?,
         })
     }
 
-    /// `[nodes, K, 256]` (views counter-clockwise) → `[nodes]`.
-    pub fn forward(&self, features: Tensor<3>) -> Tensor<1> {
+    /// `[nodes, K, 256]` (views counter-clockwise), and the target one-hot `[nodes, T]` of a
+    /// mapper built with targets → `[nodes]`.
+    ///
+    /// # Panics
+    /// If the mapper was built with targets and none are given.
+    pub fn forward(&self, features: Tensor<3>, targets: Option<Tensor<2>>) -> Tensor<1> {
         let [n, _, _] = features.dims();
         // ReLU acts channel by channel, so it commutes with the permutations of regular fields.
-        let x = relu(self.lift.forward(features));
+        let mut x = relu(self.lift.forward(features));
+        if let Some(mix) = &self.mix {
+            let t = targets.expect("a mapper built with targets is given them");
+            x = relu(mix.forward(Tensor::cat(vec![x, t], 1)));
+        }
         self.head.forward(x).reshape([n])
     }
 }
@@ -142,10 +177,10 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        let lifted = LiftMapper::new(4, Group::dihedral(8).unwrap(), 3, &device).unwrap();
+        let lifted = LiftMapper::new(4, Group::dihedral(8).unwrap(), 3, 0, &device).unwrap();
         let (a, b) = (
-            values(lifted.forward(x.clone())),
-            values(lifted.forward(shift(x.clone()))),
+            values(lifted.forward(x.clone(), None)),
+            values(lifted.forward(shift(x.clone()), None)),
         );
         assert_eq!(a.len(), 6);
         let worst = a
@@ -157,13 +192,13 @@ mod tests {
             worst <= 1e-5,
             "lift mapper moved by {worst} under a view shift"
         );
-        let twice = values(lifted.forward(shift(shift(x.clone()))));
+        let twice = values(lifted.forward(shift(shift(x.clone())), None));
         assert!(a.iter().zip(&twice).all(|(p, q)| (p - q).abs() <= 1e-5));
 
-        let plain = GraphMapper::new(4, &device);
+        let plain = GraphMapper::new(4, 0, &device);
         let (a, b) = (
-            values(plain.forward(x.clone())),
-            values(plain.forward(shift(x))),
+            values(plain.forward(x.clone(), None)),
+            values(plain.forward(shift(x), None)),
         );
         let moved = a
             .iter()
@@ -176,13 +211,60 @@ mod tests {
         );
     }
 
+    fn one_hot(index: &[usize], of: usize, device: &Device) -> Tensor<2> {
+        let mut rows = vec![0.0f32; index.len() * of];
+        for (i, &c) in index.iter().enumerate() {
+            rows[i * of + c] = 1.0;
+        }
+        Tensor::from_data(
+            burn::tensor::TensorData::new(rows, [index.len(), of]),
+            device,
+        )
+    }
+
+    /// Semantic level b: the target one-hot reaches both mappers' logits, and the lift
+    /// mapper stays invariant to turns of the robot with it (the one-hot is a trivial field).
+    #[test]
+    fn the_target_category_changes_the_logits_and_the_lift_stays_invariant() {
+        let device = Device::flex();
+        let x: Tensor<3> = Tensor::random(
+            [6, 4, VIEW_FEATURES],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        );
+        let (red, green) = (one_hot(&[0; 6], 3, &device), one_hot(&[1; 6], 3, &device));
+        let lifted = LiftMapper::new(4, Group::dihedral(8).unwrap(), 3, 3, &device).unwrap();
+        let a = values(lifted.forward(x.clone(), Some(red.clone())));
+        let b = values(lifted.forward(shift(x.clone()), Some(red.clone())));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "lift mapper with a target moved by {worst}");
+        let c = values(lifted.forward(x.clone(), Some(green.clone())));
+        assert!(
+            a.iter().zip(&c).any(|(p, q)| (p - q).abs() > 1e-4),
+            "target ignored"
+        );
+        let plain = GraphMapper::new(4, 3, &device);
+        let (p, q) = (
+            values(plain.forward(x.clone(), Some(red))),
+            values(plain.forward(x, Some(green))),
+        );
+        assert!(
+            p.iter().zip(&q).any(|(u, v)| (u - v).abs() > 1e-4),
+            "target ignored"
+        );
+    }
+
     #[test]
     fn the_lift_needs_the_cameras_group_inside_the_planners() {
         let device = Device::flex();
-        assert!(LiftMapper::new(4, Group::dihedral(8).unwrap(), 2, &device).is_ok());
-        assert!(LiftMapper::new(4, Group::cyclic(4).unwrap(), 2, &device).is_ok());
+        assert!(LiftMapper::new(4, Group::dihedral(8).unwrap(), 2, 0, &device).is_ok());
+        assert!(LiftMapper::new(4, Group::cyclic(4).unwrap(), 2, 3, &device).is_ok());
         assert!(
-            LiftMapper::new(4, Group::cyclic(6).unwrap(), 2, &device).is_err(),
+            LiftMapper::new(4, Group::cyclic(6).unwrap(), 2, 0, &device).is_err(),
             "C4 ≰ C6"
         );
     }
@@ -206,10 +288,12 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        let lifted = LiftMapper::new(4, Group::dihedral(4).unwrap(), 2, &device).unwrap();
-        let plain = GraphMapper::new(4, &device);
+        let lifted = LiftMapper::new(4, Group::dihedral(4).unwrap(), 2, 3, &device).unwrap();
+        let plain = GraphMapper::new(4, 3, &device);
         let x = x.require_grad();
-        let loss = lifted.forward(x.clone()).sum() + plain.forward(x.clone()).sum();
+        let t = one_hot(&[0, 1, 2, 0, 1], 3, &device);
+        let loss = lifted.forward(x.clone(), Some(t.clone())).sum()
+            + plain.forward(x.clone(), Some(t)).sum();
         let grads = loss.backward();
         let g = values(x.grad(&grads).expect("a gradient"));
         assert!(g.iter().any(|v| *v != 0.0));

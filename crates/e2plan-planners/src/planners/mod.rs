@@ -443,6 +443,20 @@ impl PlannerConfig {
             for (i, s) in samples.iter().enumerate() {
                 let found = match s.views() {
                     None => "has none".to_owned(),
+                    Some(v) if v.target().map_or(0, |t| t.of) != c.targets => {
+                        return Err(Error::Data {
+                            model: self.model(),
+                            expected: match c.targets {
+                                0 => "graphs without a target category (a planner trained on level a; level b gives one)".to_owned(),
+                                n => format!("graphs naming one of {n} target categories (semantic level b)"),
+                            },
+                            graph: i,
+                            found: match v.target() {
+                                None => "none named".to_owned(),
+                                Some(t) => format!("one of {} named", t.of),
+                            },
+                        });
+                    }
                     Some(v) if v.cameras() == c.cameras && v.image_size() == (side, side) => {
                         continue;
                     }

@@ -88,6 +88,10 @@ pub struct VisualConfig {
     /// What the mapper predicts (runs written before the semantic task: occupancy).
     #[serde(default)]
     pub task: VisualTask,
+    /// Target categories the task names, given to every node as a one-hot beside its
+    /// views (semantic level b); 0 when the task names none.
+    #[serde(default)]
+    pub targets: usize,
 }
 
 impl VisualConfig {
@@ -99,6 +103,7 @@ impl VisualConfig {
             map_weight: 1.0,
             planner: Box::new(planner),
             task: VisualTask::Occupancy,
+            targets: 0,
         }
     }
 
@@ -128,6 +133,13 @@ impl VisualConfig {
         }
         if self.cameras == 0 {
             return Err(Error::setting("cameras", "at least one camera", 0));
+        }
+        if self.targets > 0 && !matches!(self.task, VisualTask::Goal { .. }) {
+            return Err(Error::setting(
+                "targets",
+                "none for the occupancy task (target categories are the semantic task's)",
+                self.targets,
+            ));
         }
         let name = planner.name();
         match (self.mapper, planner.grid()) {
@@ -182,17 +194,21 @@ impl VisualConfig {
         let planner = self.planner.init(device)?;
         let k = self.cameras;
         let mapper = match (self.mapper, &*self.planner) {
-            (MapperKind::Plain, _) => OccupancyMapper::Plain(GraphMapper::new(k, device)),
+            (MapperKind::Plain, _) => {
+                OccupancyMapper::Plain(GraphMapper::new(k, self.targets, device))
+            }
             (MapperKind::Grid, _) => OccupancyMapper::Grid(GridMapper::new(k, device)),
             (MapperKind::Lift, PlannerConfig::SymMpVin(c)) => {
                 let fields = crate::nn::regular_fields(MAPPER_HIDDEN, c.group);
-                OccupancyMapper::Lift(LiftMapper::new(k, c.group, fields, device).map_err(
-                    |source| Error::Symmetry {
-                        model: self.planner.model(),
-                        group: c.group,
-                        source,
-                    },
-                )?)
+                OccupancyMapper::Lift(
+                    LiftMapper::new(k, c.group, fields, self.targets, device).map_err(
+                        |source| Error::Symmetry {
+                            model: self.planner.model(),
+                            group: c.group,
+                            source,
+                        },
+                    )?,
+                )
             }
             (MapperKind::Lift, _) => unreachable!("refused by check"),
         };
@@ -272,9 +288,10 @@ impl VisualPlanner {
             .forward(views.images.clone())
             .select(0, views.rows.clone())
             .reshape([n, k, VIEW_FEATURES]);
+        let targets = views.targets.clone();
         match &self.occupancy {
-            OccupancyMapper::Plain(m) => m.forward(features),
-            OccupancyMapper::Lift(m) => m.forward(features),
+            OccupancyMapper::Plain(m) => m.forward(features, targets),
+            OccupancyMapper::Lift(m) => m.forward(features, targets),
             OccupancyMapper::Grid(m) => {
                 let graphs = batch.node_offsets.len() - 1;
                 let cells = n / graphs.max(1);
