@@ -222,6 +222,34 @@ fn experiments_that_cannot_work_are_refused_in_one_line() {
         std::fs::read_to_string(d.join("notes.md")).unwrap(),
         "no markers here\n"
     );
+    fails(
+        &["repro", "table1-graph128", "--methods", "VIN,MP-VIN R3"],
+        d,
+        &[
+            "--methods",
+            "expected names of the experiments' methods",
+            "`MP-VIN R3`",
+        ],
+    );
+    // --methods keeps only the methods named, in the plan and in the table.
+    ok(
+        &[
+            "repro",
+            "table1-graph128",
+            "--budget",
+            "smoke",
+            "--methods",
+            "MP-VIN R²",
+            "--out",
+            "only",
+            "--report-only",
+        ],
+        d,
+    );
+    let table = std::fs::read_to_string(d.join("only/results.md")).unwrap();
+    assert!(table.contains("| MP-VIN R² |"), "{table}");
+    assert!(!table.contains("| VIN |"), "{table}");
+    assert!(table.contains("--methods \"MP-VIN R²\""), "{table}");
     let listed = ok(&["repro", "--list"], d);
     for name in [
         "table1-grid15",

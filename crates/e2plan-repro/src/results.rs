@@ -395,6 +395,8 @@ pub struct Report<'a> {
     pub out_name: String,
     /// Seeds per cell, if `--seeds` set them.
     pub seeds: Option<usize>,
+    /// The methods `--methods` kept (empty: all).
+    pub methods: &'a [String],
 }
 
 impl Report<'_> {
@@ -437,13 +439,16 @@ impl Report<'_> {
             .filter(|r| r.experiment == e.name)
             .collect();
         let _ = writeln!(md, "## {}\n", e.title);
-        let seeds_flag = self
+        let mut flags = self
             .seeds
             .map(|s| format!(" --seeds {s}"))
             .unwrap_or_default();
+        if !self.methods.is_empty() {
+            flags += &format!(" --methods \"{}\"", self.methods.join(","));
+        }
         let _ = writeln!(
             md,
-            "`e2plan repro {} --budget {budget}{seeds_flag} --out {}` · the paper: {}\n",
+            "`e2plan repro {} --budget {budget}{flags} --out {}` · the paper: {}\n",
             e.name, self.out_name, e.section
         );
         let columns: Vec<_> = e.columns_of(budget).collect();

@@ -45,6 +45,10 @@ pub struct ReproArgs {
     /// Seeds per cell (default: the budget's).
     #[arg(long)]
     pub seeds: Option<usize>,
+    /// Only these methods, by the experiments' names, comma-separated (`--methods "VIN,MP-VIN
+    /// R²"`); the tables then show only them.
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Vec<String>,
     /// Runs trained at once, one thread each.
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
@@ -203,10 +207,11 @@ pub fn run(args: &ReproArgs) -> CliResult {
             names.push(n.clone());
         }
     }
-    let experiments = names
+    let mut experiments = names
         .iter()
         .map(|n| Experiment::load(n))
         .collect::<Result<Vec<_>, _>>()?;
+    keep_methods(&mut experiments, &args.methods)?;
     let paper = PaperNumbers::built_in()?;
     let plan = Plan::new(&experiments, args.budget, args.seeds);
     let out = &args.out;
@@ -238,6 +243,40 @@ pub fn run(args: &ReproArgs) -> CliResult {
             failed.join(", ")
         )))
     }
+}
+
+/// Keeps only the methods named in `only` (all when it is empty), refusing a name that no
+/// experiment has, and an experiment left without any.
+fn keep_methods(experiments: &mut [Experiment], only: &[String]) -> CliResult {
+    if only.is_empty() {
+        return Ok(());
+    }
+    for name in only {
+        if !experiments
+            .iter()
+            .any(|e| e.methods.iter().any(|m| &m.name == name))
+        {
+            let known: Vec<&str> = experiments
+                .iter()
+                .flat_map(|e| e.methods.iter().map(|m| m.name.as_str()))
+                .collect();
+            return Err(CliError(format!(
+                "--methods: expected names of the experiments' methods ({}), found `{name}`",
+                known.join(", ")
+            )));
+        }
+    }
+    for e in experiments {
+        e.methods.retain(|m| only.contains(&m.name));
+        if e.methods.is_empty() {
+            return Err(CliError(format!(
+                "--methods: expected at least one method of {} among {}, found none",
+                e.name,
+                only.join(", ")
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Generates the datasets the plan needs (or checks those already there), renders the views
@@ -718,6 +757,7 @@ fn report(
             link_prefix,
             out_name: out_name.clone(),
             seeds: args.seeds,
+            methods: &args.methods,
         }
         .markdown();
         write_text(&path, &text)?;
@@ -734,6 +774,7 @@ fn report(
             link_prefix: String::new(),
             out_name: out_name.clone(),
             seeds: args.seeds,
+            methods: &args.methods,
         };
         let block = report.summary(&command_line(args));
         let text = results::splice_summary(&text, &block)
@@ -783,6 +824,9 @@ fn command_line(args: &ReproArgs) -> String {
     );
     if let Some(s) = args.seeds {
         c += &format!(" --seeds {s}");
+    }
+    if !args.methods.is_empty() {
+        c += &format!(" --methods \"{}\"", args.methods.join(","));
     }
     c += &format!(" --out {} --report-only", args.out.display());
     if let Some(md) = &args.markdown {
