@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use super::train::{TrainArgs, attach_views, fits_one_step, new_config, train};
 use crate::charts::{draw_bars, draw_lines, draw_method_curves};
+use crate::files::available_memory;
 use crate::plot::write_picture;
 use crate::{CliError, CliResult};
 
@@ -446,6 +447,8 @@ struct Pending {
     name: String,
     weight: f64,
     epochs: usize,
+    /// The estimated memory of one training step.
+    step_bytes: u64,
 }
 
 /// The runs of the plan that are not finished, each checked against what it would be if
@@ -495,6 +498,7 @@ fn pending_runs(
             name: job.dir.display().to_string(),
             weight: step * steps.max(1.0),
             epochs: job.epochs,
+            step_bytes: step as u64,
             spec,
         });
     }
@@ -564,14 +568,34 @@ fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
     let mut done = 0;
     let mut failed = Vec::new();
     loop {
+        // A run starts when a job is free and, beside runs already going, its step fits in
+        // the memory available; a large one (over 1 GB) also waits until the runs going are
+        // a minute old, past their first steps, so that `MemAvailable` has counted them.
+        let mut waiting = false;
         while running.len() < jobs && next < pending.len() {
             let p = &pending[next];
+            let settled = p.step_bytes <= 1_000_000_000
+                || running
+                    .iter()
+                    .all(|r| r.started.elapsed() >= Duration::from_secs(60));
+            let fits = available_memory().is_none_or(|have| p.step_bytes <= have);
+            let may_start = running.is_empty() || (settled && fits);
+            if !may_start {
+                waiting = true;
+                break;
+            }
             running.push(Running {
                 child: spawn(&exe, &p.spec)?,
                 index: next,
                 started: Instant::now(),
             });
-            bar.suspend(|| say!("started {}", p.name));
+            bar.suspend(|| {
+                say!(
+                    "started {} (a step needs about {:.1} GB)",
+                    p.name,
+                    p.step_bytes as f64 / 1e9
+                )
+            });
             next += 1;
         }
         if running.is_empty() {
@@ -636,8 +660,13 @@ fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
         };
         bar.set_position((fraction * 1000.0) as u64);
         bar.set_message(format!(
-            "runs {done} done, {} running, {} left; {} elapsed{left}",
+            "runs {done} done, {} running{}, {} left; {} elapsed{left}",
             running.len(),
+            if waiting {
+                " (the next waits for memory)"
+            } else {
+                ""
+            },
             pending.len() - next,
             duration(elapsed)
         ));
