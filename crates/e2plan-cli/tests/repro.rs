@@ -250,6 +250,32 @@ fn experiments_that_cannot_work_are_refused_in_one_line() {
     assert!(table.contains("| MP-VIN R² |"), "{table}");
     assert!(!table.contains("| VIN |"), "{table}");
     assert!(table.contains("--methods \"MP-VIN R²\""), "{table}");
+    // A name may hold ", ": the names are split only at a comma without a space after it.
+    ok(
+        &[
+            "repro",
+            "table1-miniworld-grid15",
+            "--budget",
+            "cpu",
+            "--methods",
+            "VIN,MP-VIN R²⋊D8, plain mapper",
+            "--methods",
+            "SymVIN D4, known map",
+            "--out",
+            "comma",
+            "--report-only",
+        ],
+        d,
+    );
+    let table = std::fs::read_to_string(d.join("comma/results.md")).unwrap();
+    for kept in [
+        "| VIN |",
+        "| MP-VIN R²⋊D8, plain mapper |",
+        "| SymVIN D4, known map |",
+    ] {
+        assert!(table.contains(kept), "{kept} in {table}");
+    }
+    assert!(!table.contains("| MP-VIN R²⋊D8 |"), "{table}");
     let listed = ok(&["repro", "--list"], d);
     for name in [
         "table1-grid15",

@@ -46,9 +46,10 @@ pub struct ReproArgs {
     /// Seeds per cell (default: the budget's).
     #[arg(long)]
     pub seeds: Option<usize>,
-    /// Only these methods, by the experiments' names, comma-separated (`--methods "VIN,MP-VIN
-    /// R²"`); the tables then show only them.
-    #[arg(long, value_delimiter = ',')]
+    /// Only these methods, by the experiments' names, separated by a comma without a space
+    /// (`--methods "VIN,MP-VIN R²⋊D8, plain mapper"`: a name may hold ", "), or by repeating
+    /// the flag; the tables then show only them.
+    #[arg(long)]
     pub methods: Vec<String>,
     /// Runs trained at once, one thread each.
     #[arg(long, default_value_t = 1)]
@@ -212,7 +213,8 @@ pub fn run(args: &ReproArgs) -> CliResult {
         .iter()
         .map(|n| Experiment::load(n))
         .collect::<Result<Vec<_>, _>>()?;
-    keep_methods(&mut experiments, &args.methods)?;
+    let methods = method_names(&args.methods);
+    keep_methods(&mut experiments, &methods)?;
     let paper = PaperNumbers::built_in()?;
     let plan = Plan::new(&experiments, args.budget, args.seeds);
     let out = &args.out;
@@ -244,6 +246,25 @@ pub fn run(args: &ReproArgs) -> CliResult {
             failed.join(", ")
         )))
     }
+}
+
+/// The method names of `--methods`: each value split at every comma not followed by a space,
+/// since the experiments' names use ", " within a name (`VIN, known map`).
+fn method_names(values: &[String]) -> Vec<String> {
+    let mut names = Vec::new();
+    for value in values {
+        let mut name = String::new();
+        let mut chars = value.chars().peekable();
+        while let Some(c) = chars.next() {
+            if c == ',' && chars.peek() != Some(&' ') {
+                names.push(std::mem::take(&mut name));
+            } else {
+                name.push(c);
+            }
+        }
+        names.push(name);
+    }
+    names
 }
 
 /// Keeps only the methods named in `only` (all when it is empty), refusing a name that no
