@@ -28,7 +28,7 @@ use e2plan_worlds::{ActionField, Dataset, EvalReport, WorldKind, generate};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use super::train::{TrainArgs, attach_views, fits_one_step, new_config, train};
+use super::train::{TrainArgs, attach_views, fits_one_step, largest_batch, new_config, train};
 use crate::charts::{draw_bars, draw_lines, draw_method_curves};
 use crate::files::available_memory;
 use crate::plot::write_picture;
@@ -505,7 +505,7 @@ fn pending_runs(
             continue;
         }
         fits_one_step(&expected, data)?;
-        let batch = expected.optimizer.batch_size.max(1) as u64;
+        let batch = largest_batch(&expected, data);
         let (nodes, edges) = data
             .train
             .first()
@@ -583,31 +583,27 @@ fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
             .progress_chars("=> "),
     );
     let started = Instant::now();
-    let mut next = 0;
+    let mut started_runs = vec![false; pending.len()];
     let mut running: Vec<Running> = Vec::new();
     let mut finished_weight = 0.0;
     let mut done = 0;
     let mut failed = Vec::new();
     loop {
-        // A run starts when a job is free and, beside runs already going, its step fits in
-        // the memory available; a large one (over 1 GB) also waits until the runs going are
-        // a minute old, past their first steps, so that `MemAvailable` has counted them.
         let mut waiting = false;
-        while running.len() < jobs && next < pending.len() {
-            let p = &pending[next];
-            let settled = p.step_bytes <= 1_000_000_000
-                || running
-                    .iter()
-                    .all(|r| r.started.elapsed() >= Duration::from_secs(60));
-            let fits = available_memory().is_none_or(|have| p.step_bytes <= have);
-            let may_start = running.is_empty() || (settled && fits);
-            if !may_start {
-                waiting = true;
-                break;
-            }
+        while running.len() < jobs {
+            let ages: Vec<Duration> = running.iter().map(|r| r.started.elapsed()).collect();
+            let steps: Vec<Option<u64>> = pending
+                .iter()
+                .zip(&started_runs)
+                .map(|(p, &s)| (!s).then_some(p.step_bytes))
+                .collect();
+            let (choice, waits) = next_run(&steps, &ages, available_memory());
+            waiting = waits;
+            let Some(index) = choice else { break };
+            let p = &pending[index];
             running.push(Running {
                 child: spawn(&exe, &p.spec)?,
-                index: next,
+                index,
                 started: Instant::now(),
             });
             bar.suspend(|| {
@@ -617,7 +613,7 @@ fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
                     p.step_bytes as f64 / 1e9
                 )
             });
-            next += 1;
+            started_runs[index] = true;
         }
         if running.is_empty() {
             break;
@@ -684,16 +680,40 @@ fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
             "runs {done} done, {} running{}, {} left; {} elapsed{left}",
             running.len(),
             if waiting {
-                " (the next waits for memory)"
+                " (a run waits for memory)"
             } else {
                 ""
             },
-            pending.len() - next,
+            started_runs.iter().filter(|s| !**s).count(),
             duration(elapsed)
         ));
     }
     bar.finish_and_clear();
     Ok(failed)
+}
+
+/// The run to start next among `steps` (each run's estimated step bytes, `None` once
+/// started), beside runs going for `ages`, with `available` bytes of memory (if known); and
+/// whether some run waits for memory. A run fits when its step fits in the memory available;
+/// a large one (over 1 GB) also waits until the runs going are a minute old, past their first
+/// steps, so that `MemAvailable` has counted them. With nothing running, the first run starts
+/// whatever it needs; a run that must wait lets a later one that fits go first.
+fn next_run(
+    steps: &[Option<u64>],
+    ages: &[Duration],
+    available: Option<u64>,
+) -> (Option<usize>, bool) {
+    let mut waiting = false;
+    for (index, step) in steps.iter().enumerate() {
+        let Some(step) = *step else { continue };
+        let settled = step <= 1_000_000_000 || ages.iter().all(|a| *a >= Duration::from_secs(60));
+        let fits = available.is_none_or(|have| step <= have);
+        if ages.is_empty() || (settled && fits) {
+            return (Some(index), waiting);
+        }
+        waiting = true;
+    }
+    (None, waiting)
 }
 
 /// Starts `e2plan repro-job` on a run: one thread, its output appended to `job.log`.
@@ -992,4 +1012,42 @@ pub fn run_job(spec_path: &Path) -> CliResult {
     }
     provenance.finish(dir)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Duration, method_names, next_run};
+
+    const GB: u64 = 1_000_000_000;
+
+    #[test]
+    fn method_names_split_at_commas_without_a_space() {
+        let values = [
+            "VIN,MP-VIN R²⋊D8, plain mapper".to_string(),
+            "A, b".to_string(),
+        ];
+        assert_eq!(
+            method_names(&values),
+            ["VIN", "MP-VIN R²⋊D8, plain mapper", "A, b"]
+        );
+    }
+
+    #[test]
+    fn a_run_that_does_not_fit_lets_a_later_one_go_first() {
+        let old = [Duration::from_secs(120)];
+        // Nothing running: the first run starts, whatever it needs.
+        assert_eq!(next_run(&[Some(20 * GB)], &[], Some(GB)), (Some(0), false));
+        // 11 GB does not fit in 8: the 4 GB run after it starts, and the first waits.
+        let steps = [None, Some(11 * GB), Some(4 * GB)];
+        assert_eq!(next_run(&steps, &old, Some(8 * GB)), (Some(2), true));
+        // Nothing fits: none starts.
+        assert_eq!(next_run(&steps, &old, Some(3 * GB)), (None, true));
+        // A large run waits for the runs going to settle; a small one does not.
+        let young = [Duration::from_secs(5)];
+        assert_eq!(next_run(&steps, &young, Some(20 * GB)), (None, true));
+        let small = [Some(4 * GB), Some(GB / 2)];
+        assert_eq!(next_run(&small, &young, Some(20 * GB)), (Some(1), true));
+        // Unknown memory: the first in order, once settled.
+        assert_eq!(next_run(&steps, &old, None), (Some(1), false));
+    }
 }

@@ -420,7 +420,7 @@ pub fn attach_views(path: &Path, data: &mut Dataset) -> CliResult {
 /// Refuses a planner whose training step on a batch of the dataset's largest training graphs
 /// would not fit in this machine's memory.
 pub fn fits_one_step(config: &RunConfig, data: &Dataset) -> CliResult {
-    let batch = config.optimizer.batch_size.max(1) as u64;
+    let batch = largest_batch(config, data);
     let largest = data
         .train
         .iter()
@@ -440,6 +440,12 @@ pub fn fits_one_step(config: &RunConfig, data: &Dataset) -> CliResult {
             config.planner.k()
         ),
     )
+}
+
+/// The largest batch training makes: the batch size, or the whole training split when it
+/// is smaller.
+pub fn largest_batch(config: &RunConfig, data: &Dataset) -> u64 {
+    (config.optimizer.batch_size.max(1) as u64).min(data.train.len().max(1) as u64)
 }
 
 /// "sym-mp-vin r2-D8, cpu preset, seed 0: g128-r2d8-s0" (the variant left out where it is "-").
