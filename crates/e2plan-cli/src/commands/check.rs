@@ -147,7 +147,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
     let device = Device::flex().autodiff();
     device.seed(args.seed);
     // The planner's configuration first: what it would take is checked before it is built.
-    let own_group = |c: &PlannerConfig| match c.visual().map_or(c, |v| &*v.planner) {
+    let own_group = |c: &PlannerConfig| match c.base() {
         PlannerConfig::SymMpVin(s) => Some(s.group),
         _ => None,
     };

@@ -183,11 +183,7 @@ mod tests {
             values(lifted.forward(shift(x.clone()), None)),
         );
         assert_eq!(a.len(), 6);
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0.0f32, f32::max);
+        let worst = largest_gap(&a, &b);
         assert!(
             worst <= 1e-5,
             "lift mapper moved by {worst} under a view shift"
@@ -200,15 +196,19 @@ mod tests {
             values(plain.forward(x.clone(), None)),
             values(plain.forward(shift(x), None)),
         );
-        let moved = a
-            .iter()
-            .zip(&b)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0.0f32, f32::max);
+        let moved = largest_gap(&a, &b);
         assert!(
             moved > 1e-3,
             "the plain mapper is not expected to be invariant"
         );
+    }
+
+    /// The largest absolute difference between two equally long lists of values.
+    fn largest_gap(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max)
     }
 
     fn one_hot(index: &[usize], of: usize, device: &Device) -> Tensor<2> {
@@ -236,11 +236,7 @@ mod tests {
         let lifted = LiftMapper::new(4, Group::dihedral(8).unwrap(), 3, 3, &device).unwrap();
         let a = values(lifted.forward(x.clone(), Some(red.clone())));
         let b = values(lifted.forward(shift(x.clone()), Some(red.clone())));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0.0f32, f32::max);
+        let worst = largest_gap(&a, &b);
         assert!(worst <= 1e-5, "lift mapper with a target moved by {worst}");
         let c = values(lifted.forward(x.clone(), Some(green.clone())));
         assert!(
