@@ -43,8 +43,11 @@ unsafe impl std::alloc::GlobalAlloc for ReusingAllocator {
 /// jemalloc's options: serve the large (≈ 50 MB) training activations from the normal arenas
 /// and keep freed pages mapped for the next step. jemalloc's defaults hand allocations over
 /// 8 MB to an arena that returns them to the OS at once, so every step page-faults through
-/// gigabytes of fresh memory (measured: 3–4× slower element-wise ops).
+/// gigabytes of fresh memory (measured: 3–4× slower element-wise ops). Pages freed for a
+/// second are marked lazily free (`MADV_FREE`, never returned outright): a block reused
+/// before the kernel needs the memory costs nothing, and the kernel may reclaim the pages of
+/// blocks that batches of other shapes left behind (`docs/performance.md`, Allocator).
 #[cfg(not(target_env = "msvc"))]
 #[allow(non_upper_case_globals)]
 #[unsafe(export_name = "_rjem_malloc_conf")]
-pub static malloc_conf: &[u8; 57] = b"oversize_threshold:0,dirty_decay_ms:-1,muzzy_decay_ms:-1\0";
+pub static malloc_conf: &[u8; 59] = b"oversize_threshold:0,dirty_decay_ms:1000,muzzy_decay_ms:-1\0";

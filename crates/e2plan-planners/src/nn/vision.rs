@@ -75,12 +75,24 @@ impl ImageEncoder {
     }
 
     /// `[views, 3, 32, 32]` → `[views, 256]`.
+    ///
+    /// The last convolution covers its whole 4×4 input, so it runs as one matrix product
+    /// over every view at once (`[views, 1024] · kernelᵀ`) with the `Conv2d` module's own
+    /// weights: burn-flex's `conv2d` multiplies image by image, a matrix–vector product
+    /// each for this layer (`docs/visual.md`, Speed). Tested against the convolution.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
         let [views, _, _, _] = images.dims();
         let x = relu(self.bn1.forward(self.conv1.forward(images)));
         let x = relu(self.bn2.forward(self.conv2.forward(x)));
-        let x = relu(self.bn3.forward(self.conv3.forward(x)));
-        x.reshape([views, VIEW_FEATURES])
+        let [c_out, c_in, kh, kw] = self.conv3.weight.dims();
+        let kernel = self.conv3.weight.val().reshape([c_out, c_in * kh * kw]);
+        let mut y = x
+            .reshape([views, c_in * kh * kw])
+            .matmul(kernel.transpose());
+        if let Some(b) = &self.conv3.bias {
+            y = y + b.val().unsqueeze_dim(0);
+        }
+        relu(self.bn3.forward(y))
     }
 }
 
@@ -151,6 +163,61 @@ mod tests {
             values.iter().all(|v| v.is_finite() && *v >= 0.0),
             "after a ReLU"
         );
+    }
+
+    /// The encoder as burn's convolutions compute it, channels first.
+    fn by_conv2d(e: &ImageEncoder, images: Tensor<4>) -> Tensor<2> {
+        let [views, _, _, _] = images.dims();
+        let x = relu(e.bn1.forward(e.conv1.forward(images)));
+        let x = relu(e.bn2.forward(e.conv2.forward(x)));
+        let x = relu(e.bn3.forward(e.conv3.forward(x)));
+        x.reshape([views, VIEW_FEATURES])
+    }
+
+    fn max_gap(a: Tensor<2>, b: Tensor<2>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    #[test]
+    fn the_products_compute_the_convolutions() {
+        let bytes: Vec<u8> = (0..6 * 32 * 32 * 3).map(|i| (i * 29 % 253) as u8).collect();
+        // Evaluation (running statistics, here the initial ones) and training (batch
+        // statistics) alike, outputs and every parameter's gradient.
+        let device = Device::flex();
+        let encoder = ImageEncoder::new(&device);
+        let images = pixels(&bytes, 6, 32, 32, &device);
+        let gap = max_gap(encoder.forward(images.clone()), by_conv2d(&encoder, images));
+        assert!(gap < 1e-4, "evaluation: {gap}");
+
+        let device = Device::flex().autodiff();
+        let encoder = ImageEncoder::new(&device);
+        let images = pixels(&bytes, 6, 32, 32, &device);
+        let ours = encoder.forward(images.clone());
+        let theirs = by_conv2d(&encoder, images);
+        let gap = max_gap(ours.clone(), theirs.clone());
+        assert!(gap < 1e-4, "training: {gap}");
+        let weights: Vec<f32> = (0..6 * VIEW_FEATURES)
+            .map(|i| (i % 7) as f32 - 3.0)
+            .collect();
+        let weights = Tensor::<2>::from_data(TensorData::new(weights, [6, VIEW_FEATURES]), &device);
+        let g_ours = (ours * weights.clone()).sum().backward();
+        let g_theirs = (theirs * weights).sum().backward();
+        for (name, conv) in [
+            ("conv1", &encoder.conv1),
+            ("conv2", &encoder.conv2),
+            ("conv3", &encoder.conv3),
+        ] {
+            let w = conv.weight.val();
+            let (a, b) = (w.grad(&g_ours).unwrap(), w.grad(&g_theirs).unwrap());
+            let scale = b.clone().abs().max().into_scalar::<f32>().max(1.0);
+            let gap = (a - b).abs().max().into_scalar::<f32>() / scale;
+            assert!(gap < 1e-4, "{name} kernel gradient: {gap} relative");
+            let bias = conv.bias.as_ref().unwrap().val();
+            let (a, b) = (bias.grad(&g_ours).unwrap(), bias.grad(&g_theirs).unwrap());
+            let scale = b.clone().abs().max().into_scalar::<f32>().max(1.0);
+            let gap = (a - b).abs().max().into_scalar::<f32>() / scale;
+            assert!(gap < 1e-4, "{name} bias gradient: {gap} relative");
+        }
     }
 
     #[test]
