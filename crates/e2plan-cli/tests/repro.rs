@@ -70,6 +70,12 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
     assert_eq!(rows.len(), 2, "{rows:?}");
     assert_eq!(rows[0][1], "VIN");
     assert_eq!(rows[1][1], "MP-VIN R²");
+    // Each finished run is announced with the number its table row holds.
+    for row in &rows {
+        let success: f64 = row[7].parse().unwrap();
+        let line = format!("test success {success:.2} % (eval-");
+        assert!(first.contains(&line), "`{line}` missing from:\n{first}");
+    }
     let md = read(&d.join("a/results.md"));
     for needle in [
         "## Table I, Graph World 128 nodes (symmetric obstacle rule)",

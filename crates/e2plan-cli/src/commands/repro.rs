@@ -635,7 +635,7 @@ fn execute(pending: &[Pending], jobs: usize) -> CliResult<Vec<String>> {
                                 p.name,
                                 done,
                                 pending.len(),
-                                test_line(&p.spec.dir)
+                                test_line(&p.spec)
                             )
                         });
                     } else {
@@ -759,12 +759,32 @@ fn epochs_done(dir: &Path) -> usize {
         .map_or(0, |s| s.epochs_done)
 }
 
-fn test_line(dir: &Path) -> String {
-    std::fs::read_to_string(dir.join("test.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+/// The finished run's score as the tables read it: its first evaluation (rollout seed
+/// `EVAL_SEED`, the same starts for every run), else the test split training scored with the
+/// run's own starts.
+fn test_line(spec: &JobSpec) -> String {
+    let read = |name: &str| -> Option<serde_json::Value> {
+        let text = std::fs::read_to_string(spec.dir.join(name)).ok()?;
+        serde_json::from_str(&text).ok()
+    };
+    if let Some(eval) = spec.evals.first()
+        && let Some(file) =
+            read(&eval.file_name).and_then(|v| serde_json::from_value::<EvalFile>(v).ok())
+    {
+        return format!(
+            ": test success {:.2} % ({})",
+            100.0 * file.report.success_rate,
+            eval.file_name
+        );
+    }
+    read("test.json")
         .and_then(|v| serde_json::from_value::<EvalReport>(v.get("test")?.clone()).ok())
-        .map(|r| format!(": test success {:.2} %", 100.0 * r.success_rate))
+        .map(|r| {
+            format!(
+                ": test success {:.2} % (the run's own starts)",
+                100.0 * r.success_rate
+            )
+        })
         .unwrap_or_default()
 }
 
