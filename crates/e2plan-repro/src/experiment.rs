@@ -288,12 +288,24 @@ impl Generation {
         }
     }
 
+    /// Graphs in each split, as the dataset file counts them (a semantic layout's sizes
+    /// count mazes, each with its `graphs_per_maze` graphs).
+    pub fn graph_counts(&self) -> SplitSizes {
+        let per = match &self.world {
+            WorldConfig::MiniworldSemantic(c) => c.graphs_per_maze,
+            _ => 1,
+        };
+        let s = self.sizes;
+        SplitSizes {
+            train: s.train * per,
+            val: s.val * per,
+            test: s.test * per,
+        }
+    }
+
     /// Graphs in the training split (a semantic layout's sizes count mazes).
     pub fn train_graphs(&self) -> usize {
-        match &self.world {
-            WorldConfig::MiniworldSemantic(c) => self.sizes.train * c.graphs_per_maze,
-            _ => self.sizes.train,
-        }
+        self.graph_counts().train
     }
 
     /// The grid side VIN and SymVIN see for this dataset: the maze's, or the discretisation

@@ -15,7 +15,7 @@ use e2plan_planners::{
     Backend, MapReport, MapperKind, PlannerConfig, Run, RunConfig, Walls, choose_actions,
     map_scores, score_actions,
 };
-use e2plan_repro::experiment::WorldConfig;
+use e2plan_repro::experiment::{Generation, WorldConfig};
 use e2plan_repro::plan::EVAL_SEED;
 use e2plan_repro::results::{self, EvalFile, Report};
 use e2plan_repro::{
@@ -317,17 +317,7 @@ fn prepare_datasets(
             d
         } else {
             say!("generating {}", job.file.display());
-            let g = &job.generation;
-            let (sizes, seed, none) = (g.sizes, g.seed, &|_| {});
-            let d = match &g.world {
-                WorldConfig::Grid(c) => generate::grid_world(c, sizes, seed, none)?,
-                WorldConfig::Graph(c) => generate::graph_world(c, sizes, seed, none)?,
-                WorldConfig::MiniworldGrid(c) => generate::miniworld_grid(c, sizes, seed, none)?,
-                WorldConfig::MiniworldGraph(c) => generate::miniworld_graph(c, sizes, seed, none)?,
-                WorldConfig::MiniworldSemantic(c) => {
-                    generate::miniworld_semantic(c, sizes, seed, none)?
-                }
-            };
+            let d = generate_dataset(&job.generation)?;
             make_parent(&path)?;
             d.write(&path)?;
             d
@@ -402,6 +392,18 @@ fn render_views(out: &Path, layout: &Path, views: &Path, args: &ReproArgs) -> Cl
     Ok(())
 }
 
+/// The dataset an experiment's generation describes.
+fn generate_dataset(g: &Generation) -> CliResult<Dataset> {
+    let (sizes, seed, none) = (g.sizes, g.seed, &|_| {});
+    Ok(match &g.world {
+        WorldConfig::Grid(c) => generate::grid_world(c, sizes, seed, none)?,
+        WorldConfig::Graph(c) => generate::graph_world(c, sizes, seed, none)?,
+        WorldConfig::MiniworldGrid(c) => generate::miniworld_grid(c, sizes, seed, none)?,
+        WorldConfig::MiniworldGraph(c) => generate::miniworld_graph(c, sizes, seed, none)?,
+        WorldConfig::MiniworldSemantic(c) => generate::miniworld_semantic(c, sizes, seed, none)?,
+    })
+}
+
 /// Refuses a dataset file that is not what the experiment would generate.
 fn check_dataset(path: &Path, d: &Dataset, job: &DatasetJob) -> CliResult {
     let g = &job.generation;
@@ -416,7 +418,7 @@ fn check_dataset(path: &Path, d: &Dataset, job: &DatasetJob) -> CliResult {
         (WorldConfig::MiniworldSemantic(c), Generator::MiniworldSemantic(f)) => c == f,
         _ => false,
     };
-    if !generator_matches || d.meta.seed != Some(g.seed) || d.meta.splits != g.sizes {
+    if !generator_matches || d.meta.seed != Some(g.seed) || d.meta.splits != g.graph_counts() {
         return Err(CliError(format!(
             "{}: expected the dataset its name describes (generator, seed {}, {} graphs), found other metadata; remove the file to regenerate it",
             path.display(),
@@ -1036,7 +1038,28 @@ pub fn run_job(spec_path: &Path) -> CliResult {
 
 #[cfg(test)]
 mod tests {
-    use super::{Duration, method_names, next_run};
+    use super::{Duration, check_dataset, generate_dataset, method_names, next_run};
+    use e2plan_repro::{Budget, Experiment, Plan};
+
+    #[test]
+    fn a_generated_dataset_passes_the_check_an_existing_one_gets() {
+        // A resumed experiment checks the files it generated before: the semantic layout's
+        // sizes count mazes, its file counts graphs.
+        for name in ["semantic", "table1-miniworld-grid15"] {
+            let e = Experiment::load(name).unwrap();
+            let plan = Plan::new(std::slice::from_ref(&e), Budget::Smoke, None);
+            for job in &plan.datasets {
+                let d = generate_dataset(&job.generation).unwrap_or_else(|e| panic!("{}", e.0));
+                check_dataset(&job.file, &d, job).unwrap_or_else(|e| panic!("{name}: {}", e.0));
+                let mut other = job.clone();
+                other.generation.seed += 1;
+                assert!(
+                    check_dataset(&job.file, &d, &other).is_err(),
+                    "{name}: another seed"
+                );
+            }
+        }
+    }
 
     const GB: u64 = 1_000_000_000;
 
