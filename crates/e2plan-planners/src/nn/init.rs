@@ -52,3 +52,27 @@ pub(crate) fn conv2d(
     conv.bias = conv.bias.map(|_| self::bias(c_out, device));
     conv
 }
+
+/// As [`conv2d`], with PyTorch's default kernel instead: uniform in `±1/√fan_in` (Kaiming
+/// uniform, gain 1/√3), a standard deviation √6 times smaller. For a kernel applied K times
+/// in value iteration, where a Kaiming-normal kernel doubles the values at every step.
+pub(crate) fn conv2d_fan_in(
+    c_in: usize,
+    c_out: usize,
+    kernel: usize,
+    bias: bool,
+    device: &Device,
+) -> Conv2d {
+    let mut conv = conv2d(c_in, c_out, kernel, bias, device);
+    conv.weight = Initializer::KaimingUniform {
+        gain: 1.0 / 3f64.sqrt(),
+        fan_out_only: false,
+    }
+    .init_with(
+        [c_out, c_in, kernel, kernel],
+        Some(c_in * kernel * kernel),
+        None,
+        device,
+    );
+    conv
+}

@@ -19,7 +19,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::value_iteration::{PlannerOutput, Stage, value_iteration};
 use crate::batch::GraphBatch;
-use crate::nn::init::conv2d as conv;
+use crate::nn::init::{conv2d as conv, conv2d_fan_in};
 
 /// VIN hyperparameters; the defaults are the paper's.
 #[derive(Config, Debug)]
@@ -53,13 +53,15 @@ pub struct Vin {
 }
 
 impl VinConfig {
-    /// Builds the planner (Kaiming-normal kernels, bias 0.01 on `h`; `r`, `q` and the policy
-    /// have no bias, as in the reference VIN).
+    /// Builds the planner (Kaiming-normal kernels except `q`, whose kernel is PyTorch's
+    /// default, uniform in ±1/√fan_in: applied K times, a Kaiming-normal one doubles the
+    /// values at every step; bias 0.01 on `h`; `r`, `q` and the policy have no bias, as in
+    /// the reference VIN).
     pub fn init(&self, device: &Device) -> Vin {
         Vin {
             h: conv(2, self.l_h, 3, true, device),
             r: conv(self.l_h, 1, 1, false, device),
-            q: conv(2, self.l_q, 3, false, device),
+            q: conv2d_fan_in(2, self.l_q, 3, false, device),
             policy: conv(self.l_q, 4, 1, false, device),
             k: self.k,
             grid_size: self.grid_size,
@@ -131,5 +133,37 @@ impl Vin {
     /// Sets the side of the grid the trained planner plans on.
     pub(crate) fn set_grid_size(&mut self, m: usize) {
         self.grid_size = m;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use e2plan_worlds::{GridWorldConfig, Sample, SplitSizes, generate};
+
+    #[test]
+    fn value_iteration_keeps_the_values_bounded_at_initialisation() {
+        // With a Kaiming-normal q kernel (gain √2) the values doubled at every one of the K
+        // steps: logits near 1e5 on 15×15 mazes at K = 20, an initial loss in the hundreds
+        // and a VIN that collapsed to uniform actions at the cpu budget.
+        let device = Device::flex();
+        let sizes = SplitSizes {
+            train: 4,
+            val: 0,
+            test: 0,
+        };
+        let data = generate::grid_world(&GridWorldConfig { size: 15 }, sizes, 0, &|_| {}).unwrap();
+        let samples: Vec<&Sample> = data.train.iter().collect();
+        let batch = GraphBatch::new(&samples, &device);
+        for seed in 0..4 {
+            device.seed(seed);
+            let out = VinConfig::new(15).init(&device).forward(&batch);
+            let q = out.q.abs().max().into_scalar::<f32>();
+            let logits = out.actions.abs().max().into_scalar::<f32>();
+            assert!(
+                q < 100.0 && logits < 100.0,
+                "seed {seed}: |q| ≤ {q}, |logits| ≤ {logits}"
+            );
+        }
     }
 }
