@@ -178,6 +178,17 @@ mod tests {
         (a - b).abs().max().into_scalar::<f32>()
     }
 
+    /// max |a − b| / max(max |b|, 1) between a parameter's gradients in two backward passes.
+    fn relative_gap<const D: usize>(
+        p: Tensor<D>,
+        a: &burn::tensor::Gradients,
+        b: &burn::tensor::Gradients,
+    ) -> f32 {
+        let (a, b) = (p.grad(a).unwrap(), p.grad(b).unwrap());
+        let scale = b.clone().abs().max().into_scalar::<f32>().max(1.0);
+        (a - b).abs().max().into_scalar::<f32>() / scale
+    }
+
     #[test]
     fn the_products_compute_the_convolutions() {
         let bytes: Vec<u8> = (0..6 * 32 * 32 * 3).map(|i| (i * 29 % 253) as u8).collect();
@@ -207,15 +218,10 @@ mod tests {
             ("conv2", &encoder.conv2),
             ("conv3", &encoder.conv3),
         ] {
-            let w = conv.weight.val();
-            let (a, b) = (w.grad(&g_ours).unwrap(), w.grad(&g_theirs).unwrap());
-            let scale = b.clone().abs().max().into_scalar::<f32>().max(1.0);
-            let gap = (a - b).abs().max().into_scalar::<f32>() / scale;
+            let gap = relative_gap(conv.weight.val(), &g_ours, &g_theirs);
             assert!(gap < 1e-4, "{name} kernel gradient: {gap} relative");
             let bias = conv.bias.as_ref().unwrap().val();
-            let (a, b) = (bias.grad(&g_ours).unwrap(), bias.grad(&g_theirs).unwrap());
-            let scale = b.clone().abs().max().into_scalar::<f32>().max(1.0);
-            let gap = (a - b).abs().max().into_scalar::<f32>() / scale;
+            let gap = relative_gap(bias, &g_ours, &g_theirs);
             assert!(gap < 1e-4, "{name} bias gradient: {gap} relative");
         }
     }
