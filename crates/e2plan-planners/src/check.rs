@@ -359,6 +359,8 @@ pub fn check_equivariance(
         }
         Mode::Eval => (Device::flex(), model.clone().valid()),
     };
+    // Evaluation mode checks the planner as evaluation runs it (dense weights assembled once).
+    let inference = (mode == Mode::Eval).then(|| model.for_inference());
     let positions: Vec<[f64; 2]> = samples
         .iter()
         .flat_map(|s| s.graph().positions().iter())
@@ -389,10 +391,10 @@ pub fn check_equivariance(
             batch.positions =
                 Tensor::from_data(TensorData::new(moved, [positions.len(), 2]), &device);
         }
-        let out = if options.reference {
-            model.forward_reference(&batch)
-        } else {
-            model.forward(&batch)
+        let out = match &inference {
+            _ if options.reference => model.forward_reference(&batch),
+            Some(inference) => inference.forward(&batch),
+            None => model.forward(&batch),
         };
         Outputs {
             reward: host(out.reward),

@@ -23,7 +23,7 @@ pub fn predict(
     batch_size: usize,
     device: &Device,
 ) -> Vec<ActionField> {
-    let model = model.valid();
+    let model = model.for_inference();
     let mut fields = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(batch_size.max(1)) {
         let refs: Vec<&Sample> = chunk.iter().collect();
@@ -89,7 +89,7 @@ pub fn plan(
     let inputs = config.prepare(samples, 0)?;
     let refs: Vec<&Sample> = inputs.iter().collect();
     let batch = GraphBatch::new(&refs, device);
-    let out = model.valid().forward(&batch);
+    let out = model.for_inference().forward(&batch);
     let cell_values = out
         .values
         .clone()

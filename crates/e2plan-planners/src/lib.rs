@@ -70,12 +70,14 @@ pub use inference::{
     MapReport, Plan, Walls, action_fields, choose_actions, map_scores, plan, predict, score,
     score_actions, score_with,
 };
+/// The products the planners' kernels compute, recorded for `e2plan bench`'s floor.
+pub use kernels::matmul::{Product, record_products};
 pub use nn::boxed::Boxed;
 pub use nn::{
     Affine, AffineLayer, BatchNormed, DenseMlp, EdgeMlp, EluMlp, EquivariantBias,
     EquivariantConv2d, EquivariantLinear, FieldBatchNorm, GatConv, GcnConv, GraphConv, GraphMapper,
-    GridMapper, IMAGE_SIDE, ImageEncoder, Lift, LiftMapper, MAPPER_HIDDEN, MessagePassing,
-    MessagePassingConfig, Mlp, PositionMode, SymMlp, VIEW_FEATURES, apply_affine,
+    GridMapper, IMAGE_SIDE, ImageEncoder, LayerWeights, Lift, LiftMapper, MAPPER_HIDDEN,
+    MessagePassing, MessagePassingConfig, Mlp, PositionMode, SymMlp, VIEW_FEATURES, apply_affine,
     calibration_batches, copy_batch_norm_statistics, max_over_copies, pixels,
     recalibrate_batch_norm, regular_fields, sym_message_passing,
 };
@@ -92,7 +94,9 @@ pub use planners::vin::{Vin, VinConfig};
 pub use planners::visual::{
     MapperKind, OccupancyMapper, VisualConfig, VisualPlanner, VisualTask, map_loss,
 };
-pub use planners::{MAX_GROUP_ORDER, Model, Planner, PlannerConfig, PolicyHead, check_group_order};
+pub use planners::{
+    Inference, MAX_GROUP_ORDER, Model, Planner, PlannerConfig, PolicyHead, check_group_order,
+};
 pub use train::checkpoint::{load_weights, save_weights};
 pub use train::preset::{ModelChoice, Preset, Variant};
 pub use train::run::{

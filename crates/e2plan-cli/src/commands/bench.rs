@@ -5,10 +5,9 @@
 use std::time::Instant;
 
 use clap::Args;
-use e2plan_planners::burn::module::Module;
 use e2plan_planners::{
-    Backend, GraphBatch, Model, ModelChoice, Planner, PlannerConfig, PolicyHead, PolicyKind,
-    Preset, StepTimes, Trainer, imitation_loss,
+    Backend, GraphBatch, Model, ModelChoice, PlannerConfig, PolicyHead, PolicyKind, Preset,
+    Product, StepTimes, Trainer, imitation_loss, record_products,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
@@ -89,6 +88,37 @@ fn median_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
             })
             .collect(),
     )
+}
+
+/// The floor of the work that recorded `products` ([`record_products`]): each distinct
+/// product timed alone (median of `reps` after a warm-up, on fixed operands allocated
+/// outside the timing, one shape at a time) times how often it ran, summed.
+fn floor_seconds(products: &[Product], reps: usize) -> f64 {
+    let mut distinct: Vec<(Product, usize)> = Vec::new();
+    for p in products {
+        match distinct.iter_mut().find(|(q, _)| q == p) {
+            Some((_, count)) => *count += 1,
+            None => distinct.push((*p, 1)),
+        }
+    }
+    distinct
+        .iter()
+        .map(|(p, count)| {
+            let (lhs, rhs) = p.operands();
+            let once = median_seconds(reps, || {
+                std::hint::black_box(p.run(&lhs, &rhs));
+            });
+            once * *count as f64
+        })
+        .sum()
+}
+
+/// The process's peak resident size (`VmHWM` of `/proc/self/status`), where there is one.
+fn peak_resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// The median of `values` (not empty).
@@ -312,17 +342,26 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let edges: usize = samples.iter().map(|s| s.graph().num_edges()).sum();
             let head = cfg.head();
             let mut parts = Vec::new();
+            let mut step_products = Vec::new();
             let step = (!large).then(|| {
                 let mut trainer = Trainer::new(planner.clone(), args.preset.optimizer(), head);
+                step_products = record_products(|| trainer.step_timed(&train_batch)).1;
                 median_seconds(args.reps, || parts.push(trainer.step_timed(&train_batch).1))
             });
-            let inference: Planner = planner.valid();
+            let inference = planner.for_inference();
             let one = GraphBatch::new(&refs[..1], &device);
+            let one_products = record_products(|| sync(inference.forward(&one).actions)).1;
             let infer_one = median_seconds(args.reps, || sync(inference.forward(&one).actions));
             let infer_batch = (!large).then(|| {
                 let batch = GraphBatch::new(&refs, &device);
                 median_seconds(args.reps, || sync(inference.forward(&batch).actions))
             });
+            // The floors: the products alone (none recorded off burn-flex, or for planners
+            // whose work is not in these products).
+            let floor = |products: &Vec<Product>| {
+                (!products.is_empty()).then(|| floor_seconds(products, args.reps))
+            };
+            let (step_floor, one_floor) = (floor(&step_products), floor(&one_products));
             let fmt = |s: Option<f64>| s.map_or("-".to_string(), |s| format!("{:.1} ms", 1e3 * s));
             if args.json {
                 say!(
@@ -331,7 +370,8 @@ pub fn run(args: &BenchArgs) -> CliResult {
                         "model": model, "nodes": nodes, "graphs": count, "params": params,
                         "edges": edges, "preset": args.preset, "threads": threads,
                         "train_step_s": step, "infer_one_graph_s": infer_one,
-                        "infer_batch_s": infer_batch,
+                        "infer_batch_s": infer_batch, "train_step_floor_s": step_floor,
+                        "infer_one_graph_floor_s": one_floor,
                     })
                 );
             } else {
@@ -349,6 +389,17 @@ pub fn run(args: &BenchArgs) -> CliResult {
                     fmt(Some(infer_one)),
                     fmt(infer_batch)
                 );
+                let ratio = |t: Option<f64>, floor: Option<f64>| match (t, floor) {
+                    (Some(t), Some(f)) => format!("{} ({:.2}× its floor)", fmt(Some(f)), t / f),
+                    _ => "-".to_string(),
+                };
+                if step_floor.is_some() || one_floor.is_some() {
+                    say!(
+                        "  products alone (the floor): train step {}, 1 graph {}",
+                        ratio(step, step_floor),
+                        ratio(Some(infer_one), one_floor)
+                    );
+                }
             }
             if args.breakdown && step.is_some() {
                 // The same timed steps (the warm-up left out), each part's median.
@@ -404,7 +455,24 @@ pub fn run(args: &BenchArgs) -> CliResult {
             }
         }
     }
+    report_peak(args.json);
     Ok(())
+}
+
+/// Prints the process's peak resident size: the whole run's (freed pages stay resident until
+/// the kernel needs them, so one model and size per run gives that model's own peak).
+fn report_peak(json: bool) {
+    let Some(bytes) = peak_resident_bytes() else {
+        return;
+    };
+    if json {
+        say!("{}", serde_json::json!({ "peak_resident_bytes": bytes }));
+    } else {
+        say!(
+            "peak resident size of this run: {:.2} GB (one model and size per run gives that model's own)",
+            bytes as f64 / 1e9
+        );
+    }
 }
 
 /// Four views of 32×32 pixels for every free node of `sample`, bytes from a fixed hash.
@@ -519,5 +587,6 @@ fn visual_steps(args: &BenchArgs, threads: usize) -> CliResult {
             }
         }
     }
+    report_peak(args.json);
     Ok(())
 }

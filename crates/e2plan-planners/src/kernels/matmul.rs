@@ -28,6 +28,62 @@ use burn::tensor::Tensor;
 
 use super::dispatch::{AdTensor, contiguous, dispatch2, flex_tensor, record, values};
 
+std::thread_local! {
+    /// The products of [`product`] run on this thread while [`record_products`] listens.
+    static RECORDED: std::cell::RefCell<Option<Vec<Product>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// One matrix product as [`product`] ran it: `[m, k] · [k, n]`, each operand read as stored
+/// or transposed (the backward's products read one operand transposed).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Product {
+    /// `[m, k, n]`.
+    pub dims: [usize; 3],
+    /// Whether the left operand is read transposed from its stored transpose.
+    pub lhs_transposed: bool,
+    /// Whether the right operand is read transposed from its stored transpose.
+    pub rhs_transposed: bool,
+}
+
+impl Product {
+    /// Its multiply-adds, `m · k · n`.
+    pub fn multiply_adds(&self) -> u64 {
+        self.dims.iter().map(|&d| d as u64).product()
+    }
+
+    /// Operands of its shape, `(lhs, rhs)`, filled with fixed values (they do not change
+    /// the time of a product).
+    pub fn operands(&self) -> (Vec<f32>, Vec<f32>) {
+        let [m, k, n] = self.dims;
+        (vec![0.5; m * k], vec![0.25; k * n])
+    }
+
+    /// Runs the product once, as the planner ran it, on operands from
+    /// [`Product::operands`]; returns the output's first value, so the work cannot be
+    /// optimised away.
+    ///
+    /// # Panics
+    /// If the operands do not have the product's sizes.
+    pub fn run(&self, lhs: &[f32], rhs: &[f32]) -> f32 {
+        let read = |t: bool| if t { Read::Transposed } else { Read::Plain };
+        let lhs_read = read(self.lhs_transposed);
+        let out = product(self.dims, lhs, lhs_read, rhs, read(self.rhs_transposed));
+        out.first().copied().unwrap_or(0.0)
+    }
+}
+
+/// Runs `f` and returns, with its result, every product this module's kernel computed on
+/// this thread meanwhile — forward and backward (burn's autodiff runs the backward on the
+/// calling thread): the irreducible products of a planner's step, which `e2plan bench`
+/// times alone as the step's floor.
+pub fn record_products<R>(f: impl FnOnce() -> R) -> (R, Vec<Product>) {
+    let outer = RECORDED.with(|r| r.borrow_mut().replace(Vec::new()));
+    let result = f();
+    let products = RECORDED.with(|r| std::mem::replace(&mut *r.borrow_mut(), outer));
+    (result, products.unwrap_or_default())
+}
+
 /// `x · w` for `x: [m, k]`, `w: [k, n]`.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
     let [m, k] = x.dims();
@@ -62,6 +118,15 @@ fn product(
 ) -> Vec<f32> {
     assert_eq!(lhs.len(), m * k, "left operand");
     assert_eq!(rhs.len(), k * n, "right operand");
+    RECORDED.with(|r| {
+        if let Some(list) = r.borrow_mut().as_mut() {
+            list.push(Product {
+                dims: [m, k, n],
+                lhs_transposed: matches!(lhs_read, Read::Transposed),
+                rhs_transposed: matches!(rhs_read, Read::Transposed),
+            });
+        }
+    });
     // (row stride, column stride) of the operand as the product reads it.
     let (lhs_rs, lhs_cs) = match lhs_read {
         Read::Plain => (k, 1),
@@ -261,5 +326,38 @@ mod tests {
             product([2, 0, 3], &[], Read::Plain, &[], Read::Plain),
             vec![0.0; 6]
         );
+    }
+
+    /// A forward and backward on autodiff record the three products as they ran: the
+    /// forward, `dx = dy · wᵀ` and `dw = xᵀ · dy`; without a gradient for `x`, two.
+    #[test]
+    fn records_the_products_of_forward_and_backward() {
+        let ad = Device::flex().autodiff();
+        let (m, k, n) = (7, 5, 3);
+        let w = Tensor::<2>::ones([k, n], &ad).require_grad();
+        let plain = |transposed: [bool; 2], dims| Product {
+            dims,
+            lhs_transposed: transposed[0],
+            rhs_transposed: transposed[1],
+        };
+        let forward = plain([false, false], [m, k, n]);
+        let dx = plain([false, true], [m, n, k]);
+        let dw = plain([true, false], [k, m, n]);
+        for (x_grad, expected) in [(true, vec![forward, dx, dw]), (false, vec![forward, dw])] {
+            let x = Tensor::<2>::ones([m, k], &ad);
+            let x = if x_grad { x.require_grad() } else { x };
+            let (_, products) = record_products(|| matmul(x, w.clone()).sum().backward());
+            assert_eq!(products, expected, "x requires a gradient: {x_grad}");
+        }
+        // Nothing is recorded outside, and a nested recording leaves the outer one whole.
+        let (_, outer) = record_products(|| {
+            let _ = matmul(Tensor::ones([2, 2], &ad), Tensor::ones([2, 2], &ad));
+            let (_, inner) = record_products(|| matmul(Tensor::ones([1, k], &ad), w.clone()));
+            assert_eq!(inner.len(), 1);
+        });
+        assert_eq!(outer, vec![plain([false, false], [2, 2, 2])]);
+        assert_eq!(forward.multiply_adds(), 105);
+        let (lhs, rhs) = dw.operands();
+        assert_eq!(dw.run(&lhs, &rhs), 0.5 * 0.25 * m as f32);
     }
 }

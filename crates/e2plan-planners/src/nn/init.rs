@@ -31,48 +31,36 @@ pub(crate) fn bias(d: usize, device: &Device) -> Param<Tensor<1>> {
     Param::from_tensor(Tensor::full([d], BIAS_INIT, device))
 }
 
-/// A `kernel × kernel` convolution `c_in → c_out` with zero "same" padding: Kaiming-normal
-/// kernel (gain √2), and a bias of 0.01 when it has one.
+/// The convolutions' kernel: Kaiming-normal, gain √2.
+pub(crate) const KAIMING_NORMAL: Initializer = Initializer::KaimingNormal {
+    gain: std::f64::consts::SQRT_2,
+    fan_out_only: false,
+};
+
+/// PyTorch's default convolution kernel: uniform in `±1/√fan_in` (Kaiming uniform, gain
+/// 1/√3), a standard deviation √6 times smaller than [`KAIMING_NORMAL`]. For a kernel applied
+/// K times in value iteration, where a Kaiming-normal one doubles the values at every step.
+pub(crate) const PYTORCH_DEFAULT: Initializer = Initializer::KaimingUniform {
+    gain: 0.577_350_269_189_625_8, // 1/√3
+    fan_out_only: false,
+};
+
+/// A `kernel × kernel` convolution `c_in → c_out` with zero "same" padding, its kernel drawn
+/// by `kernel_init` (fan-in `c_in · kernel²`), and a bias of 0.01 when it has one.
 pub(crate) fn conv2d(
     c_in: usize,
     c_out: usize,
     kernel: usize,
     bias: bool,
+    kernel_init: Initializer,
     device: &Device,
 ) -> Conv2d {
     let pad = kernel / 2;
     let mut conv = Conv2dConfig::new([c_in, c_out], [kernel, kernel])
         .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
         .with_bias(bias)
-        .with_initializer(Initializer::KaimingNormal {
-            gain: std::f64::consts::SQRT_2,
-            fan_out_only: false,
-        })
+        .with_initializer(kernel_init)
         .init(device);
     conv.bias = conv.bias.map(|_| self::bias(c_out, device));
-    conv
-}
-
-/// As [`conv2d`], with PyTorch's default kernel instead: uniform in `±1/√fan_in` (Kaiming
-/// uniform, gain 1/√3), a standard deviation √6 times smaller. For a kernel applied K times
-/// in value iteration, where a Kaiming-normal kernel doubles the values at every step.
-pub(crate) fn conv2d_fan_in(
-    c_in: usize,
-    c_out: usize,
-    kernel: usize,
-    bias: bool,
-    device: &Device,
-) -> Conv2d {
-    let mut conv = conv2d(c_in, c_out, kernel, bias, device);
-    conv.weight = Initializer::KaimingUniform {
-        gain: 1.0 / 3f64.sqrt(),
-        fan_out_only: false,
-    }
-    .init_with(
-        [c_out, c_in, kernel, kernel],
-        Some(c_in * kernel * kernel),
-        None,
-        device,
-    );
     conv
 }

@@ -18,7 +18,7 @@ use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use super::equivariant::{EquivariantLinear, Lift};
-use super::init::{conv2d, linear};
+use super::init::{KAIMING_NORMAL, conv2d, linear};
 use super::vision::{VIEW_FEATURES, batch_norm};
 
 /// Hidden width of the mappers (the paper's 32).
@@ -137,9 +137,16 @@ impl GridMapper {
     /// A mapper for `views` cameras.
     pub fn new(views: usize, device: &Device) -> Self {
         Self {
-            hidden: conv2d(views * VIEW_FEATURES, MAPPER_HIDDEN, 3, true, device),
+            hidden: conv2d(
+                views * VIEW_FEATURES,
+                MAPPER_HIDDEN,
+                3,
+                true,
+                KAIMING_NORMAL,
+                device,
+            ),
             norm: batch_norm(MAPPER_HIDDEN, device),
-            out: conv2d(MAPPER_HIDDEN, 1, 3, true, device),
+            out: conv2d(MAPPER_HIDDEN, 1, 3, true, KAIMING_NORMAL, device),
         }
     }
 

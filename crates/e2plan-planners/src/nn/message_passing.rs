@@ -102,6 +102,14 @@ impl AffineLayer for Linear {
     }
 }
 
+/// The first and last affine layers of a [`MessagePassing`] layer's ψ and φ, as
+/// [`MessagePassing::forward_with`] reads them.
+#[derive(Clone, Debug)]
+pub struct LayerWeights {
+    psi: (Affine, Affine),
+    phi: (Affine, Affine),
+}
+
 /// `x W + b`.
 pub fn apply_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
     add_bias(x.matmul(w.clone()), b)
@@ -309,6 +317,15 @@ impl<M: EdgeMlp> MessagePassing<M> {
         }
     }
 
+    /// The affine layers the fast form reads, assembled from their parameters (for the
+    /// equivariant MLPs, from basis coefficients).
+    pub fn weights(&self) -> LayerWeights {
+        LayerWeights {
+            psi: (self.psi.first(), self.psi.last()),
+            phi: (self.phi.first(), self.phi.last()),
+        }
+    }
+
     /// The fast exact form, as the layer's `step`-th application in a forward pass (which
     /// running statistics its batch norms use and update; 0 for a layer applied once).
     ///
@@ -316,7 +333,23 @@ impl<M: EdgeMlp> MessagePassing<M> {
     /// - features: `[num_nodes, d_input]`
     /// - returns: `[num_nodes, d_output]`
     pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>, step: usize) -> Tensor<2> {
-        let (w, b1) = self.psi.first(); // rows: positions, f_i, f_j
+        self.forward_with(batch, features, step, &self.weights())
+    }
+
+    /// [`MessagePassing::forward`] with the weights assembled beforehand by
+    /// [`MessagePassing::weights`]: a layer applied K times in a forward pass assembles them
+    /// once, and the gradient reaches their parameters through one assembly.
+    ///
+    /// # Shapes
+    /// As [`MessagePassing::forward`].
+    pub fn forward_with(
+        &self,
+        batch: &GraphBatch,
+        features: Tensor<2>,
+        step: usize,
+        weights: &LayerWeights,
+    ) -> Tensor<2> {
+        let (w, b1) = weights.psi.0.clone(); // rows: positions, f_i, f_j
         let d = self.d_input;
         let pos = w.dims()[0] - 2 * d;
         // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
@@ -334,7 +367,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             u = u + b.unsqueeze_dim(0);
         }
         let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
-        let (w_last, b_last) = self.psi.last();
+        let (w_last, b_last) = weights.psi.1.clone();
         let messages = match self.aggregation {
             Aggregation::Max => {
                 let h = self.psi.middle_edges(batch, u, v, step); // [E, hidden]
@@ -353,14 +386,14 @@ impl<M: EdgeMlp> MessagePassing<M> {
             }
         };
         // φ's first layer on [f_i, m_i] without the concatenation.
-        let (v, b1) = self.phi.first();
+        let (v, b1) = weights.phi.0.clone();
         let rows = v.dims()[0];
         let pre = rows_matmul(features, &v, 0..d) + rows_matmul(messages, &v, d..rows);
         let pre = match b1 {
             Some(b) => pre + b.unsqueeze_dim(0),
             None => pre,
         };
-        fast_affine(self.phi.middle(pre, step), &self.phi.last())
+        fast_affine(self.phi.middle(pre, step), &weights.phi.1)
     }
 
     /// The plain per-edge form: the oracle for [`MessagePassing::forward`].

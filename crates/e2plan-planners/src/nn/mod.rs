@@ -23,7 +23,7 @@ pub use equivariant::{
 pub use graph_conv::{GatConv, GcnConv, GraphConv};
 pub use mappers::{GraphMapper, GridMapper, LiftMapper, MAPPER_HIDDEN};
 pub use message_passing::{
-    Affine, AffineLayer, EdgeMlp, MessagePassing, MessagePassingConfig, Mlp, PositionMode,
-    apply_affine,
+    Affine, AffineLayer, EdgeMlp, LayerWeights, MessagePassing, MessagePassingConfig, Mlp,
+    PositionMode, apply_affine,
 };
 pub use vision::{IMAGE_SIDE, ImageEncoder, VIEW_FEATURES, pixels};

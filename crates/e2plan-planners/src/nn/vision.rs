@@ -9,11 +9,11 @@
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{BatchNorm, BatchNormConfig, Initializer, PaddingConfig2d};
+use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::nn::init::bias;
+use crate::nn::init::{KAIMING_NORMAL, bias};
 
 /// Features per view.
 pub const VIEW_FEATURES: usize = 256;
@@ -43,10 +43,7 @@ fn conv(
     let mut conv = Conv2dConfig::new([c_in, c_out], [kernel, kernel])
         .with_stride([stride, stride])
         .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
-        .with_initializer(Initializer::KaimingNormal {
-            gain: std::f64::consts::SQRT_2,
-            fan_out_only: false,
-        })
+        .with_initializer(KAIMING_NORMAL)
         .init(device);
     conv.bias = conv.bias.map(|_| bias(c_out, device));
     conv

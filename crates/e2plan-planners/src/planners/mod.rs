@@ -27,7 +27,7 @@ use crate::nn::{BatchNormed, FieldBatchNorm, PositionMode};
 use crate::{Error, Result};
 use gnn_vin::{GnnKind, GnnVin, GnnVinConfig};
 use mp_vin::{MpVin, MpVinConfig};
-use sym_mp_vin::{PolicyKind, SymMpVin, SymMpVinConfig};
+use sym_mp_vin::{DenseSymMpVin, PolicyKind, SymMpVin, SymMpVinConfig};
 use sym_vin::{SymVin, SymVinConfig};
 use value_iteration::PlannerOutput;
 use vin::{Vin, VinConfig};
@@ -189,6 +189,29 @@ pub enum Planner {
     SymVin(SymVin),
     /// A planner behind an image encoder and a mapper.
     Visual(VisualPlanner),
+}
+
+/// A planner ready for evaluation ([`Planner::for_inference`]).
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug)]
+pub enum Inference {
+    /// Sym-MP-VIN with its weights exported to dense ones.
+    Dense(DenseSymMpVin),
+    /// Any other planner, in evaluation mode.
+    Planner(Planner),
+}
+
+impl Inference {
+    /// Plans on a batch, as [`Planner::forward`] in evaluation mode.
+    ///
+    /// # Shapes
+    /// As [`Planner::forward`].
+    pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
+        match self {
+            Self::Dense(m) => m.forward(batch),
+            Self::Planner(m) => m.forward(batch),
+        }
+    }
 }
 
 impl PlannerConfig {
@@ -618,6 +641,19 @@ impl Planner {
         }
     }
 
+    /// The planner as evaluation runs it: [`AutodiffModule::valid`] (no autodiff, running
+    /// batch-norm statistics), with Sym-MP-VIN's equivariant weights assembled once into
+    /// dense ones ([`SymMpVin::export`]) — the same function, without the assembly on every
+    /// forward call. Built once per evaluation, so it cannot outlive a parameter change.
+    ///
+    /// [`AutodiffModule::valid`]: burn::module::AutodiffModule::valid
+    pub fn for_inference(&self) -> Inference {
+        match self.valid() {
+            Self::SymMpVin(m) => Inference::Dense(m.export()),
+            other => Inference::Planner(other),
+        }
+    }
+
     /// Plans, and for a visual planner also returns the occupancy logits `[num_nodes]` its
     /// mapper predicted from the views.
     pub fn forward_mapped(&self, batch: &GraphBatch) -> (PlannerOutput, Option<Tensor<1>>) {
@@ -703,4 +739,43 @@ pub(crate) fn learned_parameters<M: Module>(module: &M) -> usize {
     };
     module.visit(&mut count);
     count.total
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use burn::module::{Module, ModuleVisitor, Param};
+    use burn::tensor::{Gradients, Tensor};
+
+    use super::value_iteration::PlannerOutput;
+
+    /// Every float parameter's gradient, in visiting order.
+    struct Collect<'a>(&'a Gradients, Vec<Vec<f32>>);
+
+    impl ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = param.val().grad(self.0) {
+                self.1.push(g.into_data().try_to_vec::<f32>().unwrap());
+            }
+        }
+    }
+
+    /// The actions of `out`, and the gradient of every parameter of `module` for the loss
+    /// `Σ actions² + Σ q`.
+    pub(crate) fn parameter_gradients<M: Module>(
+        module: &M,
+        out: PlannerOutput,
+    ) -> (Vec<f32>, Vec<Vec<f32>>) {
+        let actions = out.actions.clone().into_data().try_to_vec::<f32>().unwrap();
+        let grads = (out.actions.powf_scalar(2.0).sum() + out.q.sum()).backward();
+        let mut collect = Collect(&grads, Vec::new());
+        module.visit(&mut collect);
+        (actions, collect.1)
+    }
+
+    /// max |a − b| / max(max |b|, 1).
+    pub(crate) fn relative_gap(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(1f32, |m, x| m.max(x.abs()));
+        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+    }
 }

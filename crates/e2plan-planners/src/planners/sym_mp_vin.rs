@@ -302,13 +302,18 @@ fn plan_pooled<M: EdgeMlp>(
     batch: &GraphBatch,
     reference: bool,
 ) -> PlannerOutput {
+    // Qw's weights assembled once for its K applications (the reference assembles per call).
+    let q_weights = (!reference).then(|| q.weights());
     value_iteration_pooled(
         k,
         batch.features.clone(),
         |stage, step, x| match stage {
             Stage::Embed => apply(embed, batch, x, step, reference),
             Stage::Reward => apply(reward, batch, x, step, reference),
-            Stage::Q => apply(q, batch, x, step, reference),
+            Stage::Q => match &q_weights {
+                Some(w) => q.forward_with(batch, x, step, w),
+                None => q.forward_reference(batch, x, step),
+            },
             Stage::Policy => policy.apply(batch, x, step, reference),
         },
         |values| max_over_copies(values, order),
@@ -341,5 +346,73 @@ impl SymMpVin {
     /// Sets the value-iteration steps K of the trained planner.
     pub(crate) fn set_k(&mut self, k: usize) {
         self.k = k;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planners::tests::{parameter_gradients, relative_gap};
+    use e2plan_worlds::{GraphWorldConfig, Sample, SplitSizes, generate};
+
+    /// The planner as it ran before its Qw weights were assembled once per pass: every
+    /// application of every layer assembles its own.
+    fn per_call(p: &SymMpVin, batch: &GraphBatch) -> PlannerOutput {
+        value_iteration_pooled(
+            p.k,
+            batch.features.clone(),
+            |stage, step, x| match stage {
+                Stage::Policy => p.policy.apply(batch, x, step, false),
+                _ => stage
+                    .pick(&p.embed, &p.reward, &p.q, &p.q)
+                    .forward(batch, x, step),
+            },
+            |values| max_over_copies(values, p.group_order),
+        )
+    }
+
+    #[test]
+    fn assembling_qw_once_per_pass_keeps_the_outputs_and_every_gradient() {
+        let device = Device::flex().autodiff();
+        let cfg = GraphWorldConfig {
+            nodes: 20,
+            k: 6,
+            extent: 8.0,
+            ..Default::default()
+        };
+        let sizes = SplitSizes {
+            train: 2,
+            val: 0,
+            test: 0,
+        };
+        let data = generate::graph_world(&cfg, sizes, 3, &|_| {}).unwrap();
+        let samples: Vec<&Sample> = data.train.iter().collect();
+        let batch = GraphBatch::new(&samples, &device);
+        device.seed(5);
+        let planner = SymMpVinConfig::new(
+            Group::dihedral(4).unwrap(),
+            PositionMode::Relative,
+            PolicyHead::Continuous,
+        )
+        .with_l_h(12)
+        .with_l_q(8)
+        .with_mp_h(16)
+        .with_mp_q(16)
+        .with_k(4)
+        .init(&device)
+        .unwrap();
+        let (once, grads_once) = parameter_gradients(&planner, planner.forward(&batch));
+        let (each, grads_each) = parameter_gradients(&planner, per_call(&planner, &batch));
+        let gap = relative_gap(&once, &each);
+        assert!(gap < 1e-5, "outputs: {gap}");
+        assert_eq!(grads_once.len(), grads_each.len());
+        assert!(grads_once.len() > 10, "{} gradients", grads_once.len());
+        for (i, (a, b)) in grads_once.iter().zip(&grads_each).enumerate() {
+            assert!(
+                relative_gap(a, b) < 1e-4,
+                "parameter {i}: {}",
+                relative_gap(a, b)
+            );
+        }
     }
 }

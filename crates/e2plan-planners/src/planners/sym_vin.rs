@@ -23,7 +23,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
-use super::value_iteration::{PlannerOutput, value_iteration_pooled};
+use super::value_iteration::{PlannerOutput, Stage, value_iteration_pooled};
 use super::vin::{grid_maps, per_node};
 use crate::batch::GraphBatch;
 use crate::nn::{EquivariantConv2d, regular_fields};
@@ -74,7 +74,9 @@ impl SymVinConfig {
         Ok(())
     }
 
-    /// Builds the planner (fan-in normalised kernels, a bias on `h` only, as VIN).
+    /// Builds the planner (fan-in normalised kernels, a bias on `h` only, as VIN). Unlike
+    /// VIN's, `q` keeps the fan-in scale of the other layers, as escnn's generalised He
+    /// initialisation of the authors' SymVIN; `docs/planners.md` says why.
     ///
     /// # Errors
     /// [`SymmetryError::InvalidRepresentation`] for a group whose rotation order is not 4 or 8.
@@ -117,13 +119,16 @@ impl SymVin {
     pub fn forward(&self, batch: &GraphBatch) -> PlannerOutput {
         let maps = grid_maps(batch, self.grid_size);
         let order = self.group_order;
+        // Assembled once for the K applications of `q`.
+        let q_kernel = self.q.kernel();
         let out = value_iteration_pooled(
             self.k,
             maps,
-            |stage, _, x| {
-                stage
+            |stage, _, x| match stage {
+                Stage::Q => self.q.forward_with(x, q_kernel.clone()),
+                _ => stage
                     .pick(&self.h, &self.r, &self.q, &self.policy)
-                    .forward(x)
+                    .forward(x),
             },
             |q: Tensor<4>| {
                 let [b, c, m, n] = q.dims();
@@ -144,5 +149,60 @@ impl SymVin {
     /// Sets the side of the grid the trained planner plans on.
     pub(crate) fn set_grid_size(&mut self, m: usize) {
         self.grid_size = m;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planners::tests::{parameter_gradients, relative_gap};
+    use e2plan_worlds::{GridWorldConfig, Sample, SplitSizes, generate};
+
+    #[test]
+    fn assembling_q_once_per_pass_keeps_the_outputs_and_every_gradient() {
+        let device = Device::flex().autodiff();
+        let sizes = SplitSizes {
+            train: 2,
+            val: 0,
+            test: 0,
+        };
+        let data = generate::grid_world(&GridWorldConfig { size: 11 }, sizes, 1, &|_| {}).unwrap();
+        let samples: Vec<&Sample> = data.train.iter().collect();
+        let batch = GraphBatch::new(&samples, &device);
+        device.seed(2);
+        let planner = SymVinConfig::new(Group::dihedral(4).unwrap(), 11)
+            .with_l_h(6)
+            .with_l_q(8)
+            .with_k(4)
+            .init(&device)
+            .unwrap();
+        // Every application assembling its own kernel, as before.
+        let per_call = value_iteration_pooled(
+            planner.k,
+            grid_maps(&batch, 11),
+            |stage, _, x| {
+                stage
+                    .pick(&planner.h, &planner.r, &planner.q, &planner.policy)
+                    .forward(x)
+            },
+            |q: Tensor<4>| {
+                let [b, c, m, n] = q.dims();
+                q.reshape([b, c / 8, 8, m, n])
+                    .max_dim(1)
+                    .reshape([b, 8, m, n])
+            },
+        );
+        let (once, grads_once) = parameter_gradients(&planner, planner.forward(&batch));
+        let (each, grads_each) = parameter_gradients(&planner, per_node(per_call));
+        assert!(relative_gap(&once, &each) < 1e-5);
+        assert_eq!(grads_once.len(), grads_each.len());
+        assert!(grads_once.len() >= 4, "{} gradients", grads_once.len());
+        for (i, (a, b)) in grads_once.iter().zip(&grads_each).enumerate() {
+            assert!(
+                relative_gap(a, b) < 1e-4,
+                "parameter {i}: {}",
+                relative_gap(a, b)
+            );
+        }
     }
 }

@@ -19,7 +19,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::value_iteration::{PlannerOutput, Stage, value_iteration};
 use crate::batch::GraphBatch;
-use crate::nn::init::{conv2d as conv, conv2d_fan_in};
+use crate::nn::init::{KAIMING_NORMAL, PYTORCH_DEFAULT, conv2d};
 
 /// VIN hyperparameters; the defaults are the paper's.
 #[derive(Config, Debug)]
@@ -59,10 +59,10 @@ impl VinConfig {
     /// the reference VIN).
     pub fn init(&self, device: &Device) -> Vin {
         Vin {
-            h: conv(2, self.l_h, 3, true, device),
-            r: conv(self.l_h, 1, 1, false, device),
-            q: conv2d_fan_in(2, self.l_q, 3, false, device),
-            policy: conv(self.l_q, 4, 1, false, device),
+            h: conv2d(2, self.l_h, 3, true, KAIMING_NORMAL, device),
+            r: conv2d(self.l_h, 1, 1, false, KAIMING_NORMAL, device),
+            q: conv2d(2, self.l_q, 3, false, PYTORCH_DEFAULT, device),
+            policy: conv2d(self.l_q, 4, 1, false, KAIMING_NORMAL, device),
             k: self.k,
             grid_size: self.grid_size,
         }

@@ -133,11 +133,21 @@ impl EquivariantConv2d {
     /// - x: `[batch, in_type.dim(), m, m]`
     /// - returns: `[batch, out_type.dim(), m, m]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward_with(x, self.kernel())
+    }
+
+    /// [`EquivariantConv2d::forward`] with a kernel assembled beforehand by
+    /// [`EquivariantConv2d::kernel`]: a layer applied K times assembles it once, and its
+    /// coefficients' gradient flows through the assembly once.
+    ///
+    /// # Shapes
+    /// As [`EquivariantConv2d::forward`]; kernel: `[c_out, c_in, size, size]`.
+    pub fn forward_with(&self, x: Tensor<4>, kernel: Tensor<4>) -> Tensor<4> {
         let device = x.device();
         let pad = self.layout.size / 2;
         burn::tensor::module::conv2d(
             x,
-            self.kernel(),
+            kernel,
             self.bias.as_ref().map(|b| b.value(&device)),
             burn::tensor::ops::ConvOptions::new([1, 1], [pad, pad], [1, 1], 1),
         )
