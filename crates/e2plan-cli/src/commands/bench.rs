@@ -330,9 +330,18 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let edges_total: u64 = samples.iter().map(|s| s.graph().num_edges() as u64).sum();
             let nodes_total: u64 = samples.iter().map(|s| s.graph().num_nodes() as u64).sum();
             ensure_fits(
-                cfg.step_bytes(count as u64, nodes_total, edges_total),
+                if large {
+                    cfg.inference_bytes(1, nodes_total, edges_total)
+                } else {
+                    cfg.step_bytes(count as u64, nodes_total, edges_total)
+                },
                 format!(
-                    "a {model} step on {count} graph(s) of {nodes} nodes at the {} preset",
+                    "{} {model} on {count} graph(s) of {nodes} nodes at the {} preset",
+                    if large {
+                        "inference of"
+                    } else {
+                        "a training step of"
+                    },
                     args.preset
                 ),
             )?;

@@ -7,7 +7,7 @@ use e2plan_planners::{Backend, Run, plan};
 use e2plan_worlds::metric::{Budget, evaluate};
 use e2plan_worlds::{ActionField, GraphJson};
 
-use crate::files::check_out;
+use crate::files::{check_out, ensure_fits};
 use crate::plot::draw_plan_to;
 use crate::{CliError, CliResult};
 
@@ -38,6 +38,12 @@ pub fn run(args: &PlanArgs) -> CliResult {
     let sample = json
         .to_sample()
         .map_err(|e| CliError(format!("{}: {e}", args.graph.display())))?;
+    let graph = sample.graph();
+    let (nodes, edges) = (graph.num_nodes() as u64, graph.num_edges() as u64);
+    ensure_fits(
+        run.config.planner.inference_bytes(1, nodes, edges),
+        format!("planning on {} ({nodes} nodes)", args.graph.display()),
+    )?;
     let device = args.device.device()?;
     let model = run.best_model(&device)?;
     let answer = plan(&run.config.planner, &model, &sample, &device)

@@ -22,7 +22,7 @@ use e2plan_worlds::seed::{Purpose, stream};
 use e2plan_worlds::{ActionField, Sample};
 use serde::{Deserialize, Serialize};
 
-use crate::batch::GraphBatch;
+use crate::batch::{Aggregation, GraphBatch};
 use crate::nn::{BatchNormed, FieldBatchNorm, PositionMode};
 use crate::{Error, Result};
 use gnn_vin::{GnnKind, GnnVin, GnnVinConfig};
@@ -191,6 +191,16 @@ pub enum Planner {
     Visual(VisualPlanner),
 }
 
+/// Sym-MP-VIN's channels: its message-passing hidden width and its widest node feature.
+fn sym_widths(c: &SymMpVinConfig) -> (u64, u64) {
+    let g = c.group.order() as u64;
+    let fields = |w: usize| crate::nn::regular_fields(w, c.group) as u64;
+    (
+        fields(c.mp_h.max(c.mp_q)).saturating_mul(g),
+        fields(c.l_h.max(c.l_q)).saturating_mul(g),
+    )
+}
+
 /// A planner ready for evaluation ([`Planner::for_inference`]).
 #[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
@@ -300,12 +310,9 @@ impl PlannerConfig {
                     .saturating_add(weights)
             }
             Self::SymMpVin(c) => {
-                let g = c.group.order() as u64;
-                let fields = |w: usize| crate::nn::regular_fields(w, c.group) as u64;
-                let hidden = fields(c.mp_h.max(c.mp_q)).saturating_mul(g);
-                // Every equivariant weight is assembled densely on each call.
+                let (hidden, width) = sym_widths(c);
+                // Every equivariant weight is assembled densely once per pass.
                 let weights = f32s(hidden.saturating_mul(hidden).saturating_mul(16));
-                let width = fields(c.l_h.max(c.l_q)).saturating_mul(g);
                 message_passing(c.k.saturating_add(3), hidden, width).saturating_add(weights)
             }
             Self::GnnVin(c) => {
@@ -341,6 +348,36 @@ impl PlannerConfig {
                 c.planner
                     .step_bytes(graphs, nodes, edges)
                     .saturating_add(f32s(views.saturating_mul(per_view)))
+            }
+        }
+    }
+
+    /// About how many bytes one forward pass in evaluation mode takes on `graphs` graphs with
+    /// `nodes` nodes and `edges` message edges in all: nothing is kept for a backward, so
+    /// about two layer applications' activations of [`PlannerConfig::step_bytes`] are alive
+    /// at once (for Sym-MP-VIN with sum or mean aggregation only per-node ones: its fused
+    /// kernel never forms per-edge rows; a visual planner's encoder holds its views once,
+    /// without gradients). An estimate, for refusing a graph too large to plan on before it
+    /// is tried (measured on one 100 000-node graph: `docs/performance.md`).
+    pub fn inference_bytes(&self, graphs: u64, nodes: u64, edges: u64) -> u64 {
+        match self {
+            // ψ's hidden rows are summed into the nodes by the fused kernel: no per-edge
+            // tensor of the hidden width, only per-node ones, and the dense weights.
+            Self::SymMpVin(c) if c.aggregation != Aggregation::Max => {
+                let (hidden, width) = sym_widths(c);
+                let per_node = nodes.saturating_mul(hidden.max(width)).saturating_mul(16);
+                let weights = hidden.saturating_mul(hidden).saturating_mul(16);
+                per_node.saturating_add(weights).saturating_mul(4)
+            }
+            Self::Visual(v) => {
+                let planner = v.planner.inference_bytes(graphs, nodes, edges);
+                let step = self.step_bytes(graphs, nodes, edges);
+                let views = step.saturating_sub(v.planner.step_bytes(graphs, nodes, edges)) / 2;
+                planner.saturating_add(views)
+            }
+            other => {
+                let applications = other.k().saturating_add(3) as u64;
+                other.step_bytes(graphs, nodes, edges) / applications * 2
             }
         }
     }
@@ -770,6 +807,27 @@ pub(crate) mod tests {
         let mut collect = Collect(&grads, Vec::new());
         module.visit(&mut collect);
         (actions, collect.1)
+    }
+
+    /// A forward pass in evaluation holds about two of a step's K + 3 layer applications: far
+    /// less than a training step, and linear in the edges.
+    #[test]
+    fn inference_needs_a_fraction_of_a_step_and_grows_with_the_edges() {
+        use crate::{Model, ModelChoice, PolicyHead, Preset};
+        for model in [Model::MpVin, Model::SymMpVin, Model::GcnVin] {
+            let mut choice = ModelChoice::new(model, PolicyHead::Continuous);
+            if model == Model::SymMpVin {
+                choice.group = Some(e2plan_symmetry::Group::dihedral(8).unwrap());
+            }
+            let config = Preset::Paper.planner(&choice).unwrap();
+            let (nodes, edges) = (100_000, 1_238_382);
+            let step = config.step_bytes(1, nodes, edges);
+            let once = config.inference_bytes(1, nodes, edges);
+            assert!(once * 10 < step, "{model:?}: {once} of {step}");
+            let twice = config.inference_bytes(1, 2 * nodes, 2 * edges);
+            let ratio = twice as f64 / once as f64;
+            assert!((1.9..2.1).contains(&ratio), "{model:?}: ×{ratio}");
+        }
     }
 
     /// max |a − b| / max(max |b|, 1).
