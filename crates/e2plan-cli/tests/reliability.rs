@@ -252,10 +252,9 @@ fn a_run_resumes_only_on_its_own_data() {
     );
 }
 
-/// A checkpoint whose bytes changed after the run committed it is refused, not planned with;
-/// so is a checkpoint of a run without checksums whose weights are not finite numbers.
-#[test]
-fn damaged_checkpoints_are_refused() {
+/// A fixture with the tiny dataset, a run of one epoch on it (`run`) and the dataset's first
+/// graph as `g.json`.
+fn trained_run_and_graph() -> Fixture {
     let f = Fixture::new();
     tiny_training_data(&f);
     ok(&train_args("run", "1"), f.path());
@@ -264,6 +263,14 @@ fn damaged_checkpoints_are_refused() {
         ok(&["export-graph", "tiny.npz", "--index", "0"], f.path()),
     )
     .unwrap();
+    f
+}
+
+/// A checkpoint whose bytes changed after the run committed it is refused, not planned with;
+/// so is a checkpoint of a run without checksums whose weights are not finite numbers.
+#[test]
+fn damaged_checkpoints_are_refused() {
+    let f = trained_run_and_graph();
     let model = last_model(&f.file("run"));
     let mut bytes = std::fs::read(&model).unwrap();
     let at = bytes.len() - 64;
@@ -288,6 +295,25 @@ fn damaged_checkpoints_are_refused() {
         &["plan", "--run", "legacy", "--graph", "g.json"],
         f.path(),
         &["best.safetensors", "NaN or infinity"],
+    );
+}
+
+/// A graph the planner could not plan on within this machine's memory is refused in one
+/// line, before the model is loaded (here made too large by the run's hidden width).
+#[test]
+fn plan_refuses_work_that_cannot_fit() {
+    let f = trained_run_and_graph();
+    ok(&["plan", "--run", "run", "--graph", "g.json"], f.path());
+    let config = f.file("run/config.json");
+    let mut json: serde_json::Value = serde_json::from_str(&read(&config)).unwrap();
+    let planner = &mut json["planner"];
+    assert!(planner["mp_q"].is_u64(), "an MP-VIN config: {json}");
+    planner["mp_q"] = serde_json::json!(1_000_000_000u64);
+    std::fs::write(&config, json.to_string()).unwrap();
+    fails(
+        &["plan", "--run", "run", "--graph", "g.json"],
+        f.path(),
+        &["planning on g.json", "fits in memory"],
     );
 }
 

@@ -391,10 +391,12 @@ pub fn check_equivariance(
             batch.positions =
                 Tensor::from_data(TensorData::new(moved, [positions.len(), 2]), &device);
         }
-        let out = match &inference {
-            _ if options.reference => model.forward_reference(&batch),
-            Some(inference) => inference.forward(&batch),
-            None => model.forward(&batch),
+        let out = if options.reference {
+            model.forward_reference(&batch)
+        } else if let Some(inference) = &inference {
+            inference.forward(&batch)
+        } else {
+            model.forward(&batch)
         };
         Outputs {
             reward: host(out.reward),

@@ -830,8 +830,29 @@ pub(crate) mod tests {
         }
     }
 
+    /// Two [`parameter_gradients`] of one planner agree: outputs within 1e-5 and every one
+    /// of at least `min_gradients` gradients within 1e-4 (relative to max(max |b|, 1)).
+    pub(crate) fn assert_same_outputs_and_gradients(
+        (out_a, grads_a): &(Vec<f32>, Vec<Vec<f32>>),
+        (out_b, grads_b): &(Vec<f32>, Vec<Vec<f32>>),
+        min_gradients: usize,
+    ) {
+        let gap = relative_gap(out_a, out_b);
+        assert!(gap < 1e-5, "outputs: {gap}");
+        assert_eq!(grads_a.len(), grads_b.len());
+        assert!(
+            grads_a.len() >= min_gradients,
+            "{} gradients",
+            grads_a.len()
+        );
+        for (i, (a, b)) in grads_a.iter().zip(grads_b).enumerate() {
+            let gap = relative_gap(a, b);
+            assert!(gap < 1e-4, "parameter {i}: {gap}");
+        }
+    }
+
     /// max |a − b| / max(max |b|, 1).
-    pub(crate) fn relative_gap(a: &[f32], b: &[f32]) -> f32 {
+    fn relative_gap(a: &[f32], b: &[f32]) -> f32 {
         assert_eq!(a.len(), b.len());
         let scale = b.iter().fold(1f32, |m, x| m.max(x.abs()));
         a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale

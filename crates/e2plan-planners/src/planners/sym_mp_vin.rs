@@ -352,7 +352,7 @@ impl SymMpVin {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planners::tests::{parameter_gradients, relative_gap};
+    use crate::planners::tests::{assert_same_outputs_and_gradients, parameter_gradients};
     use e2plan_worlds::{GraphWorldConfig, Sample, SplitSizes, generate};
 
     /// The planner as it ran before its Qw weights were assembled once per pass: every
@@ -401,18 +401,8 @@ mod tests {
         .with_k(4)
         .init(&device)
         .unwrap();
-        let (once, grads_once) = parameter_gradients(&planner, planner.forward(&batch));
-        let (each, grads_each) = parameter_gradients(&planner, per_call(&planner, &batch));
-        let gap = relative_gap(&once, &each);
-        assert!(gap < 1e-5, "outputs: {gap}");
-        assert_eq!(grads_once.len(), grads_each.len());
-        assert!(grads_once.len() > 10, "{} gradients", grads_once.len());
-        for (i, (a, b)) in grads_once.iter().zip(&grads_each).enumerate() {
-            assert!(
-                relative_gap(a, b) < 1e-4,
-                "parameter {i}: {}",
-                relative_gap(a, b)
-            );
-        }
+        let once = parameter_gradients(&planner, planner.forward(&batch));
+        let each = parameter_gradients(&planner, per_call(&planner, &batch));
+        assert_same_outputs_and_gradients(&once, &each, 11);
     }
 }

@@ -130,15 +130,19 @@ impl SymVin {
                     .pick(&self.h, &self.r, &self.q, &self.policy)
                     .forward(x),
             },
-            |q: Tensor<4>| {
-                let [b, c, m, n] = q.dims();
-                q.reshape([b, c / order, order, m, n])
-                    .max_dim(1)
-                    .reshape([b, order, m, n])
-            },
+            |q| max_over_group_copies(q, order),
         );
         per_node(out)
     }
+}
+
+/// `V` from `Q` `[B, n_q·|G|, m, m]`: the maximum over `Q`'s copies of the regular field,
+/// keeping its `order` group channels: `[B, |G|, m, m]`.
+fn max_over_group_copies(q: Tensor<4>, order: usize) -> Tensor<4> {
+    let [b, c, m, n] = q.dims();
+    q.reshape([b, c / order, order, m, n])
+        .max_dim(1)
+        .reshape([b, order, m, n])
 }
 
 impl SymVin {
@@ -155,7 +159,7 @@ impl SymVin {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planners::tests::{parameter_gradients, relative_gap};
+    use crate::planners::tests::{assert_same_outputs_and_gradients, parameter_gradients};
     use e2plan_worlds::{GridWorldConfig, Sample, SplitSizes, generate};
 
     #[test]
@@ -185,24 +189,10 @@ mod tests {
                     .pick(&planner.h, &planner.r, &planner.q, &planner.policy)
                     .forward(x)
             },
-            |q: Tensor<4>| {
-                let [b, c, m, n] = q.dims();
-                q.reshape([b, c / 8, 8, m, n])
-                    .max_dim(1)
-                    .reshape([b, 8, m, n])
-            },
+            |q| max_over_group_copies(q, planner.group_order),
         );
-        let (once, grads_once) = parameter_gradients(&planner, planner.forward(&batch));
-        let (each, grads_each) = parameter_gradients(&planner, per_node(per_call));
-        assert!(relative_gap(&once, &each) < 1e-5);
-        assert_eq!(grads_once.len(), grads_each.len());
-        assert!(grads_once.len() >= 4, "{} gradients", grads_once.len());
-        for (i, (a, b)) in grads_once.iter().zip(&grads_each).enumerate() {
-            assert!(
-                relative_gap(a, b) < 1e-4,
-                "parameter {i}: {}",
-                relative_gap(a, b)
-            );
-        }
+        let once = parameter_gradients(&planner, planner.forward(&batch));
+        let each = parameter_gradients(&planner, per_node(per_call));
+        assert_same_outputs_and_gradients(&once, &each, 4);
     }
 }
