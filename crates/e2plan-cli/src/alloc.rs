@@ -51,3 +51,26 @@ unsafe impl std::alloc::GlobalAlloc for ReusingAllocator {
 #[allow(non_upper_case_globals)]
 #[unsafe(export_name = "_rjem_malloc_conf")]
 pub static malloc_conf: &[u8; 59] = b"oversize_threshold:0,dirty_decay_ms:1000,muzzy_decay_ms:-1\0";
+
+/// Hands every page jemalloc holds free back to the OS (`arena.<all>.purge`, i.e.
+/// `MADV_DONTNEED`), so that the resident size is what is in use. Returns whether it did: the
+/// pages freed under the options above otherwise stay resident, and a process's peak resident
+/// size then says nothing about what came after the first peak.
+#[cfg(not(target_env = "msvc"))]
+pub fn return_free_pages() -> bool {
+    // jemalloc's `MALLCTL_ARENAS_ALL`: the index that names every arena.
+    const NAME: &std::ffi::CStr = c"arena.4096.purge";
+    let (old, old_len, new) = (
+        std::ptr::null_mut(),
+        std::ptr::null_mut(),
+        std::ptr::null_mut(),
+    );
+    // SAFETY: a void control: no old value is read and no new value written.
+    unsafe { tikv_jemalloc_sys::mallctl(NAME.as_ptr(), old, old_len, new, 0) == 0 }
+}
+
+/// Without jemalloc there is nothing to purge.
+#[cfg(target_env = "msvc")]
+pub fn return_free_pages() -> bool {
+    false
+}

@@ -821,3 +821,34 @@ fn bench_splits_the_training_step_and_rates_the_hidden_layer_products() {
     let whole = step["train_step_s"].as_f64().unwrap();
     assert!(total > 0.0 && total <= whole, "{parts} vs {whole}");
 }
+
+/// `bench` measures each model and size's own peak resident size: the allocator's free pages
+/// returned and the high-water mark reset before each, so a small graph after a large one
+/// reports its own, smaller peak (without the reset it would repeat the large one's).
+#[test]
+fn bench_reports_each_sizes_own_peak_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = ok(
+        &[
+            "bench", "--models", "mp-vin", "--preset", "cpu", "--nodes", "96,8", "--large", "0",
+            "--reps", "1", "--json",
+        ],
+        dir.path(),
+    );
+    let peaks: Vec<(u64, u64)> = out
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("a JSON line"))
+        .filter(|v| v.get("train_step_s").is_some())
+        .map(|v| {
+            assert_eq!(v["peak_is_own"], true, "{v}");
+            (
+                v["nodes"].as_u64().unwrap(),
+                v["peak_resident_bytes"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let [(96, large), (8, small)] = peaks[..] else {
+        panic!("expected the 96-node then the 8-node line: {out}");
+    };
+    assert!(small > 0 && small < large, "{small} vs {large}: {out}");
+}

@@ -121,6 +121,13 @@ fn peak_resident_bytes() -> Option<u64> {
     Some(kib * 1024)
 }
 
+/// Starts a model's own peak: the pages the allocator holds free returned to the OS, then the
+/// kernel's high-water mark reset to the resident size (`/proc/self/clear_refs`). False where
+/// either cannot be done: a peak read after is then the run's so far.
+fn reset_peak() -> bool {
+    crate::alloc::return_free_pages() && std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
 /// The median of `values` (not empty).
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
@@ -322,6 +329,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
     for &model in &args.models {
         for &nodes in &sizes {
             let large = args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes);
+            let own_peak = reset_peak();
             let cfg = config(args, model, bench_world(nodes).extent)?;
             let count = if large { 1 } else { 32 };
             let samples = graphs(nodes, count)?;
@@ -365,6 +373,8 @@ pub fn run(args: &BenchArgs) -> CliResult {
                 let batch = GraphBatch::new(&refs, &device);
                 median_seconds(args.reps, || sync(inference.forward(&batch).actions))
             });
+            // The step's and the inferences' peak, before the floors allocate their operands.
+            let peak = peak_resident_bytes();
             // The floors: the products alone (none recorded off burn-flex, or for planners
             // whose work is not in these products).
             let floor = |products: &Vec<Product>| {
@@ -381,6 +391,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
                         "train_step_s": step, "infer_one_graph_s": infer_one,
                         "infer_batch_s": infer_batch, "train_step_floor_s": step_floor,
                         "infer_one_graph_floor_s": one_floor,
+                        "peak_resident_bytes": peak, "peak_is_own": own_peak,
                     })
                 );
             } else {
@@ -408,6 +419,9 @@ pub fn run(args: &BenchArgs) -> CliResult {
                         ratio(step, step_floor),
                         ratio(Some(infer_one), one_floor)
                     );
+                }
+                if peak.is_some() {
+                    say!("  {}", peak_text(peak, own_peak));
                 }
             }
             if args.breakdown && step.is_some() {
@@ -464,24 +478,23 @@ pub fn run(args: &BenchArgs) -> CliResult {
             }
         }
     }
-    report_peak(args.json);
     Ok(())
 }
 
-/// Prints the process's peak resident size: the whole run's (freed pages stay resident until
-/// the kernel needs them, so one model and size per run gives that model's own peak).
-fn report_peak(json: bool) {
-    let Some(bytes) = peak_resident_bytes() else {
-        return;
-    };
-    if json {
-        say!("{}", serde_json::json!({ "peak_resident_bytes": bytes }));
-    } else {
-        say!(
-            "peak resident size of this run: {:.2} GB (one model and size per run gives that model's own)",
-            bytes as f64 / 1e9
-        );
-    }
+/// `peak resident size X GB`, said of a peak from [`reset_peak`] (`own`) or, where that could
+/// not reset it, of the run's so far; empty where the system does not say.
+fn peak_text(bytes: Option<u64>, own: bool) -> String {
+    bytes.map_or(String::new(), |b| {
+        format!(
+            "peak resident size {:.2} GB{}",
+            b as f64 / 1e9,
+            if own {
+                ""
+            } else {
+                " (the run's so far: this system cannot reset it)"
+            }
+        )
+    })
 }
 
 /// Four views of 32×32 pixels for every free node of `sample`, bytes from a fixed hash.
@@ -570,10 +583,12 @@ fn visual_steps(args: &BenchArgs, threads: usize) -> CliResult {
                 cfg.step_bytes(32, nodes, edges),
                 format!("a visual {model} step at the {} preset", args.preset),
             )?;
+            let own_peak = reset_peak();
             let mut trainer = Trainer::new(cfg.init(&device)?, args.preset.optimizer(), head);
             let batch = GraphBatch::new(&refs, &device);
             let mut parts = Vec::new();
             let step = median_seconds(args.reps, || parts.push(trainer.step_timed(&batch).1));
+            let peak = peak_resident_bytes();
             let part = |f: fn(&StepTimes) -> f64| median(parts[1..].iter().map(f).collect());
             let (forward, backward) = (part(|t| t.forward), part(|t| t.backward));
             let mapper = cfg.visual().map_or("-", |v| v.mapper.name());
@@ -584,18 +599,19 @@ fn visual_steps(args: &BenchArgs, threads: usize) -> CliResult {
                         "visual": world, "model": model, "mapper": mapper, "preset": args.preset,
                         "graphs": 32, "views": views, "train_step_s": step, "forward_s": forward,
                         "backward_s": backward, "threads": threads,
+                        "peak_resident_bytes": peak, "peak_is_own": own_peak,
                     })
                 );
             } else {
                 say!(
-                    "{world:<22} {model:<10} {mapper:<5} mapper, {views} views: step {:.2} s (forward {:.2} s, backward {:.2} s)",
+                    "{world:<22} {model:<10} {mapper:<5} mapper, {views} views: step {:.2} s (forward {:.2} s, backward {:.2} s); {}",
                     step,
                     forward,
-                    backward
+                    backward,
+                    peak_text(peak, own_peak)
                 );
             }
         }
     }
-    report_peak(args.json);
     Ok(())
 }

@@ -100,7 +100,7 @@ pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
 
 /// How a row-major operand is read.
 #[derive(Clone, Copy)]
-enum Read {
+pub(crate) enum Read {
     /// As stored.
     Plain,
     /// As its transpose.
@@ -109,7 +109,7 @@ enum Read {
 
 /// `[m, n] = lhs [m, k] · rhs [k, n]`, each operand row-major as stored (`[m, k]`, `[k, n]`)
 /// or read transposed from its stored transpose (`[k, m]`, `[n, k]`).
-fn product(
+pub(crate) fn product(
     [m, k, n]: [usize; 3],
     lhs: &[f32],
     lhs_read: Read,

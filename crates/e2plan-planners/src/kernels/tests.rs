@@ -176,6 +176,101 @@ fn fused_kernel_equals_composed_operations_with_gradients() {
     assert_eq!(cases, 48);
 }
 
+/// The kernel followed by a product, with the kernel's output recomputed in the backward
+/// (`norm_act_matmul`), against the kernel and the product kept apart: the same output, batch
+/// statistics and gradients of every input to the bit, since the recomputation runs the same
+/// chunks in the same order and the products are the same calls.
+#[test]
+fn recomputing_the_kernel_in_the_backward_changes_no_bit() {
+    use super::matmul::matmul;
+    use super::norm_act::norm_act_matmul;
+    let device = Device::flex().autodiff();
+    let _serial = serial();
+    device.seed(17);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let n = batch.num_nodes();
+    let random = |shape: [usize; 2], mean: f64| {
+        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
+    };
+    let mut cases = 0;
+    for act in [Activation::Relu, Activation::Elu] {
+        for field_dim in [1, 4] {
+            let c = 3 * field_dim;
+            let fields = c / field_dim;
+            for running in [false, true] {
+                for rows in [Rows::Dense, Rows::DenseBias, Rows::Edges] {
+                    let what = format!("{act:?} d={field_dim} running={running} {rows:?}");
+                    let (a, b) = match rows {
+                        Rows::Edges => (random([n, c], 0.5), Some(random([n, c], -0.3))),
+                        Rows::Dense => (random([n, c], 2.0), None),
+                        Rows::DenseBias => (random([n, c], 2.0), Some(random([1, c], 1.0))),
+                    };
+                    let (gamma, beta) = (random([1, fields], 1.0), random([1, fields], 0.0));
+                    let w = random([c, 5], 0.0);
+                    let stats = running.then(|| {
+                        let m =
+                            Tensor::<1>::random([fields], Distribution::Normal(0.5, 1.0), &device);
+                        let v =
+                            Tensor::<1>::random([fields], Distribution::Uniform(0.5, 2.0), &device);
+                        (m, v)
+                    });
+                    let params = || NormParams {
+                        gamma: gamma.clone().reshape([fields]),
+                        beta: beta.clone().reshape([fields]),
+                        field_dim,
+                        epsilon: 1e-5,
+                        running: stats.clone(),
+                    };
+                    let input = || match rows {
+                        Rows::Edges => NormInput::Edges {
+                            u: a.clone(),
+                            v: b.clone().unwrap(),
+                            batch: &batch,
+                        },
+                        Rows::Dense => NormInput::Dense {
+                            x: a.clone(),
+                            bias: None,
+                        },
+                        Rows::DenseBias => NormInput::Dense {
+                            x: a.clone(),
+                            bias: Some(b.clone().unwrap().reshape([c])),
+                        },
+                    };
+                    let (fused, fused_stats) = norm_act_matmul(input(), &params(), act, w.clone());
+                    let (h, kept_stats) = norm_act(input(), &params(), act, None);
+                    let kept = matmul(h, w.clone());
+                    assert_eq!(
+                        values(fused.clone()),
+                        values(kept.clone()),
+                        "{what}: output"
+                    );
+                    assert_eq!(fused_stats.is_some(), !running, "{what}");
+                    if let (Some((m1, v1)), Some((m2, v2))) = (fused_stats, kept_stats) {
+                        assert_eq!(values(m1), values(m2), "{what}: mean");
+                        assert_eq!(values(v1), values(v2), "{what}: variance");
+                    }
+                    let probe =
+                        Tensor::<2>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+                    let g_fused = (fused * probe.clone()).sum().backward();
+                    let g_kept = (kept * probe).sum().backward();
+                    let mut inputs = vec![("a", &a), ("gamma", &gamma), ("beta", &beta), ("w", &w)];
+                    if let Some(b) = &b {
+                        inputs.push(("b", b));
+                    }
+                    for (name, t) in inputs {
+                        let grad = |g| values(t.grad(g).expect("a gradient"));
+                        assert_eq!(grad(&g_fused), grad(&g_kept), "{what}: gradient of {name}");
+                    }
+                    cases += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(cases, 24);
+}
+
 #[test]
 fn fused_kernel_without_autodiff_equals_composed_operations() {
     let device = Device::flex();

@@ -16,7 +16,7 @@ use e2plan_worlds::seed::{Purpose, stream};
 use rand::seq::SliceRandom;
 
 use crate::batch::GraphBatch;
-use crate::kernels::norm_act::{Activation, NormInput, NormParams, norm_act};
+use crate::kernels::norm_act::{Activation, NormInput, NormParams, norm_act, norm_act_matmul};
 
 /// Batch normalisation per field of `n` copies of one permutation representation:
 /// the mean and the (biased) variance are taken over the batch and the field's channels —
@@ -144,8 +144,38 @@ impl FieldBatchNorm {
         act: Activation,
         sum_into: Option<&GraphBatch>,
     ) -> Tensor<2> {
-        let row = self.row(step);
         let device = input.device();
+        self.normalised(step, &device, |params| {
+            norm_act(input, params, act, sum_into)
+        })
+    }
+
+    /// `act(norm(input)) · w` as the `step`-th application, by
+    /// `kernels::norm_act::norm_act_matmul`: the same values as [`FieldBatchNorm::norm_act`]
+    /// followed by the product, with `act(norm(input))` recomputed in the backward instead of
+    /// kept.
+    pub(crate) fn norm_act_matmul(
+        &self,
+        step: usize,
+        input: NormInput<'_>,
+        act: Activation,
+        w: Tensor<2>,
+    ) -> Tensor<2> {
+        let device = input.device();
+        self.normalised(step, &device, |params| {
+            norm_act_matmul(input, params, act, w)
+        })
+    }
+
+    /// `kernel(params)` with this normalisation's parameters as the `step`-th application,
+    /// and the running statistics updated from the batch statistics it returns.
+    fn normalised(
+        &self,
+        step: usize,
+        device: &Device,
+        kernel: impl FnOnce(&NormParams) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>),
+    ) -> Tensor<2> {
+        let row = self.row(step);
         let training = device.is_autodiff() && self.training.is_enabled();
         let params = NormParams {
             gamma: self.gamma.val(),
@@ -154,11 +184,11 @@ impl FieldBatchNorm {
             epsilon: self.epsilon,
             running: (!training).then(|| {
                 let stats =
-                    |t: &RunningState<Tensor<2>>| statistics_row(t.value().to_device(&device), row);
+                    |t: &RunningState<Tensor<2>>| statistics_row(t.value().to_device(device), row);
                 (stats(&self.running_mean), stats(&self.running_var))
             }),
         };
-        let (y, stats) = norm_act(input, &params, act, sum_into);
+        let (y, stats) = kernel(&params);
         if let Some((mean, var)) = stats {
             update_running(&self.running_mean, row, mean, self.momentum);
             update_running(&self.running_var, row, var, self.momentum);

@@ -121,7 +121,8 @@ fn fast_affine(x: Tensor<2>, (w, b): &Affine) -> Tensor<2> {
     add_bias(matmul(x, w.clone()), b)
 }
 
-fn add_bias(y: Tensor<2>, b: &Option<Tensor<1>>) -> Tensor<2> {
+/// `y + b`, the bias broadcast over the rows.
+pub(crate) fn add_bias(y: Tensor<2>, b: &Option<Tensor<1>>) -> Tensor<2> {
     match b {
         Some(b) => y + b.clone().unsqueeze_dim(0),
         None => y,
@@ -154,6 +155,14 @@ pub trait EdgeMlp: Module + core::fmt::Debug {
             self.middle(apply_affine(x, &self.first()), step),
             &self.last(),
         )
+    }
+
+    /// `last(middle(pre))` on node rows, as the fast form's φ computes it (`last` assembled
+    /// beforehand). The planners' MLPs override this with the fused kernels of
+    /// `kernels::norm_act`, which recompute their normalised activations in the backward
+    /// instead of keeping them; the per-edge reference keeps [`EdgeMlp::forward`].
+    fn middle_last(&self, pre: Tensor<2>, step: usize, last: &Affine) -> Tensor<2> {
+        fast_affine(self.middle(pre, step), last)
     }
 
     /// `middle(u_i + v_j)` for every edge `j → i` of the batch: `[num_edges, hidden]`.
@@ -203,6 +212,17 @@ impl EdgeMlp for Mlp {
         self.fused_middle(b, u, v, step, true)
     }
 
+    fn middle_last(&self, pre: Tensor<2>, step: usize, (w, b): &Affine) -> Tensor<2> {
+        let relu = Activation::Relu;
+        let input = NormInput::Dense { x: pre, bias: None };
+        let x = self
+            .n1
+            .norm_act_matmul(step, input, relu, self.l2.weight.val());
+        let bias = self.l2.bias.as_ref().map(|b| b.val());
+        let input = NormInput::Dense { x, bias };
+        add_bias(self.n2.norm_act_matmul(step, input, relu, w.clone()), b)
+    }
+
     fn batch_norms_mut(&mut self) -> Vec<&mut FieldBatchNorm> {
         vec![&mut self.n1, &mut self.n2]
     }
@@ -211,7 +231,9 @@ impl EdgeMlp for Mlp {
 impl Mlp {
     /// [`EdgeMlp::middle`] on `u_i + v_j` per edge, optionally summed per node: two fused
     /// normalise-and-ReLU kernels around the hidden layer's product (copy-free; its
-    /// bias goes into the second kernel's input).
+    /// bias goes into the second kernel's input). The first kernel's per-edge output is
+    /// recomputed in the backward rather than kept (`norm_act_matmul`), so a training step
+    /// keeps one `[edges, hidden]` tensor per application, the product's output.
     fn fused_middle(
         &self,
         batch: &GraphBatch,
@@ -221,10 +243,10 @@ impl Mlp {
         summed: bool,
     ) -> Tensor<2> {
         let relu = Activation::Relu;
-        let h = self
+        let input = NormInput::Edges { u, v, batch };
+        let x = self
             .n1
-            .norm_act(step, NormInput::Edges { u, v, batch }, relu, None);
-        let x = matmul(h, self.l2.weight.val());
+            .norm_act_matmul(step, input, relu, self.l2.weight.val());
         let bias = self.l2.bias.as_ref().map(|b| b.val());
         let sum_into = summed.then_some(batch);
         self.n2
@@ -393,7 +415,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             Some(b) => pre + b.unsqueeze_dim(0),
             None => pre,
         };
-        fast_affine(self.phi.middle(pre, step), &weights.phi.1)
+        self.phi.middle_last(pre, step, &weights.phi.1)
     }
 
     /// The plain per-edge form: the oracle for [`MessagePassing::forward`].

@@ -2,6 +2,7 @@
 
 use std::sync::Arc;
 
+use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops};
@@ -13,6 +14,7 @@ use super::kernel::{self, Norm, Spec};
 use super::{Activation, NormInput, NormParams};
 use crate::batch::GraphBatch;
 use crate::kernels::dispatch::{AdTensor, contiguous, flex_tensor, record, values};
+use crate::kernels::matmul::{Read, product};
 
 #[derive(Debug)]
 struct NormActBackward;
@@ -45,22 +47,97 @@ impl Backward<Flex, 4> for NormActBackward {
             &s.norm,
             values(&grad),
         );
-        let [pa, pb, pg, pbeta] = ops.parents;
-        let fields = s.spec.gamma.len();
-        if let Some(node) = pa {
-            grads.register::<Flex>(node.id, flex_tensor(g.a, s.a_shape));
+        s.register(g, ops.parents.map(|p| p.map(|n| n.id)), grads);
+    }
+}
+
+impl State {
+    /// Registers the kernel's gradients for its four parents (`a`, `b`, γ, β).
+    fn register(&self, g: kernel::Grads, parents: [Option<NodeId>; 4], grads: &mut Gradients) {
+        let [pa, pb, pg, pbeta] = parents;
+        let fields = self.spec.gamma.len();
+        if let Some(id) = pa {
+            grads.register::<Flex>(id, flex_tensor(g.a, self.a_shape));
         }
-        if let (Some(node), Some(gb)) = (pb, g.b) {
-            grads.register::<Flex>(node.id, flex_tensor(gb, s.b_shape));
+        if let (Some(id), Some(gb)) = (pb, g.b) {
+            grads.register::<Flex>(id, flex_tensor(gb, self.b_shape));
         }
         let one = |v: Vec<f32>| flex_tensor(v, [1, fields]);
-        if let Some(node) = pg {
-            grads.register::<Flex>(node.id, one(g.gamma));
+        if let Some(id) = pg {
+            grads.register::<Flex>(id, one(g.gamma));
         }
-        if let Some(node) = pbeta {
-            grads.register::<Flex>(node.id, one(g.beta));
+        if let Some(id) = pbeta {
+            grads.register::<Flex>(id, one(g.beta));
         }
     }
+}
+
+/// `act(norm(input)) · w` whose backward recomputes `act(norm(input))` from the kernel's
+/// inputs and its normalisation instead of keeping it: per edge, the only tensor a training
+/// step keeps is then the product's output.
+#[derive(Debug)]
+struct NormActMatmulBackward;
+
+#[derive(Clone, Debug)]
+struct ProductState {
+    norm_act: State,
+    /// `[channels, n]`.
+    w: FlexTensor,
+}
+
+impl Backward<Flex, 5> for NormActMatmulBackward {
+    type State = ProductState;
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 5>,
+        grads: &mut Gradients,
+        _checkpointer: &mut Checkpointer,
+    ) {
+        let grad = contiguous(grads.consume::<Flex>(&ops.node));
+        let ProductState { norm_act: s, w } = &ops.state;
+        let (a, b) = (values(&s.a), s.b.as_ref().map(values));
+        let (rows, c) = (s.spec.rows, s.spec.channels);
+        let n = values(w).len() / c;
+        let [pa, pb, pg, pbeta, pw] = ops.parents.map(|p| p.map(|n| n.id));
+        if let Some(id) = pw {
+            // dw [c, n] = hᵀ · dy, h recomputed bit for bit.
+            let h = kernel::recompute(&s.spec, a, b, &s.norm);
+            let dw = product(
+                [c, rows, n],
+                &h,
+                Read::Transposed,
+                values(&grad),
+                Read::Plain,
+            );
+            grads.register::<Flex>(id, flex_tensor(dw, [c, n]));
+        }
+        if [pa, pb, pg, pbeta].iter().any(Option::is_some) {
+            // dh [rows, c] = dy · wᵀ, then the kernel's own backward.
+            let dh = product(
+                [rows, n, c],
+                values(&grad),
+                Read::Plain,
+                values(w),
+                Read::Transposed,
+            );
+            let g = kernel::backward(&s.spec, a, b, &s.norm, &dh);
+            s.register(g, [pa, pb, pg, pbeta], grads);
+        }
+    }
+}
+
+/// The kernel's tracked inputs, its output, and the state its backward needs.
+struct Forward {
+    parents: [AdTensor; 4],
+    out: FlexTensor,
+    stats: Option<(Tensor<1>, Tensor<1>)>,
+    state: State,
+}
+
+fn ad(t: Tensor<2>) -> AdTensor {
+    t.try_into_primitive::<Autodiff<Flex>>()
+        .expect("an autodiff flex tensor")
 }
 
 pub(super) fn norm_act(
@@ -69,11 +146,54 @@ pub(super) fn norm_act(
     act: Activation,
     sum_into: Option<&GraphBatch>,
 ) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
-    let device = params.gamma.device();
-    let ad = |t: Tensor<2>| -> AdTensor {
-        t.try_into_primitive::<Autodiff<Flex>>()
-            .expect("an autodiff flex tensor")
+    let f = forward(input, params, act, sum_into);
+    let [a, b, gamma, beta] = &f.parents;
+    let out = record(NormActBackward, [a, b, gamma, beta], f.state, f.out);
+    (Tensor::from_primitive::<Autodiff<Flex>>(out), f.stats)
+}
+
+/// `act(norm(input)) · w` (no sum into nodes), keeping for the backward only what
+/// [`norm_act`] keeps and `w`.
+pub(super) fn norm_act_matmul(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    w: Tensor<2>,
+) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
+    let f = forward(input, params, act, None);
+    let w = ad(w);
+    let w_host = contiguous(w.primitive().clone());
+    let (rows, c) = (f.state.spec.rows, f.state.spec.channels);
+    let n = values(&w_host).len() / c;
+    let y = product(
+        [rows, c, n],
+        values(&f.out),
+        Read::Plain,
+        values(&w_host),
+        Read::Plain,
+    );
+    drop(f.out); // the one per-row tensor not kept
+    let state = ProductState {
+        norm_act: f.state,
+        w: w_host,
     };
+    let [a, b, gamma, beta] = &f.parents;
+    let out = record(
+        NormActMatmulBackward,
+        [a, b, gamma, beta, &w],
+        state,
+        flex_tensor(y, [rows, n]),
+    );
+    (Tensor::from_primitive::<Autodiff<Flex>>(out), f.stats)
+}
+
+fn forward(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    sum_into: Option<&GraphBatch>,
+) -> Forward {
+    let device = params.gamma.device();
     let (a, b, spec) = kernel::flex_inputs(input, params, act, sum_into, ad);
     let channels = spec.channels;
     // A dense input without a bias gets an untracked zero bias as its second parent.
@@ -93,8 +213,12 @@ pub(super) fn norm_act(
         a_shape,
         b_shape,
     };
-    let out = record(NormActBackward, [&a, &b, &gamma, &beta], state, out);
-    (Tensor::from_primitive::<Autodiff<Flex>>(out), stats)
+    Forward {
+        parents: [a, b, gamma, beta],
+        out,
+        stats,
+        state,
+    }
 }
 
 fn dims(t: &FlexTensor) -> [usize; 2] {

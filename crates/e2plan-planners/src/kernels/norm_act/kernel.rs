@@ -284,6 +284,29 @@ fn forward_with<A: Pointwise>(spec: &Spec, a: &[f32], b: Option<&[f32]>) -> (Fle
     let rows = rows_of(spec, a, b);
     let chunks = chunks(spec);
     let norm = normalisation(spec, rows, &chunks);
+    let out = apply_with::<A>(spec, rows, &chunks, &norm);
+    (flex_tensor(out, [spec.out_rows(), spec.channels]), norm)
+}
+
+/// The forward kernel's output again, `[rows, C]` (or `[nodes, C]` when summed), from the
+/// normalisation it used: the same values to the bit (the same chunks, the same order), for
+/// a backward that recomputes the output rather than keeping it.
+pub(super) fn recompute(spec: &Spec, a: &[f32], b: Option<&[f32]>, norm: &Norm) -> Vec<f32> {
+    let rows = rows_of(spec, a, b);
+    let chunks = chunks(spec);
+    match spec.act {
+        Activation::Relu => apply_with::<ReluFn>(spec, rows, &chunks, norm),
+        Activation::Elu => apply_with::<EluFn>(spec, rows, &chunks, norm),
+    }
+}
+
+/// `act(x · scale + shift)` of every row, or summed into the nodes.
+fn apply_with<A: Pointwise>(
+    spec: &Spec,
+    rows: Rows<'_>,
+    chunks: &[Chunk],
+    norm: &Norm,
+) -> Vec<f32> {
     let c = spec.channels;
     let apply = |buf: &mut [f32]| {
         buf.iter_mut()
@@ -308,7 +331,7 @@ fn forward_with<A: Pointwise>(spec: &Spec, a: &[f32], b: Option<&[f32]>) -> (Fle
             }
         }),
     };
-    (flex_tensor(out, [spec.out_rows(), c]), norm)
+    out
 }
 
 /// The gradients of the kernel's inputs: of `a` (x or u), of `b` (bias or v), γ and β.

@@ -106,23 +106,13 @@ pub fn norm_act(
     act: Activation,
     sum_into: Option<&GraphBatch>,
 ) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
-    let mut tensors = match &input {
-        NormInput::Dense { x, bias } => {
-            let bias = bias.iter().map(|b| b.clone().unsqueeze_dim(0));
-            std::iter::once(x.clone())
-                .chain(bias)
-                .collect::<Vec<Tensor<2>>>()
-        }
-        NormInput::Edges { u, v, .. } => vec![u.clone(), v.clone()],
-    };
-    tensors.push(params.gamma.clone().unsqueeze_dim(0));
-    tensors.push(params.beta.clone().unsqueeze_dim(0));
+    let tensors = kernel_tensors(&input, params);
     let device = input.device();
     // The kernel needs every tensor on one backend: all autodiff (training) or all plain
     // flex. Anything else (another backend, or a model in evaluation mode fed tracked
     // inputs) takes the composed operations.
     let all = |on: fn(Tensor<2>) -> bool| tensors.iter().all(|t| on(t.clone()));
-    if all(|t| t.try_into_primitive::<Autodiff<Flex>>().is_ok()) {
+    if all(on_autodiff_flex) {
         return autodiff::norm_act(input, params, act, sum_into);
     }
     if all(|t| t.try_into_primitive::<Flex>().is_ok()) {
@@ -134,6 +124,48 @@ pub fn norm_act(
         return (Tensor::from_primitive::<Flex>(out), stats);
     }
     composed(input, params, act, sum_into)
+}
+
+/// `act(norm(input)) · w` (`w: [channels, n]`; rows not summed): [`norm_act`] followed by
+/// [`crate::kernels::matmul::matmul`], the same values to the bit, except that when training
+/// on burn-flex the backward recomputes `act(norm(input))` from what [`norm_act`] keeps
+/// anyway instead of keeping it — per edge of message passing, one `[edges, channels]`
+/// tensor less held from the forward pass to the backward, for one extra pass of the kernel.
+pub fn norm_act_matmul(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    w: Tensor<2>,
+) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
+    let tracked = on_autodiff_flex(w.clone())
+        && kernel_tensors(&input, params)
+            .into_iter()
+            .all(on_autodiff_flex);
+    if tracked {
+        return autodiff::norm_act_matmul(input, params, act, w);
+    }
+    let (h, stats) = norm_act(input, params, act, None);
+    (crate::kernels::matmul::matmul(h, w), stats)
+}
+
+/// The kernel's tensor inputs, as rows: `x` and the bias, or `u` and `v`; γ and β.
+fn kernel_tensors(input: &NormInput<'_>, params: &NormParams) -> Vec<Tensor<2>> {
+    let mut tensors = match input {
+        NormInput::Dense { x, bias } => {
+            let bias = bias.iter().map(|b| b.clone().unsqueeze_dim(0));
+            std::iter::once(x.clone())
+                .chain(bias)
+                .collect::<Vec<Tensor<2>>>()
+        }
+        NormInput::Edges { u, v, .. } => vec![u.clone(), v.clone()],
+    };
+    tensors.push(params.gamma.clone().unsqueeze_dim(0));
+    tensors.push(params.beta.clone().unsqueeze_dim(0));
+    tensors
+}
+
+fn on_autodiff_flex(t: Tensor<2>) -> bool {
+    t.try_into_primitive::<Autodiff<Flex>>().is_ok()
 }
 
 /// [`norm_act`] composed from burn operations: what runs on backends other than burn-flex,

@@ -11,7 +11,9 @@ use super::linear::EquivariantLinear;
 use crate::batch::{Aggregation, GraphBatch};
 use crate::kernels::norm_act::{Activation, NormInput};
 use crate::nn::batch_norm::FieldBatchNorm;
-use crate::nn::message_passing::{Affine, AffineLayer, EdgeMlp, MessagePassing, PositionMode};
+use crate::nn::message_passing::{
+    Affine, AffineLayer, EdgeMlp, MessagePassing, PositionMode, add_bias,
+};
 
 /// `L → FieldBatchNorm → ELU → L` on rows: Sym-MP-VIN's MLP ([`SymMlp`], equivariant
 /// linear layers) and its dense export ([`DenseMlp`], plain linear layers in evaluation mode).
@@ -74,6 +76,14 @@ impl<L: AffineLayer> EdgeMlp for EluMlp<L> {
 
     fn last(&self) -> Affine {
         self.l2.affine()
+    }
+
+    fn middle_last(&self, pre: Tensor<2>, step: usize, (w, b): &Affine) -> Tensor<2> {
+        let input = NormInput::Dense { x: pre, bias: None };
+        let y = self
+            .norm
+            .norm_act_matmul(step, input, Activation::Elu, w.clone());
+        add_bias(y, b)
     }
 
     fn middle_edges(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
