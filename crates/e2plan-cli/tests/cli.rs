@@ -852,3 +852,52 @@ fn bench_reports_each_sizes_own_peak_memory() {
     };
     assert!(small > 0 && small < large, "{small} vs {large}: {out}");
 }
+
+/// `train --recompute-edges` (MP-VIN's per-edge activations recomputed in the backward, not
+/// kept) trains the same run to the bit: the same losses, validation figures and test
+/// result. The run's configuration records the choice; planners without per-edge tensors
+/// refuse the flag in one line.
+#[test]
+fn recomputing_edges_trains_the_same_run_to_the_bit() {
+    let f = Fixture::new();
+    tiny_training_data(&f);
+    for (out, extra) in [("kept", None), ("recomputed", Some("--recompute-edges"))] {
+        let mut args = vec![
+            "train", "--data", "tiny.npz", "--model", "mp-vin", "--out", out, "--epochs", "3",
+        ];
+        args.extend(extra);
+        ok(&args, f.path());
+    }
+    let read = |p: &str| std::fs::read_to_string(f.file(p)).unwrap();
+    // Every column but the last, the epoch's wall time.
+    let figures = |run: &str| -> Vec<String> {
+        read(&format!("{run}/metrics.csv"))
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_owned())
+            .collect()
+    };
+    assert_eq!(figures("kept"), figures("recomputed"));
+    assert_eq!(read("kept/test.json"), read("recomputed/test.json"));
+    let recorded = |run: &str| {
+        let config: serde_json::Value =
+            serde_json::from_str(&read(&format!("{run}/config.json"))).unwrap();
+        config["planner"]["recompute_edges"].clone()
+    };
+    assert_ne!(recorded("kept"), true, "off unless asked for");
+    assert_eq!(recorded("recomputed"), true);
+    fails(
+        &[
+            "train",
+            "--data",
+            "tiny.npz",
+            "--model",
+            "gcn-vin",
+            "--out",
+            "g",
+            "--recompute-edges",
+        ],
+        f.path(),
+        &["recompute-edges", "mp-vin"],
+    );
+    assert!(!f.file("g").exists(), "a refused run writes nothing");
+}

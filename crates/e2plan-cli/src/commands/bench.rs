@@ -64,6 +64,10 @@ pub struct BenchArgs {
     /// Sym-MP-VIN's policy layer: equivariant (default) or plain (not equivariant).
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
+    /// MP-VIN: train with the per-edge activations recomputed in the backward
+    /// (`e2plan train --recompute-edges`).
+    #[arg(long)]
+    pub recompute_edges: bool,
     /// Print JSON lines instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -263,6 +267,9 @@ fn config(args: &BenchArgs, model: Model, extent: f32) -> CliResult<PlannerConfi
     let mut config = args.preset.planner(&choice)?;
     if let (Some(policy), Model::SymMpVin) = (args.policy, model) {
         config.set_policy(policy)?;
+    }
+    if args.recompute_edges && model == Model::MpVin {
+        config.set_recompute_edges(true)?;
     }
     Ok(config)
 }

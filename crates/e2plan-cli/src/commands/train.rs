@@ -86,6 +86,12 @@ pub struct TrainArgs {
     /// (the paper's 1).
     #[arg(long, requires = "views", conflicts_with = "resume")]
     pub map_weight: Option<f32>,
+    /// MP-VIN: recompute the messages' per-edge activations in the backward instead of
+    /// keeping them — a training step then keeps nothing per edge, for one more matrix
+    /// product per layer application (`docs/performance.md`, Memory). The same numbers. A
+    /// resumed run keeps its choice.
+    #[arg(long, conflicts_with = "resume")]
+    pub recompute_edges: bool,
 }
 
 impl TrainArgs {
@@ -111,6 +117,7 @@ impl TrainArgs {
             views: None,
             mapper: None,
             map_weight: None,
+            recompute_edges: false,
         }
     }
 
@@ -352,6 +359,9 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
     }
     if let Some(k) = args.k {
         planner.set_k(k);
+    }
+    if args.recompute_edges {
+        planner.set_recompute_edges(true)?;
     }
     if args.views.is_some() {
         let mut visual = VisualConfig::new(planner);

@@ -271,6 +271,87 @@ fn recomputing_the_kernel_in_the_backward_changes_no_bit() {
     assert_eq!(cases, 24);
 }
 
+/// ψ's per-edge work with nothing per edge kept (`edge_mlp_summed`) against its two kernels
+/// and the product kept apart: the same output, both normalisations' batch statistics and
+/// every gradient to the bit, with and without the hidden layer's bias, for both activations.
+#[test]
+fn recomputing_the_edge_rows_and_product_changes_no_bit() {
+    use super::norm_act::{EdgeRows, edge_mlp_summed, norm_act_matmul};
+    let device = Device::flex().autodiff();
+    let _serial = serial();
+    device.seed(23);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let n = batch.num_nodes();
+    let random = |shape: [usize; 2], mean: f64| {
+        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
+    };
+    for act in [Activation::Relu, Activation::Elu] {
+        for with_bias in [false, true] {
+            let what = format!("{act:?} bias={with_bias}");
+            let (c, m) = (6, 5);
+            let (u, v) = (random([n, c], 0.5), random([n, c], -0.3));
+            let w = random([c, m], 0.0);
+            let bias = random([1, m], 1.0);
+            let norms = [c, m].map(|k| (random([1, k], 1.0), random([1, k], 0.0)));
+            let params = |i: usize| {
+                let (gamma, beta) = &norms[i];
+                let k = gamma.dims()[1];
+                NormParams {
+                    gamma: gamma.clone().reshape([k]),
+                    beta: beta.clone().reshape([k]),
+                    field_dim: 1,
+                    epsilon: 1e-5,
+                    running: None,
+                }
+            };
+            let b = || with_bias.then(|| bias.clone().reshape([m]));
+            let edges = || EdgeRows {
+                u: u.clone(),
+                v: v.clone(),
+                batch: &batch,
+            };
+            let (fused, fused_stats) =
+                edge_mlp_summed(edges(), &params(0), w.clone(), b(), &params(1), act);
+            let e = edges();
+            let input = NormInput::Edges {
+                u: e.u,
+                v: e.v,
+                batch: e.batch,
+            };
+            let (x, s1) = norm_act_matmul(input, &params(0), act, w.clone());
+            let dense = NormInput::Dense { x, bias: b() };
+            let (kept, s2) = norm_act(dense, &params(1), act, Some(&batch));
+            assert_eq!(
+                values(fused.clone()),
+                values(kept.clone()),
+                "{what}: output"
+            );
+            for (fs, ks) in fused_stats.into_iter().zip([s1, s2]) {
+                let ((m1, v1), (m2, v2)) = (fs.expect("batch stats"), ks.expect("batch stats"));
+                assert_eq!(values(m1), values(m2), "{what}: mean");
+                assert_eq!(values(v1), values(v2), "{what}: variance");
+            }
+            let probe = Tensor::<2>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+            let g_fused = (fused * probe.clone()).sum().backward();
+            let g_kept = (kept * probe).sum().backward();
+            let mut inputs = vec![("u", &u), ("v", &v), ("w", &w)];
+            for (i, (gamma, beta)) in norms.iter().enumerate() {
+                inputs.push((["gamma 1", "gamma 2"][i], gamma));
+                inputs.push((["beta 1", "beta 2"][i], beta));
+            }
+            if with_bias {
+                inputs.push(("bias", &bias));
+            }
+            for (name, t) in inputs {
+                let grad = |g| values(t.grad(g).expect("a gradient"));
+                assert_eq!(grad(&g_fused), grad(&g_kept), "{what}: gradient of {name}");
+            }
+        }
+    }
+}
+
 #[test]
 fn fused_kernel_without_autodiff_equals_composed_operations() {
     let device = Device::flex();

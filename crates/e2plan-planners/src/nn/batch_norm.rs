@@ -175,9 +175,17 @@ impl FieldBatchNorm {
         device: &Device,
         kernel: impl FnOnce(&NormParams) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>),
     ) -> Tensor<2> {
+        let (y, stats) = kernel(&self.kernel_params(step, device));
+        self.record_batch_stats(step, stats);
+        y
+    }
+
+    /// The kernels' parameters of this normalisation as the `step`-th application: batch
+    /// statistics when training on an autodiff device, else the running ones.
+    pub(crate) fn kernel_params(&self, step: usize, device: &Device) -> NormParams {
         let row = self.row(step);
         let training = device.is_autodiff() && self.training.is_enabled();
-        let params = NormParams {
+        NormParams {
             gamma: self.gamma.val(),
             beta: self.beta.val(),
             field_dim: self.field_dim,
@@ -187,13 +195,17 @@ impl FieldBatchNorm {
                     |t: &RunningState<Tensor<2>>| statistics_row(t.value().to_device(device), row);
                 (stats(&self.running_mean), stats(&self.running_var))
             }),
-        };
-        let (y, stats) = kernel(&params);
+        }
+    }
+
+    /// Updates the running statistics of application `step` from a kernel's batch
+    /// statistics (none in evaluation).
+    pub(crate) fn record_batch_stats(&self, step: usize, stats: Option<(Tensor<1>, Tensor<1>)>) {
         if let Some((mean, var)) = stats {
+            let row = self.row(step);
             update_running(&self.running_mean, row, mean, self.momentum);
             update_running(&self.running_var, row, var, self.momentum);
         }
-        y
     }
 
     /// Per-channel `x · s + t` of evaluation mode for application `step`.

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
 use crate::kernels::matmul::matmul;
-use crate::kernels::norm_act::{Activation, NormInput};
+use crate::kernels::norm_act::{Activation, EdgeRows, NormInput, edge_mlp_summed};
 use crate::nn::batch_norm::FieldBatchNorm;
 use crate::nn::init::linear;
 
@@ -56,6 +56,12 @@ pub struct MessagePassingConfig {
     /// `K`); each application keeps its own batch-norm running statistics.
     #[config(default = 1)]
     pub steps: usize,
+    /// Training keeps nothing per edge for the backward (summed or mean messages): ψ's
+    /// per-edge hidden rows and product are recomputed there — one more product per
+    /// application (of three) for a training step's per-edge memory. The same function and
+    /// gradients to the bit.
+    #[config(default = false)]
+    pub recompute_edges: bool,
 }
 
 /// Linear → BatchNorm → ReLU → Linear → BatchNorm → ReLU → Linear.
@@ -66,6 +72,10 @@ pub struct Mlp {
     l2: Linear,
     n2: FieldBatchNorm,
     l3: Linear,
+    /// Whether training keeps nothing per edge (summed messages): the hidden rows and
+    /// product are recomputed in the backward ([`MessagePassingConfig::recompute_edges`]).
+    #[module(skip)]
+    recompute_edges: bool,
 }
 
 /// `x W[rows]`: a product with a block of rows of a weight `[d_in, d_out]` (fast form only,
@@ -83,6 +93,7 @@ impl Mlp {
             l2: linear(hidden, hidden, device),
             n2: FieldBatchNorm::channels(hidden, steps, device),
             l3: linear(hidden, d_out, device),
+            recompute_edges: false,
         }
     }
 }
@@ -243,11 +254,24 @@ impl Mlp {
         summed: bool,
     ) -> Tensor<2> {
         let relu = Activation::Relu;
+        let bias = self.l2.bias.as_ref().map(|b| b.val());
+        if summed && self.recompute_edges {
+            let device = u.device();
+            let (first, second) = (
+                self.n1.kernel_params(step, &device),
+                self.n2.kernel_params(step, &device),
+            );
+            let edges = EdgeRows { u, v, batch };
+            let w = self.l2.weight.val();
+            let (y, [s1, s2]) = edge_mlp_summed(edges, &first, w, bias, &second, relu);
+            self.n1.record_batch_stats(step, s1);
+            self.n2.record_batch_stats(step, s2);
+            return y;
+        }
         let input = NormInput::Edges { u, v, batch };
         let x = self
             .n1
             .norm_act_matmul(step, input, relu, self.l2.weight.val());
-        let bias = self.l2.bias.as_ref().map(|b| b.val());
         let sum_into = summed.then_some(batch);
         self.n2
             .norm_act(step, NormInput::Dense { x, bias }, relu, sum_into)
@@ -270,14 +294,16 @@ impl MessagePassingConfig {
     pub fn init(&self, device: &Device) -> MessagePassing {
         let pos = 2 * self.positions.fields();
         let steps = self.steps;
+        let mut psi = Mlp::new(
+            pos + 2 * self.d_input,
+            self.hidden,
+            self.d_input,
+            steps,
+            device,
+        );
+        psi.recompute_edges = self.recompute_edges;
         MessagePassing::from_mlps(
-            Mlp::new(
-                pos + 2 * self.d_input,
-                self.hidden,
-                self.d_input,
-                steps,
-                device,
-            ),
+            psi,
             Mlp::new(2 * self.d_input, self.hidden, self.d_output, steps, device),
             self.d_input,
             self.positions,

@@ -289,31 +289,58 @@ impl PlannerConfig {
     /// About how many bytes one training step takes on a batch of `graphs` graphs with
     /// `nodes` nodes and `edges` message edges (self-loops included) in all: the activations
     /// kept for the backward pass of every layer application, and the weights. An estimate
-    /// (measured peaks at the paper preset are within 10 % of it), for refusing a step that
-    /// cannot fit before it is tried.
+    /// (at or above the measured peaks of `docs/performance.md`, Memory), for refusing a step
+    /// that cannot fit before it is tried.
     pub fn step_bytes(&self, graphs: u64, nodes: u64, edges: u64) -> u64 {
         let f32s = |x: u64| x.saturating_mul(4);
-        // Per application of a message-passing layer: three per-edge tensors of the hidden
-        // width (the normalised rows, the hidden product, their gradients) and a few per node.
-        let message_passing = |applications: usize, hidden: u64, node_width: u64| {
-            let per_edge = edges.saturating_mul(hidden).saturating_mul(3);
-            let per_node = nodes
-                .saturating_mul(node_width.max(hidden))
-                .saturating_mul(8);
-            f32s((applications as u64).saturating_mul(per_edge.saturating_add(per_node)))
-        };
+        // Per application of a message-passing layer, rows kept for the backward: per edge
+        // of the hidden width, and per node of the widest width (projections, the
+        // normalisations' inputs, gradients in flight, the allocator's slack: bounds fitted to
+        // the measured peaks). Plain MP-VIN keeps its hidden product's output per edge (two
+        // rows with the slack; none with `recompute_edges`), and its backward holds three
+        // per-edge rows at a time. Sym-MP-VIN's fused kernel sums its per-edge rows into the
+        // nodes and keeps none (except with max aggregation, which forms them).
+        let layers =
+            |applications: usize, per_edge: u64, per_node: u64, hidden: u64, width: u64| {
+                let edge_rows = edges.saturating_mul(hidden);
+                let kept = edge_rows.saturating_mul(per_edge).saturating_add(
+                    nodes
+                        .saturating_mul(width.max(hidden))
+                        .saturating_mul(per_node),
+                );
+                let in_flight = if per_edge > 0 || self.base().recomputes_edges() {
+                    edge_rows.saturating_mul(3)
+                } else {
+                    0
+                };
+                f32s(
+                    (applications as u64)
+                        .saturating_mul(kept)
+                        .saturating_add(in_flight),
+                )
+            };
         match self {
             Self::MpVin(c) => {
                 let hidden = c.mp_h.max(c.mp_q) as u64;
                 let weights = f32s(16 * hidden * hidden);
-                message_passing(c.k.saturating_add(3), hidden, c.l_h.max(c.l_q) as u64)
-                    .saturating_add(weights)
+                let per_edge = if c.recompute_edges == Some(true) {
+                    0
+                } else {
+                    2
+                };
+                let width = c.l_h.max(c.l_q) as u64;
+                layers(c.k.saturating_add(3), per_edge, 13, hidden, width).saturating_add(weights)
             }
             Self::SymMpVin(c) => {
                 let (hidden, width) = sym_widths(c);
                 // Every equivariant weight is assembled densely once per pass.
                 let weights = f32s(hidden.saturating_mul(hidden).saturating_mul(16));
-                message_passing(c.k.saturating_add(3), hidden, width).saturating_add(weights)
+                let per_edge = if c.aggregation == Aggregation::Max {
+                    2
+                } else {
+                    0
+                };
+                layers(c.k.saturating_add(3), per_edge, 10, hidden, width).saturating_add(weights)
             }
             Self::GnnVin(c) => {
                 let width = (c.l_h.max(c.l_q) + 2) as u64;
@@ -375,11 +402,30 @@ impl PlannerConfig {
                 let views = step.saturating_sub(v.planner.step_bytes(graphs, nodes, edges)) / 2;
                 planner.saturating_add(views)
             }
+            // Two applications' per-edge rows (the first kernel's output and the product's)
+            // and per-node ones at a time, whether or not training recomputes them.
+            Self::MpVin(c) => {
+                let hidden = c.mp_h.max(c.mp_q) as u64;
+                let width = (c.l_h.max(c.l_q) as u64).max(hidden);
+                let per_edge = edges.saturating_mul(hidden).saturating_mul(3);
+                let per_node = nodes.saturating_mul(width).saturating_mul(8);
+                let weights = hidden.saturating_mul(hidden).saturating_mul(2);
+                per_edge
+                    .saturating_add(per_node)
+                    .saturating_mul(2)
+                    .saturating_add(weights)
+                    .saturating_mul(4)
+            }
             other => {
                 let applications = other.k().saturating_add(3) as u64;
                 other.step_bytes(graphs, nodes, edges) / applications * 2
             }
         }
+    }
+
+    /// Whether training recomputes plain MP-VIN's per-edge rows instead of keeping them.
+    fn recomputes_edges(&self) -> bool {
+        matches!(self, Self::MpVin(c) if c.recompute_edges == Some(true))
     }
 
     /// The model's name on the command line.
@@ -469,6 +515,27 @@ impl PlannerConfig {
             }
         }
         Ok(())
+    }
+
+    /// Makes MP-VIN's training keep nothing per edge for the backward
+    /// ([`MpVinConfig::recompute_edges`]).
+    ///
+    /// # Errors
+    /// [`Error::Setting`] for any other planner: only plain MP-VIN keeps per-edge tensors
+    /// (Sym-MP-VIN sums its per-edge rows into the nodes and keeps none).
+    pub fn set_recompute_edges(&mut self, on: bool) -> Result<()> {
+        match self {
+            Self::MpVin(c) => {
+                c.recompute_edges = Some(on);
+                Ok(())
+            }
+            Self::Visual(c) => c.planner.set_recompute_edges(on),
+            other => Err(Error::setting(
+                "recompute-edges",
+                "--model mp-vin, the one planner that keeps per-edge tensors for its backward",
+                other.name(),
+            )),
+        }
     }
 
     /// Sets Sym-MP-VIN's policy layer (equivariant or plain).
@@ -827,6 +894,43 @@ pub(crate) mod tests {
             let twice = config.inference_bytes(1, 2 * nodes, 2 * edges);
             let ratio = twice as f64 / once as f64;
             assert!((1.9..2.1).contains(&ratio), "{model:?}: ×{ratio}");
+        }
+    }
+
+    /// A training step's estimate stays at or above the peaks `e2plan bench` measured
+    /// (`docs/performance.md`, Memory: 32 Graph World graphs, 4 096 nodes and 52 346 edges at
+    /// 128 nodes, 8 192 and 103 500 at 256), and within 2× of them, so that runs are neither
+    /// started where they cannot fit nor refused where they can.
+    #[test]
+    fn a_step_estimate_bounds_the_measured_peaks() {
+        use crate::{Model, ModelChoice, PolicyHead, Preset};
+        let mb = 1e6;
+        // (model, preset, recompute, nodes, edges, measured peak in MB)
+        let measured = [
+            (Model::MpVin, Preset::Paper, false, 4_096, 52_346, 2_590),
+            (Model::MpVin, Preset::Paper, true, 4_096, 52_346, 1_270),
+            (Model::MpVin, Preset::Paper, false, 8_192, 103_500, 4_550),
+            (Model::MpVin, Preset::Paper, true, 8_192, 103_500, 2_630),
+            (Model::MpVin, Preset::Cpu, false, 4_096, 52_346, 630),
+            (Model::SymMpVin, Preset::Paper, false, 4_096, 52_346, 3_140),
+            (Model::SymMpVin, Preset::Cpu, false, 4_096, 52_346, 870),
+        ];
+        for (model, preset, recompute, nodes, edges, peak) in measured {
+            let peak = f64::from(peak);
+            let mut choice = ModelChoice::new(model, PolicyHead::Continuous);
+            if model == Model::SymMpVin {
+                choice.group = Some(e2plan_symmetry::Group::dihedral(8).unwrap());
+            }
+            let mut config = preset.planner(&choice).unwrap();
+            if recompute {
+                config.set_recompute_edges(true).unwrap();
+            }
+            let estimate = config.step_bytes(32, nodes, edges) as f64 / mb;
+            let what = format!("{model:?} {preset:?} recompute={recompute} {nodes} nodes");
+            assert!(
+                (peak..2.0 * peak).contains(&estimate),
+                "{what}: estimated {estimate:.0} MB, measured {peak} MB"
+            );
         }
     }
 

@@ -38,6 +38,11 @@ pub struct MpVinConfig {
     /// Message aggregation of every layer.
     #[config(default = "Aggregation::Sum")]
     pub aggregation: Aggregation,
+    /// `Some(true)`: training recomputes ψ's per-edge activations in the backward instead of
+    /// keeping them (`MessagePassingConfig::recompute_edges`): less memory, one more product
+    /// per layer application; the same numbers. `None` (runs written before the choice
+    /// existed) keeps them.
+    pub recompute_edges: Option<bool>,
 }
 
 /// The planner.
@@ -57,6 +62,7 @@ impl MpVinConfig {
             MessagePassingConfig::new(d_in, d_out, hidden, self.positions)
                 .with_aggregation(self.aggregation)
                 .with_steps(steps)
+                .with_recompute_edges(self.recompute_edges.unwrap_or(false))
                 .init(device)
         };
         MpVin {

@@ -11,7 +11,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 
 use super::kernel::{self, Norm, Spec};
-use super::{Activation, NormInput, NormParams};
+use super::{Activation, EdgeRows, NormInput, NormParams};
 use crate::batch::GraphBatch;
 use crate::kernels::dispatch::{AdTensor, contiguous, flex_tensor, record, values};
 use crate::kernels::matmul::{Read, product};
@@ -185,6 +185,110 @@ pub(super) fn norm_act_matmul(
         flex_tensor(y, [rows, n]),
     );
     (Tensor::from_primitive::<Autodiff<Flex>>(out), f.stats)
+}
+
+/// The per-edge part of plain MP-VIN's ψ summed into the nodes,
+/// `Σ_{j→i} act(norm₂(act(norm₁(u_i + v_j)) · w + bias))`, keeping nothing per edge for the
+/// backward: it recomputes the first kernel's rows and the product from `u`, `v`, `w` and the
+/// two normalisations (the same values to the bit), then runs the two kernels' and the
+/// product's backward as [`norm_act_matmul`] and [`norm_act`] would.
+pub(super) fn edge_mlp_summed(
+    edges: EdgeRows<'_>,
+    first: &NormParams,
+    w: Tensor<2>,
+    bias: Option<Tensor<1>>,
+    second: &NormParams,
+    act: Activation,
+) -> (Tensor<2>, [Option<(Tensor<1>, Tensor<1>)>; 2]) {
+    let EdgeRows { u, v, batch } = edges;
+    let f1 = forward(NormInput::Edges { u, v, batch }, first, act, None);
+    let w = ad(w);
+    let w_host = contiguous(w.primitive().clone());
+    let (rows, c) = (f1.state.spec.rows, f1.state.spec.channels);
+    let n = values(&w_host).len() / c;
+    let x = product(
+        [rows, c, n],
+        values(&f1.out),
+        Read::Plain,
+        values(&w_host),
+        Read::Plain,
+    );
+    drop(f1.out);
+    let x = Tensor::from_primitive::<Autodiff<Flex>>(AdTensor::new(flex_tensor(x, [rows, n])));
+    let f2 = forward(NormInput::Dense { x, bias }, second, act, Some(batch));
+    let state = RecomputedState {
+        first: f1.state,
+        w: w_host,
+        second: f2.state.without_rows(),
+    };
+    let [u, v, g1, b1] = &f1.parents;
+    let [_, bias, g2, b2] = &f2.parents;
+    let out = record(
+        EdgeMlpBackward,
+        [u, v, g1, b1, &w, bias, g2, b2],
+        state,
+        f2.out,
+    );
+    (
+        Tensor::from_primitive::<Autodiff<Flex>>(out),
+        [f1.stats, f2.stats],
+    )
+}
+
+#[derive(Debug)]
+struct EdgeMlpBackward;
+
+#[derive(Clone, Debug)]
+struct RecomputedState {
+    /// The first kernel (`u`, `v` and its normalisation).
+    first: State,
+    /// `[channels, n]`.
+    w: FlexTensor,
+    /// The second kernel, without its rows (the product's output, recomputed).
+    second: State,
+}
+
+impl Backward<Flex, 8> for EdgeMlpBackward {
+    type State = RecomputedState;
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 8>,
+        grads: &mut Gradients,
+        _checkpointer: &mut Checkpointer,
+    ) {
+        let grad = contiguous(grads.consume::<Flex>(&ops.node));
+        let RecomputedState { first, w, second } = &ops.state;
+        let [pu, pv, pg1, pb1, pw, pbias, pg2, pb2] = ops.parents.map(|p| p.map(|n| n.id));
+        let (u, v) = (values(&first.a), first.b.as_ref().map(values));
+        let (rows, c) = (first.spec.rows, first.spec.channels);
+        let n = values(w).len() / c;
+        let h = kernel::recompute(&first.spec, u, v, &first.norm);
+        let x = product([rows, c, n], &h, Read::Plain, values(w), Read::Plain);
+        let bias = second.b.as_ref().map(values);
+        let g2 = kernel::backward(&second.spec, &x, bias, &second.norm, values(&grad));
+        drop(x);
+        let dx = &g2.a;
+        if let Some(id) = pw {
+            let dw = product([c, rows, n], &h, Read::Transposed, dx, Read::Plain);
+            grads.register::<Flex>(id, flex_tensor(dw, [c, n]));
+        }
+        drop(h);
+        let dh = product([rows, n, c], dx, Read::Plain, values(w), Read::Transposed);
+        let g1 = kernel::backward(&first.spec, u, v, &first.norm, &dh);
+        first.register(g1, [pu, pv, pg1, pb1], grads);
+        second.register(g2, [None, pbias, pg2, pb2], grads);
+    }
+}
+
+impl State {
+    /// The same state without its main rows, for a backward that recomputes them.
+    fn without_rows(self) -> Self {
+        Self {
+            a: flex_tensor(Vec::new(), [0, self.spec.channels]),
+            ..self
+        }
+    }
 }
 
 fn forward(

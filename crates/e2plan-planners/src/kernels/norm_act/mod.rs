@@ -148,6 +148,56 @@ pub fn norm_act_matmul(
     (crate::kernels::matmul::matmul(h, w), stats)
 }
 
+/// The rows `u[dst] + v[src]` of every edge of `batch`.
+pub struct EdgeRows<'a> {
+    /// `[num_nodes, channels]`, gathered at the destinations.
+    pub u: Tensor<2>,
+    /// `[num_nodes, channels]`, gathered at the sources.
+    pub v: Tensor<2>,
+    /// The edges.
+    pub batch: &'a GraphBatch,
+}
+
+/// `Σ_{j→i} act(norm₂(act(norm₁(u_i + v_j)) · w + bias))` per node (`w: [channels, n]`):
+/// [`norm_act_matmul`] on the edges followed by [`norm_act`] summed into the nodes, the same
+/// values to the bit, except that when training on burn-flex nothing per edge is kept for the
+/// backward: it recomputes the first kernel's rows and the product (one more product and one
+/// more pass of the kernel) — plain MP-VIN's per-edge work with its memory cut to node-level
+/// tensors. Returns the two normalisations' batch statistics.
+pub fn edge_mlp_summed(
+    edges: EdgeRows<'_>,
+    first: &NormParams,
+    w: Tensor<2>,
+    bias: Option<Tensor<1>>,
+    second: &NormParams,
+    act: Activation,
+) -> (Tensor<2>, [Option<(Tensor<1>, Tensor<1>)>; 2]) {
+    let EdgeRows { u, v, batch } = edges;
+    let input = || NormInput::Edges {
+        u: u.clone(),
+        v: v.clone(),
+        batch,
+    };
+    let dense = |x| NormInput::Dense {
+        x,
+        bias: bias.clone(),
+    };
+    // The second kernel's own tensors: its bias, γ and β (`w` stands in for its rows).
+    let second_own = kernel_tensors(&dense(w.clone()), second)
+        .into_iter()
+        .skip(1);
+    let tracked = std::iter::once(w.clone())
+        .chain(kernel_tensors(&input(), first))
+        .chain(second_own)
+        .all(on_autodiff_flex);
+    if tracked {
+        return autodiff::edge_mlp_summed(EdgeRows { u, v, batch }, first, w, bias, second, act);
+    }
+    let (x, s1) = norm_act_matmul(input(), first, act, w);
+    let (y, s2) = norm_act(dense(x), second, act, Some(batch));
+    (y, [s1, s2])
+}
+
 /// The kernel's tensor inputs, as rows: `x` and the bias, or `u` and `v`; γ and β.
 fn kernel_tensors(input: &NormInput<'_>, params: &NormParams) -> Vec<Tensor<2>> {
     let mut tensors = match input {
