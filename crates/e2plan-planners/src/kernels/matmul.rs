@@ -34,7 +34,7 @@ std::thread_local! {
         const { std::cell::RefCell::new(None) };
 }
 
-/// One matrix product as [`product`] ran it: `[m, k] · [k, n]`, each operand read as stored
+/// One matrix product as the kernel ran it: `[m, k] · [k, n]`, each operand read as stored
 /// or transposed (the backward's products read one operand transposed).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Product {

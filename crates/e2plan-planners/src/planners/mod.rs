@@ -745,12 +745,12 @@ impl Planner {
         }
     }
 
-    /// The planner as evaluation runs it: [`AutodiffModule::valid`] (no autodiff, running
+    /// The planner as evaluation runs it: [`Module::valid`] (no autodiff, running
     /// batch-norm statistics), with Sym-MP-VIN's equivariant weights assembled once into
     /// dense ones ([`SymMpVin::export`]) — the same function, without the assembly on every
     /// forward call. Built once per evaluation, so it cannot outlive a parameter change.
     ///
-    /// [`AutodiffModule::valid`]: burn::module::AutodiffModule::valid
+    /// [`Module::valid`]: burn::module::Module::valid
     pub fn for_inference(&self) -> Inference {
         match self.valid() {
             Self::SymMpVin(m) => Inference::Dense(m.export()),

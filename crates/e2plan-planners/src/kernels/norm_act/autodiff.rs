@@ -1,4 +1,6 @@
-//! [`super::norm_act`] on `Autodiff<Flex>`, with its hand-written backward.
+//! [`super::norm_act`], [`super::norm_act_matmul`] and [`super::edge_mlp_summed`] on
+//! `Autodiff<Flex>`, with their hand-written backwards: the last two keep less for the
+//! backward than their parts would and recompute the rest there, to the bit.
 
 use std::sync::Arc;
 

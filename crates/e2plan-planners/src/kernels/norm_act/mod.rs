@@ -22,6 +22,12 @@
 //! backend the same function is composed from burn operations. The per-edge reference
 //! implementation never uses it, so the tests that compare the fast message passing with the
 //! reference also check this kernel and its gradients.
+//!
+//! Memory: a training step keeps what each backward reads until the backward runs. Where the
+//! kernel's output only feeds a product, [`norm_act_matmul`] keeps the kernel's inputs (which
+//! it keeps anyway) instead of that output and recomputes it in the backward — the same
+//! chunks in the same order, so the same bits; [`edge_mlp_summed`] does the same for plain
+//! MP-VIN's whole per-edge work, the product included, so that nothing per edge is kept.
 
 mod autodiff;
 mod kernel;
