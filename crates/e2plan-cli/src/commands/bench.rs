@@ -64,7 +64,7 @@ pub struct BenchArgs {
     /// Sym-MP-VIN's policy layer: equivariant (default) or plain (not equivariant).
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
-    /// MP-VIN: train with the per-edge activations recomputed in the backward
+    /// MP-VIN and Sym-MP-VIN: train with the wide rows recomputed in the backward
     /// (`e2plan train --recompute-edges`).
     #[arg(long)]
     pub recompute_edges: bool,
@@ -268,7 +268,7 @@ fn config(args: &BenchArgs, model: Model, extent: f32) -> CliResult<PlannerConfi
     if let (Some(policy), Model::SymMpVin) = (args.policy, model) {
         config.set_policy(policy)?;
     }
-    if args.recompute_edges && model == Model::MpVin {
+    if args.recompute_edges && matches!(model, Model::MpVin | Model::SymMpVin) {
         config.set_recompute_edges(true)?;
     }
     Ok(config)

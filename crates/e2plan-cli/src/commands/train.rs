@@ -86,10 +86,11 @@ pub struct TrainArgs {
     /// (the paper's 1).
     #[arg(long, requires = "views", conflicts_with = "resume")]
     pub map_weight: Option<f32>,
-    /// MP-VIN: recompute the messages' per-edge activations in the backward instead of
-    /// keeping them — a training step then keeps nothing per edge, for one more matrix
-    /// product per layer application (`docs/performance.md`, Memory). The same numbers. A
-    /// resumed run keeps its choice.
+    /// Less memory: MP-VIN recomputes the messages' per-edge activations in the backward
+    /// instead of keeping them (one more matrix product per layer application; the same
+    /// numbers to the bit), Sym-MP-VIN its value-iteration layer's per-node first-layer rows
+    /// (the same numbers to float32 round-off); `docs/performance.md`, Memory. A resumed run
+    /// keeps its choice.
     #[arg(long, conflicts_with = "resume")]
     pub recompute_edges: bool,
 }

@@ -352,6 +352,96 @@ fn recomputing_the_edge_rows_and_product_changes_no_bit() {
     }
 }
 
+/// Edge rows from narrow projections recomputed in the backward (`projected_summed`) against
+/// the products, the bias and the kernel kept apart: the same output, batch statistics and
+/// gradients to the bit, except the bias's (summed over the rows in f64 here, by burn in f32).
+#[test]
+fn recomputing_projected_rows_changes_no_bit() {
+    use super::matmul::matmul;
+    use super::norm_act::{ProjectedRows, projected_summed};
+    let device = Device::flex().autodiff();
+    let _serial = serial();
+    device.seed(29);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let n = batch.num_nodes();
+    let random = |shape: [usize; 2], mean: f64| {
+        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
+    };
+    for field_dim in [1, 4] {
+        let (d, c) = (5, 8);
+        let fields = c / field_dim;
+        let (xu, xv, w) = (
+            random([n, d], 0.3),
+            random([n, d], -0.2),
+            random([d, c], 0.0),
+        );
+        let bias = random([1, c], 0.5);
+        let (gamma, beta) = (random([1, fields], 1.0), random([1, fields], 0.0));
+        let params = || NormParams {
+            gamma: gamma.clone().reshape([fields]),
+            beta: beta.clone().reshape([fields]),
+            field_dim,
+            epsilon: 1e-5,
+            running: None,
+        };
+        let rows = ProjectedRows {
+            xu: xu.clone(),
+            xv: xv.clone(),
+            w: w.clone(),
+            bias: Some(bias.clone().reshape([c])),
+            batch: &batch,
+        };
+        let (fused, fused_stats) = projected_summed(rows, &params(), Activation::Elu);
+        let u = matmul(xu.clone(), w.clone()) + bias.clone();
+        let v = matmul(xv.clone(), w.clone());
+        let input = NormInput::Edges {
+            u,
+            v,
+            batch: &batch,
+        };
+        let (kept, kept_stats) = norm_act(input, &params(), Activation::Elu, Some(&batch));
+        assert_eq!(
+            values(fused.clone()),
+            values(kept.clone()),
+            "d={field_dim}: output"
+        );
+        let ((m1, v1), (m2, v2)) = (fused_stats.unwrap(), kept_stats.unwrap());
+        assert_eq!(values(m1), values(m2), "d={field_dim}: mean");
+        assert_eq!(values(v1), values(v2), "d={field_dim}: variance");
+        let probe = Tensor::<2>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+        let g_fused = (fused * probe.clone()).sum().backward();
+        let g_kept = (kept * probe).sum().backward();
+        let grad = |t: &Tensor<2>, g| values(t.grad(g).expect("a gradient"));
+        for (name, t) in [
+            ("xu", &xu),
+            ("xv", &xv),
+            ("w", &w),
+            ("gamma", &gamma),
+            ("beta", &beta),
+        ] {
+            assert_eq!(
+                grad(t, &g_fused),
+                grad(t, &g_kept),
+                "d={field_dim}: gradient of {name}"
+            );
+        }
+        let (fast, slow) = (grad(&bias, &g_fused), grad(&bias, &g_kept));
+        if field_dim == 1 {
+            // A per-channel shift before per-channel batch statistics: the analytic gradient is
+            // zero, so both sides must be round-off against the norm's own gradients.
+            let largest = |v: Vec<f32>| v.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let tiny = 1e-4 * (largest(grad(&gamma, &g_kept)) + largest(grad(&beta, &g_kept)));
+            let worst = largest(fast).max(largest(slow));
+            assert!(worst <= tiny, "bias gradient {worst} is not round-off");
+        } else {
+            let err = rel(&fast, &slow);
+            assert!(err < 1e-5, "d={field_dim}: bias gradient differs by {err}");
+        }
+    }
+}
+
 #[test]
 fn fused_kernel_without_autodiff_equals_composed_operations() {
     let device = Device::flex();

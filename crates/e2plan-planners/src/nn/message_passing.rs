@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Aggregation, GraphBatch};
 use crate::kernels::matmul::matmul;
-use crate::kernels::norm_act::{Activation, EdgeRows, NormInput, edge_mlp_summed};
+use crate::kernels::norm_act::{Activation, EdgeRows, NormInput, ProjectedRows, edge_mlp_summed};
 use crate::nn::batch_norm::FieldBatchNorm;
 use crate::nn::init::linear;
 
@@ -189,6 +189,21 @@ pub trait EdgeMlp: Module + core::fmt::Debug {
         self.middle(pre, step)
     }
 
+    /// [`EdgeMlp::middle_summed`] with `u = xu · w + bias` and `v = xv · w` formed from
+    /// narrow node rows; the equivariant MLP overrides this so that training recomputes `u`
+    /// and `v` in the backward instead of keeping them (`kernels::norm_act::projected_summed`).
+    fn middle_summed_projected(&self, rows: ProjectedRows<'_>, step: usize) -> Tensor<2> {
+        let ProjectedRows {
+            xu,
+            xv,
+            w,
+            bias,
+            batch,
+        } = rows;
+        let u = add_bias(matmul(xu, w.clone()), &bias);
+        self.middle_summed(batch, u, matmul(xv, w), step)
+    }
+
     /// `Σ_{j → i} middle(u_i + v_j)` per node: `[num_nodes, hidden]`.
     fn middle_summed(
         &self,
@@ -287,6 +302,10 @@ pub struct MessagePassing<M: EdgeMlp = Mlp> {
     absolute: bool,
     #[module(skip)]
     aggregation: Aggregation,
+    /// Whether training recomputes ψ's first-layer rows `u`, `v` in the backward
+    /// ([`MessagePassing::with_recomputed_projections`]).
+    #[module(skip)]
+    recompute_projections: bool,
 }
 
 impl MessagePassingConfig {
@@ -350,7 +369,25 @@ impl<M: EdgeMlp> MessagePassing<M> {
             d_input,
             absolute: positions == PositionMode::Absolute,
             aggregation,
+            recompute_projections: false,
         }
+    }
+
+    /// The same layer, training with ψ's first-layer rows `u` and `v` (one per node, of the
+    /// hidden width) recomputed in the backward from the node features and positions instead
+    /// of kept (summed or mean messages; the equivariant MLP): less memory for two more
+    /// products of the input width per application. The same function to float32 round-off.
+    pub fn with_recomputed_projections(self, on: bool) -> Self {
+        Self {
+            recompute_projections: on,
+            ..self
+        }
+    }
+
+    /// Whether training recomputes ψ's first-layer rows
+    /// ([`MessagePassing::with_recomputed_projections`]).
+    pub fn recompute_projections(&self) -> bool {
+        self.recompute_projections
     }
 
     /// The same layer with ψ and φ replaced by `f(ψ)` and `f(φ)` (e.g. exported to dense
@@ -362,6 +399,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             d_input: self.d_input,
             absolute: self.absolute,
             aggregation: self.aggregation,
+            recompute_projections: self.recompute_projections,
         }
     }
 
@@ -400,6 +438,13 @@ impl<M: EdgeMlp> MessagePassing<M> {
         let (w, b1) = weights.psi.0.clone(); // rows: positions, f_i, f_j
         let d = self.d_input;
         let pos = w.dims()[0] - 2 * d;
+        let (w_last, b_last) = weights.psi.1.clone();
+        if self.recompute_projections && self.aggregation != Aggregation::Max {
+            let rows = self.projected_rows(batch, features.clone(), w, b1);
+            let summed = self.psi.middle_summed_projected(rows, step);
+            let messages = self.summed_messages(batch, summed, w_last, b_last);
+            return self.update(features, messages, step, weights);
+        }
         // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
         // (p_j − p_i, or p_i and p_j): everything folds into one projection per destination
         // node (f_i, p_i, bias) and one per source node (f_j, p_j), gathered and added per edge.
@@ -415,7 +460,6 @@ impl<M: EdgeMlp> MessagePassing<M> {
             u = u + b.unsqueeze_dim(0);
         }
         let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
-        let (w_last, b_last) = weights.psi.1.clone();
         let messages = match self.aggregation {
             Aggregation::Max => {
                 let h = self.psi.middle_edges(batch, u, v, step); // [E, hidden]
@@ -423,16 +467,73 @@ impl<M: EdgeMlp> MessagePassing<M> {
             }
             Aggregation::Sum | Aggregation::Mean => {
                 let summed = self.psi.middle_summed(batch, u, v, step);
-                let mut m = matmul(summed, w_last);
-                if let Some(bias) = b_last {
-                    m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
-                }
-                if self.aggregation == Aggregation::Mean {
-                    m = m / batch.degree.clone();
-                }
-                m
+                self.summed_messages(batch, summed, w_last, b_last)
             }
         };
+        self.update(features, messages, step, weights)
+    }
+
+    /// ψ's first layer as narrow rows times its whole weight: `u = xu · w + b` and
+    /// `v = xv · w`, with `xu`, `xv` the positions (negated for `u` in the relative form),
+    /// the features and zeros, laid out as the weight's rows `[positions, f_i, f_j]`.
+    fn projected_rows<'a>(
+        &self,
+        batch: &'a GraphBatch,
+        features: Tensor<2>,
+        w: Tensor<2>,
+        bias: Option<Tensor<1>>,
+    ) -> ProjectedRows<'a> {
+        let [n, d] = features.dims();
+        let device = features.device();
+        let zeros = |width: usize| Tensor::<2>::zeros([n, width], &device);
+        let p = batch.positions.clone();
+        let (xu, xv) = if self.absolute {
+            (
+                vec![p.clone(), zeros(2), features.clone(), zeros(d)],
+                vec![zeros(2), p, zeros(d), features],
+            )
+        } else {
+            (
+                vec![p.clone().neg(), features.clone(), zeros(d)],
+                vec![p, zeros(d), features],
+            )
+        };
+        ProjectedRows {
+            xu: Tensor::cat(xu, 1),
+            xv: Tensor::cat(xv, 1),
+            w,
+            bias,
+            batch,
+        }
+    }
+
+    /// ψ's last layer after the sum (or mean) of its hidden rows: `Σ_j (h_ij W + b)`.
+    fn summed_messages(
+        &self,
+        batch: &GraphBatch,
+        summed: Tensor<2>,
+        w_last: Tensor<2>,
+        b_last: Option<Tensor<1>>,
+    ) -> Tensor<2> {
+        let mut m = matmul(summed, w_last);
+        if let Some(bias) = b_last {
+            m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
+        }
+        if self.aggregation == Aggregation::Mean {
+            m = m / batch.degree.clone();
+        }
+        m
+    }
+
+    /// φ on `[f_i, m_i]`.
+    fn update(
+        &self,
+        features: Tensor<2>,
+        messages: Tensor<2>,
+        step: usize,
+        weights: &LayerWeights,
+    ) -> Tensor<2> {
+        let d = self.d_input;
         // φ's first layer on [f_i, m_i] without the concatenation.
         let (v, b1) = weights.phi.0.clone();
         let rows = v.dims()[0];

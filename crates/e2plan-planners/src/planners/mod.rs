@@ -517,22 +517,26 @@ impl PlannerConfig {
         Ok(())
     }
 
-    /// Makes MP-VIN's training keep nothing per edge for the backward
-    /// ([`MpVinConfig::recompute_edges`]).
+    /// Makes training recompute the message passing's wide rows in the backward instead of
+    /// keeping them: MP-VIN's per-edge rows ([`MpVinConfig::recompute_edges`]), Sym-MP-VIN's
+    /// per-node first-layer rows of Qw ([`SymMpVinConfig::recompute_edges`]).
     ///
     /// # Errors
-    /// [`Error::Setting`] for any other planner: only plain MP-VIN keeps per-edge tensors
-    /// (Sym-MP-VIN sums its per-edge rows into the nodes and keeps none).
+    /// [`Error::Setting`] for any other planner.
     pub fn set_recompute_edges(&mut self, on: bool) -> Result<()> {
         match self {
             Self::MpVin(c) => {
                 c.recompute_edges = Some(on);
                 Ok(())
             }
+            Self::SymMpVin(c) => {
+                c.recompute_edges = Some(on);
+                Ok(())
+            }
             Self::Visual(c) => c.planner.set_recompute_edges(on),
             other => Err(Error::setting(
                 "recompute-edges",
-                "--model mp-vin, the one planner that keeps per-edge tensors for its backward",
+                "--model mp-vin or sym-mp-vin, the message-passing planners",
                 other.name(),
             )),
         }

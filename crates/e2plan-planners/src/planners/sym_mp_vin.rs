@@ -71,6 +71,11 @@ pub struct SymMpVinConfig {
     /// The policy layer Π: equivariant (`None`, the default, or `Some(Equivariant)`), or a
     /// plain message passing on `Q`'s channels, as the authors' release offers.
     pub policy: Option<PolicyKind>,
+    /// `Some(true)`: training recomputes Qw's first-layer rows (one per node, of the hidden
+    /// width) in the backward instead of keeping them (`train --recompute-edges`): less
+    /// memory, two more narrow products per application, the same function to round-off.
+    /// `None` (runs written before the choice existed) keeps them.
+    pub recompute_edges: Option<bool>,
 }
 
 /// Whether Sym-MP-VIN's policy layer is equivariant.
@@ -145,7 +150,10 @@ impl SymMpVinConfig {
         Ok(SymMpVin {
             embed: mp(&t.input, &t.latent, h, 1)?,
             reward: mp(&t.latent, &t.value, h, 1)?,
-            q: mp(&t.value.concat(&t.value)?, &t.q, hq, self.k)?,
+            // Qw's input is narrow (two value fields), so its rows are cheap to recompute; the
+            // layers applied once keep theirs.
+            q: mp(&t.value.concat(&t.value)?, &t.q, hq, self.k)?
+                .with_recomputed_projections(self.recompute_edges == Some(true)),
             policy: if self.policy_kind() == PolicyKind::Plain {
                 PolicyLayer::Plain(
                     MessagePassingConfig::new(t.q.dim(), t.action.dim(), h, self.positions)
@@ -404,5 +412,57 @@ mod tests {
         let once = parameter_gradients(&planner, planner.forward(&batch));
         let each = parameter_gradients(&planner, per_call(&planner, &batch));
         assert_same_outputs_and_gradients(&once, &each, 11);
+    }
+
+    /// Qw's first-layer rows recomputed in the backward (`recompute_edges`) instead of kept:
+    /// the same outputs and every parameter's gradient, relative and absolute positions.
+    #[test]
+    fn recomputing_qws_rows_keeps_the_outputs_and_every_gradient() {
+        let device = Device::flex().autodiff();
+        let cfg = GraphWorldConfig {
+            nodes: 20,
+            k: 6,
+            extent: 8.0,
+            ..Default::default()
+        };
+        let sizes = SplitSizes {
+            train: 2,
+            val: 0,
+            test: 0,
+        };
+        let data = generate::graph_world(&cfg, sizes, 4, &|_| {}).unwrap();
+        let samples: Vec<&Sample> = data.train.iter().collect();
+        let batch = GraphBatch::new(&samples, &device);
+        for positions in [PositionMode::Relative, PositionMode::Absolute] {
+            let config = |recompute: bool| {
+                SymMpVinConfig::new(
+                    Group::dihedral(4).unwrap(),
+                    positions,
+                    PolicyHead::Continuous,
+                )
+                .with_l_h(12)
+                .with_l_q(8)
+                .with_mp_h(16)
+                .with_mp_q(16)
+                .with_k(4)
+                .with_recompute_edges(Some(recompute))
+            };
+            device.seed(9);
+            let kept = config(false).init(&device).unwrap();
+            let recomputing = SymMpVin {
+                q: kept.q.clone().with_recomputed_projections(true),
+                ..kept.clone()
+            };
+            assert!(
+                config(true)
+                    .init(&device)
+                    .unwrap()
+                    .q
+                    .recompute_projections()
+            );
+            let a = parameter_gradients(&kept, kept.forward(&batch));
+            let b = parameter_gradients(&recomputing, recomputing.forward(&batch));
+            assert_same_outputs_and_gradients(&a, &b, 11);
+        }
     }
 }

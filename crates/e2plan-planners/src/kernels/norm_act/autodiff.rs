@@ -13,7 +13,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 
 use super::kernel::{self, Norm, Spec};
-use super::{Activation, EdgeRows, NormInput, NormParams};
+use super::{Activation, EdgeRows, NormInput, NormParams, ProjectedRows};
 use crate::batch::GraphBatch;
 use crate::kernels::dispatch::{AdTensor, contiguous, flex_tensor, record, values};
 use crate::kernels::matmul::{Read, product};
@@ -235,6 +235,156 @@ pub(super) fn edge_mlp_summed(
         Tensor::from_primitive::<Autodiff<Flex>>(out),
         [f1.stats, f2.stats],
     )
+}
+
+/// `Σ_{j→i} act(norm(u_i + v_j))` with `u = xu · w + bias` and `v = xv · w` computed here
+/// and not kept: the backward recomputes them (two products of the narrow `xu`, `xv`) and
+/// runs the kernel's backward and the products' on them.
+pub(super) fn projected_summed(
+    rows: ProjectedRows<'_>,
+    params: &NormParams,
+    act: Activation,
+) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
+    let ProjectedRows {
+        xu,
+        xv,
+        w,
+        bias,
+        batch,
+    } = rows;
+    let (xu, xv, w) = (ad(xu), ad(xv), ad(w));
+    let channels = w.primitive().layout().shape()[1];
+    let bias = bias.map_or_else(
+        || AdTensor::new(flex_tensor(vec![0.0; channels], [1, channels])),
+        |b| ad(b.unsqueeze_dim(0)),
+    );
+    let host = |t: &AdTensor| contiguous(t.primitive().clone());
+    let projection = Projection {
+        xu: host(&xu),
+        xv: host(&xv),
+        w: host(&w),
+        bias: host(&bias),
+    };
+    let (u, v) = projection.rows();
+    let untracked = |x: Vec<f32>| {
+        let n = x.len() / channels;
+        Tensor::from_primitive::<Autodiff<Flex>>(AdTensor::new(flex_tensor(x, [n, channels])))
+    };
+    let input = NormInput::Edges {
+        u: untracked(u),
+        v: untracked(v),
+        batch,
+    };
+    let f = forward(input, params, act, Some(batch));
+    let state = ProjectedState {
+        kernel: f.state.without_rows(),
+        projection,
+    };
+    let [_, _, gamma, beta] = &f.parents;
+    let out = record(
+        ProjectedBackward,
+        [&xu, &xv, &w, &bias, gamma, beta],
+        state,
+        f.out,
+    );
+    (Tensor::from_primitive::<Autodiff<Flex>>(out), f.stats)
+}
+
+/// The narrow inputs of [`projected_summed`]'s rows, kept for its backward.
+#[derive(Clone, Debug)]
+struct Projection {
+    /// `[nodes, d]`.
+    xu: FlexTensor,
+    /// `[nodes, d]`.
+    xv: FlexTensor,
+    /// `[d, channels]`.
+    w: FlexTensor,
+    /// `[1, channels]`.
+    bias: FlexTensor,
+}
+
+impl Projection {
+    fn dims(&self) -> [usize; 3] {
+        let s = self.w.layout().shape();
+        let (d, c) = (s[0], s[1]);
+        [values(&self.xu).len() / d, d, c]
+    }
+
+    /// `(xu · w + bias, xv · w)`, the same bits on every call.
+    fn rows(&self) -> (Vec<f32>, Vec<f32>) {
+        let dims = self.dims();
+        let w = values(&self.w);
+        let mut u = product(dims, values(&self.xu), Read::Plain, w, Read::Plain);
+        let v = product(dims, values(&self.xv), Read::Plain, w, Read::Plain);
+        let bias = values(&self.bias);
+        for row in u.chunks_exact_mut(dims[2]) {
+            row.iter_mut().zip(bias).for_each(|(x, b)| *x += b);
+        }
+        (u, v)
+    }
+}
+
+#[derive(Debug)]
+struct ProjectedBackward;
+
+#[derive(Clone, Debug)]
+struct ProjectedState {
+    /// The kernel, without its rows.
+    kernel: State,
+    projection: Projection,
+}
+
+impl Backward<Flex, 6> for ProjectedBackward {
+    type State = ProjectedState;
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 6>,
+        grads: &mut Gradients,
+        _checkpointer: &mut Checkpointer,
+    ) {
+        let grad = contiguous(grads.consume::<Flex>(&ops.node));
+        let ProjectedState {
+            kernel: s,
+            projection: p,
+        } = &ops.state;
+        let [pxu, pxv, pw, pbias, pg, pb] = ops.parents.map(|p| p.map(|n| n.id));
+        let (u, v) = p.rows();
+        let g = kernel::backward(&s.spec, &u, Some(&v), &s.norm, values(&grad));
+        drop((u, v));
+        let [n, d, c] = p.dims();
+        let du: &[f32] = &g.a;
+        let dv = g.b.as_deref().expect("the kernel's gradient of v");
+        let w = values(&p.w);
+        for (id, dy) in [(pxu, du), (pxv, dv)] {
+            if let Some(id) = id {
+                let dx = product([n, c, d], dy, Read::Plain, w, Read::Transposed);
+                grads.register::<Flex>(id, flex_tensor(dx, [n, d]));
+            }
+        }
+        if let Some(id) = pw {
+            let mut dw = product([d, n, c], values(&p.xu), Read::Transposed, du, Read::Plain);
+            let dw_v = product([d, n, c], values(&p.xv), Read::Transposed, dv, Read::Plain);
+            dw.iter_mut().zip(dw_v).for_each(|(a, b)| *a += b);
+            grads.register::<Flex>(id, flex_tensor(dw, [d, c]));
+        }
+        if let Some(id) = pbias {
+            let mut sums = vec![0f64; c];
+            for row in du.chunks_exact(c) {
+                sums.iter_mut().zip(row).for_each(|(s, &x)| *s += x as f64);
+            }
+            let db = sums.into_iter().map(|x| x as f32).collect();
+            grads.register::<Flex>(id, flex_tensor(db, [1, c]));
+        }
+        let fields = s.spec.gamma.len();
+        let one = |v: Vec<f32>| flex_tensor(v, [1, fields]);
+        if let Some(id) = pg {
+            grads.register::<Flex>(id, one(g.gamma));
+        }
+        if let Some(id) = pb {
+            grads.register::<Flex>(id, one(g.beta));
+        }
+    }
 }
 
 #[derive(Debug)]

@@ -204,6 +204,54 @@ pub fn edge_mlp_summed(
     (y, [s1, s2])
 }
 
+/// Edge rows whose node tensors are narrow projections: `u = xu · w + bias`, `v = xv · w`.
+pub struct ProjectedRows<'a> {
+    /// `[num_nodes, d]`.
+    pub xu: Tensor<2>,
+    /// `[num_nodes, d]`.
+    pub xv: Tensor<2>,
+    /// `[d, channels]`.
+    pub w: Tensor<2>,
+    /// `[channels]`, added to `u`.
+    pub bias: Option<Tensor<1>>,
+    /// The edges.
+    pub batch: &'a GraphBatch,
+}
+
+/// `Σ_{j→i} act(norm(u_i + v_j))` per node with `u = xu · w + bias` and `v = xv · w`:
+/// [`norm_act`] summed into the nodes, except that when training on burn-flex `u` and `v`
+/// (wide: the hidden width) are not kept for the backward but recomputed there from the
+/// narrow `xu`, `xv` and `w` — two more products of the narrow width per application.
+/// The same function to float32 round-off (`u` is one product here where the layer adds
+/// several).
+pub fn projected_summed(
+    rows: ProjectedRows<'_>,
+    params: &NormParams,
+    act: Activation,
+) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
+    let mut tensors = vec![rows.xu.clone(), rows.xv.clone(), rows.w.clone()];
+    tensors.extend(rows.bias.iter().map(|b| b.clone().unsqueeze_dim(0)));
+    tensors.push(params.gamma.clone().unsqueeze_dim(0));
+    tensors.push(params.beta.clone().unsqueeze_dim(0));
+    if tensors.into_iter().all(on_autodiff_flex) {
+        return autodiff::projected_summed(rows, params, act);
+    }
+    let ProjectedRows {
+        xu,
+        xv,
+        w,
+        bias,
+        batch,
+    } = rows;
+    let u = crate::kernels::matmul::matmul(xu, w.clone());
+    let u = match bias {
+        Some(b) => u + b.unsqueeze_dim(0),
+        None => u,
+    };
+    let v = crate::kernels::matmul::matmul(xv, w);
+    norm_act(NormInput::Edges { u, v, batch }, params, act, Some(batch))
+}
+
 /// The kernel's tensor inputs, as rows: `x` and the bias, or `u` and `v`; γ and β.
 fn kernel_tensors(input: &NormInput<'_>, params: &NormParams) -> Vec<Tensor<2>> {
     let mut tensors = match input {

@@ -9,7 +9,7 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use super::linear::EquivariantLinear;
 use crate::batch::{Aggregation, GraphBatch};
-use crate::kernels::norm_act::{Activation, NormInput};
+use crate::kernels::norm_act::{Activation, NormInput, ProjectedRows, projected_summed};
 use crate::nn::batch_norm::FieldBatchNorm;
 use crate::nn::message_passing::{
     Affine, AffineLayer, EdgeMlp, MessagePassing, PositionMode, add_bias,
@@ -84,6 +84,13 @@ impl<L: AffineLayer> EdgeMlp for EluMlp<L> {
             .norm
             .norm_act_matmul(step, input, Activation::Elu, w.clone());
         add_bias(y, b)
+    }
+
+    fn middle_summed_projected(&self, rows: ProjectedRows<'_>, step: usize) -> Tensor<2> {
+        let params = self.norm.kernel_params(step, &rows.xu.device());
+        let (y, stats) = projected_summed(rows, &params, Activation::Elu);
+        self.norm.record_batch_stats(step, stats);
+        y
     }
 
     fn middle_edges(&self, b: &GraphBatch, u: Tensor<2>, v: Tensor<2>, step: usize) -> Tensor<2> {
