@@ -39,18 +39,74 @@ enum Rows {
     Edges,
 }
 
+/// Random rows `N(mean, 1.5)` that gradients are taken of.
+fn tracked(shape: [usize; 2], mean: f64, device: &Device) -> Tensor<2> {
+    Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), device).require_grad()
+}
+
+/// The batch of [`samples`] on `device`, seeded first.
+fn seeded_batch(device: &Device, seed: u64) -> GraphBatch {
+    device.seed(seed);
+    let data = samples();
+    let refs: Vec<&Sample> = data.iter().collect();
+    GraphBatch::new(&refs, device)
+}
+
+/// Random running statistics (mean, variance) of `fields` fields.
+fn running_stats(fields: usize, device: &Device) -> (Tensor<1>, Tensor<1>) {
+    let mean = Tensor::<1>::random([fields], Distribution::Normal(0.5, 1.0), device);
+    let var = Tensor::<1>::random([fields], Distribution::Uniform(0.5, 2.0), device);
+    (mean, var)
+}
+
+/// The normalisation's parameters from `[1, fields]` γ and β.
+fn norm_params(
+    gamma: &Tensor<2>,
+    beta: &Tensor<2>,
+    field_dim: usize,
+    running: &Option<(Tensor<1>, Tensor<1>)>,
+) -> NormParams {
+    let fields = gamma.dims()[1];
+    NormParams {
+        gamma: gamma.clone().reshape([fields]),
+        beta: beta.clone().reshape([fields]),
+        field_dim,
+        epsilon: 1e-5,
+        running: running.clone(),
+    }
+}
+
+/// The kernel's input of kind `rows` from `a` (x or u) and `b` (the `[1, C]` bias or v).
+fn norm_input<'a>(
+    rows: Rows,
+    a: &Tensor<2>,
+    b: &Option<Tensor<2>>,
+    batch: &'a GraphBatch,
+) -> NormInput<'a> {
+    match rows {
+        Rows::Edges => NormInput::Edges {
+            u: a.clone(),
+            v: b.clone().unwrap(),
+            batch,
+        },
+        Rows::Dense => NormInput::Dense {
+            x: a.clone(),
+            bias: None,
+        },
+        Rows::DenseBias => NormInput::Dense {
+            x: a.clone(),
+            bias: Some(b.clone().unwrap().reshape([a.dims()[1]])),
+        },
+    }
+}
+
 #[test]
 fn fused_kernel_equals_composed_operations_with_gradients() {
     let device = Device::flex().autodiff();
     let _serial = serial();
-    device.seed(11);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 11);
     let (n, e) = (batch.num_nodes(), batch.num_edges());
-    let random = |shape: [usize; 2], mean: f64| {
-        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
-    };
+    let random = |shape, mean| tracked(shape, mean, &device);
     let mut cases = 0;
     for act in [Activation::Relu, Activation::Elu] {
         for field_dim in [1, 4] {
@@ -74,42 +130,10 @@ fn fused_kernel_equals_composed_operations_with_gradients() {
                         };
                         let gamma = random([1, fields], 1.0);
                         let beta = random([1, fields], 0.0);
-                        let stats = running.then(|| {
-                            let m = Tensor::<1>::random(
-                                [fields],
-                                Distribution::Normal(0.5, 1.0),
-                                &device,
-                            );
-                            let v = Tensor::<1>::random(
-                                [fields],
-                                Distribution::Uniform(0.5, 2.0),
-                                &device,
-                            );
-                            (m, v)
-                        });
+                        let stats = running.then(|| running_stats(fields, &device));
                         // Fresh reshapes per call: burn consumes a graph in one backward pass.
-                        let params = || NormParams {
-                            gamma: gamma.clone().reshape([fields]),
-                            beta: beta.clone().reshape([fields]),
-                            field_dim,
-                            epsilon: 1e-5,
-                            running: stats.clone(),
-                        };
-                        let input = || match rows {
-                            Rows::Edges => NormInput::Edges {
-                                u: a.clone(),
-                                v: b.clone().unwrap(),
-                                batch: &batch,
-                            },
-                            Rows::Dense => NormInput::Dense {
-                                x: a.clone(),
-                                bias: None,
-                            },
-                            Rows::DenseBias => NormInput::Dense {
-                                x: a.clone(),
-                                bias: Some(b.clone().unwrap().reshape([c])),
-                            },
-                        };
+                        let params = || norm_params(&gamma, &beta, field_dim, &stats);
+                        let input = || norm_input(rows, &a, &b, &batch);
                         let sum_into = summed.then_some(&batch);
                         let (fast, fast_stats) = norm_act(input(), &params(), act, sum_into);
                         let (slow, slow_stats) = composed(input(), &params(), act, sum_into);
@@ -186,14 +210,9 @@ fn recomputing_the_kernel_in_the_backward_changes_no_bit() {
     use super::norm_act::norm_act_matmul;
     let device = Device::flex().autodiff();
     let _serial = serial();
-    device.seed(17);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 17);
     let n = batch.num_nodes();
-    let random = |shape: [usize; 2], mean: f64| {
-        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
-    };
+    let random = |shape, mean| tracked(shape, mean, &device);
     let mut cases = 0;
     for act in [Activation::Relu, Activation::Elu] {
         for field_dim in [1, 4] {
@@ -209,35 +228,9 @@ fn recomputing_the_kernel_in_the_backward_changes_no_bit() {
                     };
                     let (gamma, beta) = (random([1, fields], 1.0), random([1, fields], 0.0));
                     let w = random([c, 5], 0.0);
-                    let stats = running.then(|| {
-                        let m =
-                            Tensor::<1>::random([fields], Distribution::Normal(0.5, 1.0), &device);
-                        let v =
-                            Tensor::<1>::random([fields], Distribution::Uniform(0.5, 2.0), &device);
-                        (m, v)
-                    });
-                    let params = || NormParams {
-                        gamma: gamma.clone().reshape([fields]),
-                        beta: beta.clone().reshape([fields]),
-                        field_dim,
-                        epsilon: 1e-5,
-                        running: stats.clone(),
-                    };
-                    let input = || match rows {
-                        Rows::Edges => NormInput::Edges {
-                            u: a.clone(),
-                            v: b.clone().unwrap(),
-                            batch: &batch,
-                        },
-                        Rows::Dense => NormInput::Dense {
-                            x: a.clone(),
-                            bias: None,
-                        },
-                        Rows::DenseBias => NormInput::Dense {
-                            x: a.clone(),
-                            bias: Some(b.clone().unwrap().reshape([c])),
-                        },
-                    };
+                    let stats = running.then(|| running_stats(fields, &device));
+                    let params = || norm_params(&gamma, &beta, field_dim, &stats);
+                    let input = || norm_input(rows, &a, &b, &batch);
                     let (fused, fused_stats) = norm_act_matmul(input(), &params(), act, w.clone());
                     let (h, kept_stats) = norm_act(input(), &params(), act, None);
                     let kept = matmul(h, w.clone());
@@ -279,14 +272,9 @@ fn recomputing_the_edge_rows_and_product_changes_no_bit() {
     use super::norm_act::{EdgeRows, edge_mlp_summed, norm_act_matmul};
     let device = Device::flex().autodiff();
     let _serial = serial();
-    device.seed(23);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 23);
     let n = batch.num_nodes();
-    let random = |shape: [usize; 2], mean: f64| {
-        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
-    };
+    let random = |shape, mean| tracked(shape, mean, &device);
     for act in [Activation::Relu, Activation::Elu] {
         for with_bias in [false, true] {
             let what = format!("{act:?} bias={with_bias}");
@@ -295,17 +283,7 @@ fn recomputing_the_edge_rows_and_product_changes_no_bit() {
             let w = random([c, m], 0.0);
             let bias = random([1, m], 1.0);
             let norms = [c, m].map(|k| (random([1, k], 1.0), random([1, k], 0.0)));
-            let params = |i: usize| {
-                let (gamma, beta) = &norms[i];
-                let k = gamma.dims()[1];
-                NormParams {
-                    gamma: gamma.clone().reshape([k]),
-                    beta: beta.clone().reshape([k]),
-                    field_dim: 1,
-                    epsilon: 1e-5,
-                    running: None,
-                }
-            };
+            let params = |i: usize| norm_params(&norms[i].0, &norms[i].1, 1, &None);
             let b = || with_bias.then(|| bias.clone().reshape([m]));
             let edges = || EdgeRows {
                 u: u.clone(),
@@ -361,14 +339,9 @@ fn recomputing_projected_rows_changes_no_bit() {
     use super::norm_act::{ProjectedRows, projected_summed};
     let device = Device::flex().autodiff();
     let _serial = serial();
-    device.seed(29);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 29);
     let n = batch.num_nodes();
-    let random = |shape: [usize; 2], mean: f64| {
-        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device).require_grad()
-    };
+    let random = |shape, mean| tracked(shape, mean, &device);
     for field_dim in [1, 4] {
         let (d, c) = (5, 8);
         let fields = c / field_dim;
@@ -379,13 +352,7 @@ fn recomputing_projected_rows_changes_no_bit() {
         );
         let bias = random([1, c], 0.5);
         let (gamma, beta) = (random([1, fields], 1.0), random([1, fields], 0.0));
-        let params = || NormParams {
-            gamma: gamma.clone().reshape([fields]),
-            beta: beta.clone().reshape([fields]),
-            field_dim,
-            epsilon: 1e-5,
-            running: None,
-        };
+        let params = || norm_params(&gamma, &beta, field_dim, &None);
         let rows = ProjectedRows {
             xu: xu.clone(),
             xv: xv.clone(),
@@ -446,10 +413,7 @@ fn recomputing_projected_rows_changes_no_bit() {
 fn fused_kernel_without_autodiff_equals_composed_operations() {
     let device = Device::flex();
     let _serial = serial();
-    device.seed(3);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 3);
     let n = batch.num_nodes();
     let u = Tensor::<2>::random([n, 8], Distribution::Normal(0.0, 1.0), &device);
     let v = Tensor::<2>::random([n, 8], Distribution::Normal(1.0, 1.0), &device);
@@ -481,10 +445,7 @@ fn weighted_neighbour_sum_equals_composed_operations_with_gradients() {
     use super::propagate::{composed, weighted_sum};
     let device = Device::flex().autodiff();
     let _serial = serial();
-    device.seed(5);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 5);
     let (n, e) = (batch.num_nodes(), batch.num_edges());
     for c in [1, 4, 9] {
         let x = Tensor::<2>::random([n, c], Distribution::Normal(0.3, 1.0), &device).require_grad();
@@ -504,7 +465,8 @@ fn weighted_neighbour_sum_equals_composed_operations_with_gradients() {
         assert!(rel(&fast.2, &slow.2) < 1e-6, "dw, {c} channels");
     }
     let plain = Device::flex();
-    let batch = GraphBatch::new(&refs, &plain);
+    let data = samples(); // the same graphs, on the plain device
+    let batch = GraphBatch::new(&data.iter().collect::<Vec<_>>(), &plain);
     let x = Tensor::<2>::random([n, 3], Distribution::Normal(0.0, 1.0), &plain);
     let w = Tensor::<2>::random([e, 1], Distribution::Normal(0.0, 1.0), &plain);
     let (fast, slow) = (
@@ -521,10 +483,7 @@ fn attention_weights_equal_composed_operations_with_gradients() {
     use super::propagate::{attention, attention_composed};
     let device = Device::flex().autodiff();
     let _serial = serial();
-    device.seed(6);
-    let data = samples();
-    let refs: Vec<&Sample> = data.iter().collect();
-    let batch = GraphBatch::new(&refs, &device);
+    let batch = seeded_batch(&device, 6);
     let (n, e) = (batch.num_nodes(), batch.num_edges());
     // (Not slope 1: a_dst is then a constant shift of each node's softmax, and its exact
     // gradient 0 leaves only round-off to compare.)
@@ -546,7 +505,8 @@ fn attention_weights_equal_composed_operations_with_gradients() {
         assert!(rel(&fast.2, &slow.2) < 1e-4, "d a_dst, slope {slope}");
     }
     let plain = Device::flex();
-    let batch = GraphBatch::new(&refs, &plain);
+    let data = samples(); // the same graphs, on the plain device
+    let batch = GraphBatch::new(&data.iter().collect::<Vec<_>>(), &plain);
     let s = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &plain);
     let d = Tensor::<2>::random([n, 1], Distribution::Normal(0.0, 2.0), &plain);
     let (fast, slow) = (

@@ -193,15 +193,8 @@ pub trait EdgeMlp: Module + core::fmt::Debug {
     /// narrow node rows; the equivariant MLP overrides this so that training recomputes `u`
     /// and `v` in the backward instead of keeping them (`kernels::norm_act::projected_summed`).
     fn middle_summed_projected(&self, rows: ProjectedRows<'_>, step: usize) -> Tensor<2> {
-        let ProjectedRows {
-            xu,
-            xv,
-            w,
-            bias,
-            batch,
-        } = rows;
-        let u = add_bias(matmul(xu, w.clone()), &bias);
-        self.middle_summed(batch, u, matmul(xv, w), step)
+        let EdgeRows { u, v, batch } = rows.into_edge_rows();
+        self.middle_summed(batch, u, v, step)
     }
 
     /// `Σ_{j → i} middle(u_i + v_j)` per node: `[num_nodes, hidden]`.

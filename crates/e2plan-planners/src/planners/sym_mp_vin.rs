@@ -379,9 +379,8 @@ mod tests {
         )
     }
 
-    #[test]
-    fn assembling_qw_once_per_pass_keeps_the_outputs_and_every_gradient() {
-        let device = Device::flex().autodiff();
+    /// Two Graph World graphs of 20 nodes, generated with `seed`.
+    fn small_batch(seed: u64, device: &Device) -> GraphBatch {
         let cfg = GraphWorldConfig {
             nodes: 20,
             k: 6,
@@ -393,13 +392,16 @@ mod tests {
             val: 0,
             test: 0,
         };
-        let data = generate::graph_world(&cfg, sizes, 3, &|_| {}).unwrap();
+        let data = generate::graph_world(&cfg, sizes, seed, &|_| {}).unwrap();
         let samples: Vec<&Sample> = data.train.iter().collect();
-        let batch = GraphBatch::new(&samples, &device);
-        device.seed(5);
-        let planner = SymMpVinConfig::new(
+        GraphBatch::new(&samples, device)
+    }
+
+    /// A small D4 planner's configuration.
+    fn small_config(positions: PositionMode) -> SymMpVinConfig {
+        SymMpVinConfig::new(
             Group::dihedral(4).unwrap(),
-            PositionMode::Relative,
+            positions,
             PolicyHead::Continuous,
         )
         .with_l_h(12)
@@ -407,8 +409,14 @@ mod tests {
         .with_mp_h(16)
         .with_mp_q(16)
         .with_k(4)
-        .init(&device)
-        .unwrap();
+    }
+
+    #[test]
+    fn assembling_qw_once_per_pass_keeps_the_outputs_and_every_gradient() {
+        let device = Device::flex().autodiff();
+        let batch = small_batch(3, &device);
+        device.seed(5);
+        let planner = small_config(PositionMode::Relative).init(&device).unwrap();
         let once = parameter_gradients(&planner, planner.forward(&batch));
         let each = parameter_gradients(&planner, per_call(&planner, &batch));
         assert_same_outputs_and_gradients(&once, &each, 11);
@@ -419,34 +427,10 @@ mod tests {
     #[test]
     fn recomputing_qws_rows_keeps_the_outputs_and_every_gradient() {
         let device = Device::flex().autodiff();
-        let cfg = GraphWorldConfig {
-            nodes: 20,
-            k: 6,
-            extent: 8.0,
-            ..Default::default()
-        };
-        let sizes = SplitSizes {
-            train: 2,
-            val: 0,
-            test: 0,
-        };
-        let data = generate::graph_world(&cfg, sizes, 4, &|_| {}).unwrap();
-        let samples: Vec<&Sample> = data.train.iter().collect();
-        let batch = GraphBatch::new(&samples, &device);
+        let batch = small_batch(4, &device);
         for positions in [PositionMode::Relative, PositionMode::Absolute] {
-            let config = |recompute: bool| {
-                SymMpVinConfig::new(
-                    Group::dihedral(4).unwrap(),
-                    positions,
-                    PolicyHead::Continuous,
-                )
-                .with_l_h(12)
-                .with_l_q(8)
-                .with_mp_h(16)
-                .with_mp_q(16)
-                .with_k(4)
-                .with_recompute_edges(Some(recompute))
-            };
+            let config =
+                |recompute: bool| small_config(positions).with_recompute_edges(Some(recompute));
             device.seed(9);
             let kept = config(false).init(&device).unwrap();
             let recomputing = SymMpVin {

@@ -376,14 +376,8 @@ impl Backward<Flex, 6> for ProjectedBackward {
             let db = sums.into_iter().map(|x| x as f32).collect();
             grads.register::<Flex>(id, flex_tensor(db, [1, c]));
         }
-        let fields = s.spec.gamma.len();
-        let one = |v: Vec<f32>| flex_tensor(v, [1, fields]);
-        if let Some(id) = pg {
-            grads.register::<Flex>(id, one(g.gamma));
-        }
-        if let Some(id) = pb {
-            grads.register::<Flex>(id, one(g.beta));
-        }
+        // u and v are this operation's own rows: only γ and β are the kernel's parents.
+        s.register(g, [None, None, pg, pb], grads);
     }
 }
 

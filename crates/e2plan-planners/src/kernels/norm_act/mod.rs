@@ -236,20 +236,26 @@ pub fn projected_summed(
     if tensors.into_iter().all(on_autodiff_flex) {
         return autodiff::projected_summed(rows, params, act);
     }
-    let ProjectedRows {
-        xu,
-        xv,
-        w,
-        bias,
-        batch,
-    } = rows;
-    let u = crate::kernels::matmul::matmul(xu, w.clone());
-    let u = match bias {
-        Some(b) => u + b.unsqueeze_dim(0),
-        None => u,
-    };
-    let v = crate::kernels::matmul::matmul(xv, w);
+    let EdgeRows { u, v, batch } = rows.into_edge_rows();
     norm_act(NormInput::Edges { u, v, batch }, params, act, Some(batch))
+}
+
+impl<'a> ProjectedRows<'a> {
+    /// `u = xu · w + bias` and `v = xv · w` as tensors (kept for the backward by their
+    /// consumers, as any tensor is).
+    pub fn into_edge_rows(self) -> EdgeRows<'a> {
+        let matmul = crate::kernels::matmul::matmul;
+        let u = matmul(self.xu, self.w.clone());
+        let u = match self.bias {
+            Some(b) => u + b.unsqueeze_dim(0),
+            None => u,
+        };
+        EdgeRows {
+            u,
+            v: matmul(self.xv, self.w),
+            batch: self.batch,
+        }
+    }
 }
 
 /// The kernel's tensor inputs, as rows: `x` and the bias, or `u` and `v`; γ and β.
