@@ -12,8 +12,9 @@
 //! once per node after aggregating (`Σ_j (h_ij W + b) = (Σ_j h_ij) W + deg_i b`; the same
 //! for the mean; max aggregation keeps the last layer per edge, since max does not commute
 //! with it). φ's first linear layer is split the same way, so `[f_i, m_i]` is never
-//! concatenated. [`MessagePassing::forward_reference`] is the plain per-edge version, kept
-//! as the oracle.
+//! concatenated; where the messages are wide (Sym-MP-VIN), ψ's last layer and φ's first can
+//! be folded into one product ([`MessagePassing::folded_weights`]).
+//! [`MessagePassing::forward_reference`] is the plain per-edge version, kept as the oracle.
 
 use burn::config::Config;
 use burn::module::Module;
@@ -119,6 +120,9 @@ impl AffineLayer for Linear {
 pub struct LayerWeights {
     psi: (Affine, Affine),
     phi: (Affine, Affine),
+    /// ψ's last layer folded into φ's first on the messages
+    /// ([`MessagePassing::folded_weights`]): `W_ψ V_m` and `b_ψ V_m`.
+    folded: Option<Affine>,
 }
 
 /// `x W + b`.
@@ -299,6 +303,10 @@ pub struct MessagePassing<M: EdgeMlp = Mlp> {
     /// ([`MessagePassing::with_recomputed_projections`]).
     #[module(skip)]
     recompute_projections: bool,
+    /// Whether the forward folds ψ's last layer into φ's first where that is cheaper
+    /// ([`MessagePassing::with_folded_messages`]).
+    #[module(skip)]
+    fold_messages: bool,
 }
 
 impl MessagePassingConfig {
@@ -363,6 +371,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             absolute: positions == PositionMode::Absolute,
             aggregation,
             recompute_projections: false,
+            fold_messages: false,
         }
     }
 
@@ -374,6 +383,28 @@ impl<M: EdgeMlp> MessagePassing<M> {
         Self {
             recompute_projections: on,
             ..self
+        }
+    }
+
+    /// The same layer, folding ψ's last layer into φ's first
+    /// ([`MessagePassing::folded_weights`]) in every forward pass where
+    /// [`MessagePassing::fold_pays`]: the same function to float32 round-off, fewer products
+    /// and no messages tensor.
+    pub fn with_folded_messages(self, on: bool) -> Self {
+        Self {
+            fold_messages: on,
+            ..self
+        }
+    }
+
+    /// The weights a forward pass of `applications` applications on `nodes` node rows uses:
+    /// folded ([`MessagePassing::with_folded_messages`]) where that is cheaper, else
+    /// [`MessagePassing::weights`].
+    pub fn weights_for(&self, nodes: usize, applications: usize) -> LayerWeights {
+        if self.fold_messages && self.fold_pays(nodes, applications) {
+            self.folded_weights()
+        } else {
+            self.weights()
         }
     }
 
@@ -393,6 +424,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             absolute: self.absolute,
             aggregation: self.aggregation,
             recompute_projections: self.recompute_projections,
+            fold_messages: self.fold_messages,
         }
     }
 
@@ -402,7 +434,43 @@ impl<M: EdgeMlp> MessagePassing<M> {
         LayerWeights {
             psi: (self.psi.first(), self.psi.last()),
             phi: (self.phi.first(), self.phi.last()),
+            folded: None,
         }
+    }
+
+    /// [`MessagePassing::weights`] with ψ's last layer folded into φ's first (summed or
+    /// mean messages; max keeps them apart). The messages `m_i = s_i W_ψ + deg_i b_ψ` (`s_i`
+    /// the sum of ψ's hidden rows) only ever meet φ's first layer on its message rows `V_m`,
+    /// so `m_i V_m = s_i (W_ψ V_m) + deg_i (b_ψ V_m)`: the fold costs one product of the
+    /// weights per forward pass and saves, in every application, a product of the node rows
+    /// (two more in the backward) and the messages tensor a training step would keep. The
+    /// same function to float32 round-off. [`MessagePassing::fold_pays`] says when it is
+    /// cheaper.
+    pub fn folded_weights(&self) -> LayerWeights {
+        let mut weights = self.weights();
+        if self.aggregation != Aggregation::Max {
+            let (w_last, b_last) = weights.psi.1.clone();
+            let (v, _) = &weights.phi.0;
+            let v_m = v.clone().slice([self.d_input..v.dims()[0], 0..v.dims()[1]]);
+            let b = b_last.map(|b| matmul(b.unsqueeze_dim(0), v_m.clone()).squeeze_dim(0));
+            weights.folded = Some((matmul(w_last, v_m), b));
+        }
+        weights
+    }
+
+    /// Whether [`MessagePassing::folded_weights`] costs fewer multiply-adds than the plain
+    /// weights for `applications` forward applications on `nodes` node rows: the fold's one
+    /// product `h_ψ · d_m · h_φ` against, per application, `nodes · d_m · (h_ψ + h_φ)`
+    /// unfolded and `nodes · h_ψ · h_φ` folded (`h` the hidden widths, `d_m` the messages').
+    pub fn fold_pays(&self, nodes: usize, applications: usize) -> bool {
+        if self.aggregation == Aggregation::Max {
+            return false;
+        }
+        let [h_psi, d_m] = self.psi.last().0.dims();
+        let h_phi = self.phi.first().0.dims()[1];
+        let unfolded = nodes * d_m * (h_psi + h_phi);
+        let folded = nodes * h_psi * h_phi;
+        applications * unfolded.saturating_sub(folded) > h_psi * d_m * h_phi
     }
 
     /// The fast exact form, as the layer's `step`-th application in a forward pass (which
@@ -412,7 +480,8 @@ impl<M: EdgeMlp> MessagePassing<M> {
     /// - features: `[num_nodes, d_input]`
     /// - returns: `[num_nodes, d_output]`
     pub fn forward(&self, batch: &GraphBatch, features: Tensor<2>, step: usize) -> Tensor<2> {
-        self.forward_with(batch, features, step, &self.weights())
+        let weights = self.weights_for(features.dims()[0], 1);
+        self.forward_with(batch, features, step, &weights)
     }
 
     /// [`MessagePassing::forward`] with the weights assembled beforehand by
@@ -431,12 +500,10 @@ impl<M: EdgeMlp> MessagePassing<M> {
         let (w, b1) = weights.psi.0.clone(); // rows: positions, f_i, f_j
         let d = self.d_input;
         let pos = w.dims()[0] - 2 * d;
-        let (w_last, b_last) = weights.psi.1.clone();
         if self.recompute_projections && self.aggregation != Aggregation::Max {
             let rows = self.projected_rows(batch, features.clone(), w, b1);
             let summed = self.psi.middle_summed_projected(rows, step);
-            let messages = self.summed_messages(batch, summed, w_last, b_last);
-            return self.update(features, messages, step, weights);
+            return self.update_summed(batch, features, summed, step, weights);
         }
         // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
         // (p_j − p_i, or p_i and p_j): everything folds into one projection per destination
@@ -453,17 +520,18 @@ impl<M: EdgeMlp> MessagePassing<M> {
             u = u + b.unsqueeze_dim(0);
         }
         let v = rows_matmul(features.clone(), &w, pos + d..pos + 2 * d) + p_src;
-        let messages = match self.aggregation {
+        match self.aggregation {
             Aggregation::Max => {
+                let (w_last, b_last) = weights.psi.1.clone();
                 let h = self.psi.middle_edges(batch, u, v, step); // [E, hidden]
-                batch.segment_max(fast_affine(h, &(w_last, b_last)))
+                let messages = batch.segment_max(fast_affine(h, &(w_last, b_last)));
+                self.update(features, messages, step, weights)
             }
             Aggregation::Sum | Aggregation::Mean => {
                 let summed = self.psi.middle_summed(batch, u, v, step);
-                self.summed_messages(batch, summed, w_last, b_last)
+                self.update_summed(batch, features, summed, step, weights)
             }
-        };
-        self.update(features, messages, step, weights)
+        }
     }
 
     /// ψ's first layer as narrow rows times its whole weight: `u = xu · w + b` and
@@ -500,22 +568,50 @@ impl<M: EdgeMlp> MessagePassing<M> {
         }
     }
 
-    /// ψ's last layer after the sum (or mean) of its hidden rows: `Σ_j (h_ij W + b)`.
-    fn summed_messages(
+    /// φ after ψ's hidden rows summed per node (`summed`): ψ's last layer then φ, or with
+    /// [`MessagePassing::folded_weights`] both at once.
+    fn update_summed(
         &self,
         batch: &GraphBatch,
+        features: Tensor<2>,
         summed: Tensor<2>,
-        w_last: Tensor<2>,
-        b_last: Option<Tensor<1>>,
+        step: usize,
+        weights: &LayerWeights,
     ) -> Tensor<2> {
-        let mut m = matmul(summed, w_last);
-        if let Some(bias) = b_last {
-            m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
+        let mean = self.aggregation == Aggregation::Mean;
+        let Some((w_folded, b_folded)) = &weights.folded else {
+            // ψ's last layer after the sum (or mean): `Σ_j (h_ij W + b) = s_i W + deg_i b`.
+            let (w_last, b_last) = weights.psi.1.clone();
+            let mut m = matmul(summed, w_last);
+            if let Some(bias) = b_last {
+                m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
+            }
+            if mean {
+                m = m / batch.degree.clone();
+            }
+            return self.update(features, m, step, weights);
+        };
+        let d = self.d_input;
+        let (v, b1) = weights.phi.0.clone();
+        let summed = if mean {
+            summed / batch.degree.clone()
+        } else {
+            summed
+        };
+        let mut pre = rows_matmul(features, &v, 0..d) + matmul(summed, w_folded.clone());
+        if let Some(b) = b_folded {
+            let b = b.clone().unsqueeze_dim(0);
+            pre = pre
+                + if mean {
+                    b
+                } else {
+                    batch.degree.clone().matmul(b)
+                };
         }
-        if self.aggregation == Aggregation::Mean {
-            m = m / batch.degree.clone();
+        if let Some(b) = b1 {
+            pre = pre + b.unsqueeze_dim(0);
         }
-        m
+        self.phi.middle_last(pre, step, &weights.phi.1)
     }
 
     /// φ on `[f_i, m_i]`.

@@ -340,7 +340,13 @@ impl PlannerConfig {
                 } else {
                     0
                 };
-                layers(c.k.saturating_add(3), per_edge, 10, hidden, width).saturating_add(weights)
+                // Per node: ψ's summed rows and φ's input; ψ's first-layer rows unless
+                // recomputed; the messages unless folded into φ (two rows each with the slack).
+                let rows = |kept: bool| if kept { 2 } else { 0 };
+                let per_node =
+                    6 + rows(c.recompute_edges != Some(true)) + rows(c.fold_messages != Some(true));
+                layers(c.k.saturating_add(3), per_edge, per_node, hidden, width)
+                    .saturating_add(weights)
             }
             Self::GnnVin(c) => {
                 let width = (c.l_h.max(c.l_q) + 2) as u64;
@@ -909,28 +915,39 @@ pub(crate) mod tests {
     fn a_step_estimate_bounds_the_measured_peaks() {
         use crate::{Model, ModelChoice, PolicyHead, Preset};
         let mb = 1e6;
-        // (model, preset, recompute, nodes, edges, measured peak in MB)
+        use Model::{MpVin, SymMpVin};
+        use Preset::{Cpu, Paper};
+        // (model, preset, options (`recompute`, Sym-MP-VIN's `fold`), nodes, edges, measured
+        // peak in MB)
         let measured = [
-            (Model::MpVin, Preset::Paper, false, 4_096, 52_346, 2_590),
-            (Model::MpVin, Preset::Paper, true, 4_096, 52_346, 1_270),
-            (Model::MpVin, Preset::Paper, false, 8_192, 103_500, 4_550),
-            (Model::MpVin, Preset::Paper, true, 8_192, 103_500, 2_630),
-            (Model::MpVin, Preset::Cpu, false, 4_096, 52_346, 630),
-            (Model::SymMpVin, Preset::Paper, false, 4_096, 52_346, 3_140),
-            (Model::SymMpVin, Preset::Cpu, false, 4_096, 52_346, 870),
+            (MpVin, Paper, "", 4_096, 52_346, 2_590),
+            (MpVin, Paper, "recompute", 4_096, 52_346, 1_270),
+            (MpVin, Paper, "", 8_192, 103_500, 4_550),
+            (MpVin, Paper, "recompute", 8_192, 103_500, 2_630),
+            (MpVin, Cpu, "", 4_096, 52_346, 630),
+            (SymMpVin, Paper, "", 4_096, 52_346, 3_340),
+            (SymMpVin, Paper, "recompute", 4_096, 52_346, 2_720),
+            (SymMpVin, Paper, "fold", 4_096, 52_346, 2_750),
+            (SymMpVin, Paper, "recompute fold", 4_096, 52_346, 2_110),
+            (SymMpVin, Cpu, "", 4_096, 52_346, 870),
+            (SymMpVin, Cpu, "fold", 4_096, 52_346, 720),
+            (SymMpVin, Cpu, "recompute fold", 4_096, 52_346, 570),
         ];
-        for (model, preset, recompute, nodes, edges, peak) in measured {
+        for (model, preset, options, nodes, edges, peak) in measured {
             let peak = f64::from(peak);
             let mut choice = ModelChoice::new(model, PolicyHead::Continuous);
-            if model == Model::SymMpVin {
+            if model == SymMpVin {
                 choice.group = Some(e2plan_symmetry::Group::dihedral(8).unwrap());
             }
             let mut config = preset.planner(&choice).unwrap();
-            if recompute {
+            if options.contains("recompute") {
                 config.set_recompute_edges(true).unwrap();
             }
+            if let crate::PlannerConfig::SymMpVin(c) = &mut config {
+                c.fold_messages = options.contains("fold").then_some(true);
+            }
+            let what = format!("{model:?} {preset:?} [{options}] {nodes} nodes");
             let estimate = config.step_bytes(32, nodes, edges) as f64 / mb;
-            let what = format!("{model:?} {preset:?} recompute={recompute} {nodes} nodes");
             assert!(
                 (peak..2.0 * peak).contains(&estimate),
                 "{what}: estimated {estimate:.0} MB, measured {peak} MB"

@@ -76,6 +76,13 @@ pub struct SymMpVinConfig {
     /// memory, two more narrow products per application, the same function to round-off.
     /// `None` (runs written before the choice existed) keeps them.
     pub recompute_edges: Option<bool>,
+    /// `Some(true)` (the default): every layer folds ψ's last linear layer into φ's first
+    /// where that is cheaper ([`MessagePassing::folded_weights`]): the same function to
+    /// float32 round-off with one product of the node rows per application instead of two
+    /// (two backward instead of four) and no messages tensor kept. `None` (runs written before
+    /// the fold existed) or `Some(false)` apply them one after the other, as those runs trained.
+    #[config(default = "Some(true)")]
+    pub fold_messages: Option<bool>,
 }
 
 /// Whether Sym-MP-VIN's policy layer is equivariant.
@@ -143,9 +150,11 @@ impl SymMpVinConfig {
         let t = self.types()?;
         let g = self.group;
         let (h, hq) = (regular_fields(self.mp_h, g), regular_fields(self.mp_q, g));
+        let fold = self.fold_messages == Some(true);
         let mp = |i: &FieldType, o: &FieldType, hidden, steps| {
             let (p, a) = (self.positions, self.aggregation);
             sym_message_passing(i, o, hidden, p, a, steps, device)
+                .map(|layer| layer.with_folded_messages(fold))
         };
         Ok(SymMpVin {
             embed: mp(&t.input, &t.latent, h, 1)?,
@@ -311,7 +320,8 @@ fn plan_pooled<M: EdgeMlp>(
     reference: bool,
 ) -> PlannerOutput {
     // Qw's weights assembled once for its K applications (the reference assembles per call).
-    let q_weights = (!reference).then(|| q.weights());
+    let nodes = batch.positions.dims()[0];
+    let q_weights = (!reference).then(|| q.weights_for(nodes, k));
     value_iteration_pooled(
         k,
         batch.features.clone(),
@@ -447,6 +457,36 @@ mod tests {
             let a = parameter_gradients(&kept, kept.forward(&batch));
             let b = parameter_gradients(&recomputing, recomputing.forward(&batch));
             assert_same_outputs_and_gradients(&a, &b, 11);
+        }
+    }
+
+    /// ψ's last layer folded into φ's first (`fold_messages`, the default) against the two
+    /// layers applied one after the other: the same outputs and every parameter's gradient,
+    /// summed and mean messages, relative and absolute positions; and the planner folds Qw.
+    #[test]
+    fn folding_the_messages_keeps_the_outputs_and_every_gradient() {
+        let device = Device::flex().autodiff();
+        let batch = small_batch(6, &device);
+        let nodes = batch.positions.dims()[0];
+        for (positions, aggregation) in [
+            (PositionMode::Relative, Aggregation::Sum),
+            (PositionMode::Absolute, Aggregation::Sum),
+            (PositionMode::Relative, Aggregation::Mean),
+        ] {
+            let config = |fold: bool| {
+                small_config(positions)
+                    .with_aggregation(aggregation)
+                    .with_fold_messages(Some(fold))
+            };
+            device.seed(13);
+            let folding = config(true).init(&device).unwrap();
+            assert!(folding.q.fold_pays(nodes, folding.k), "{nodes} nodes");
+            device.seed(13);
+            let plain = config(false).init(&device).unwrap();
+            let a = parameter_gradients(&folding, folding.forward(&batch));
+            let b = parameter_gradients(&plain, plain.forward(&batch));
+            assert_same_outputs_and_gradients(&a, &b, 11);
+            assert_ne!(a.0, b.0, "the fold changes the rounding, so it ran");
         }
     }
 }
