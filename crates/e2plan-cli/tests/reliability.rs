@@ -317,6 +317,24 @@ fn plan_refuses_work_that_cannot_fit() {
     );
 }
 
+/// A run whose `config.json` asks for an absurd number of value-iteration steps is refused
+/// in one line when the planner is built, instead of planning for ever.
+#[test]
+fn an_absurd_k_is_refused() {
+    let f = trained_run_and_graph();
+    let config = f.file("run/config.json");
+    let mut json: serde_json::Value = serde_json::from_str(&read(&config)).unwrap();
+    assert!(json["planner"]["k"].is_u64(), "a k in the config: {json}");
+    json["planner"]["k"] = serde_json::json!(1_000_000_000_000u64);
+    std::fs::write(&config, json.to_string()).unwrap();
+    for args in [
+        &["plan", "--run", "run", "--graph", "g.json"][..],
+        &["eval", "--run", "run", "--data", "tiny.npz"][..],
+    ] {
+        fails(args, f.path(), &["between 1 and 10000", "1000000000000"]);
+    }
+}
+
 /// What cannot fit or cannot work is refused up front, in one line, before anything is
 /// allocated or written.
 #[test]

@@ -95,7 +95,8 @@ pub use planners::visual::{
     MapperKind, OccupancyMapper, VisualConfig, VisualPlanner, VisualTask, map_loss,
 };
 pub use planners::{
-    Inference, MAX_GROUP_ORDER, Model, Planner, PlannerConfig, PolicyHead, check_group_order,
+    Inference, MAX_GROUP_ORDER, MAX_K, Model, Planner, PlannerConfig, PolicyHead,
+    check_group_order, check_k,
 };
 pub use train::checkpoint::{load_weights, save_weights};
 pub use train::preset::{ModelChoice, Preset, Variant};

@@ -38,6 +38,26 @@ use visual::{VisualConfig, VisualPlanner};
 /// regular fields, which grows out of reach beyond it.
 pub const MAX_GROUP_ORDER: usize = 32;
 
+/// The most value-iteration steps K a planner is built with: far beyond any experiment's
+/// (the paper's largest is 40; a graph's diameter in hops bounds what more steps can add),
+/// so that a mistyped `k` in a configuration is refused instead of planning for ever.
+pub const MAX_K: usize = 10_000;
+
+/// Refuses `k = 0` and `k` above [`MAX_K`].
+///
+/// # Errors
+/// [`Error::Setting`] naming `k`.
+pub fn check_k(k: usize) -> Result<()> {
+    if k == 0 || k > MAX_K {
+        return Err(Error::setting(
+            "k",
+            format!("between 1 and {MAX_K} value-iteration steps"),
+            k,
+        ));
+    }
+    Ok(())
+}
+
 /// Refuses a group larger than [`MAX_GROUP_ORDER`].
 ///
 /// # Errors
@@ -236,6 +256,7 @@ impl PlannerConfig {
         {
             check_group_order(*group)?;
         }
+        check_k(self.k())?;
         let symmetry = |model, group| {
             move |source| Error::Symmetry {
                 model,
@@ -699,7 +720,7 @@ impl Planner {
     /// uses its last step's for the steps beyond those it was trained with.
     ///
     /// # Errors
-    /// As [`PlannerConfig::set_grid_size`]; `k = 0` is refused.
+    /// As [`PlannerConfig::set_grid_size`] and [`check_k`].
     pub fn retarget(
         &mut self,
         config: &mut PlannerConfig,
@@ -715,9 +736,7 @@ impl Planner {
             }
         }
         if let Some(k) = k {
-            if k == 0 {
-                return Err(Error::setting("k", "at least one value-iteration step", 0));
-            }
+            check_k(k)?;
             config.set_k(k);
             match self.base_mut() {
                 Self::MpVin(p) => p.set_k(k),
