@@ -297,3 +297,97 @@ fn experiments_that_cannot_work_are_refused_in_one_line() {
     }
     assert!(!e2plan(&["repro"], d).status.success());
 }
+
+/// `recompute_edges = true` in an experiment file trains its runs with `--recompute-edges`:
+/// the run's `config.json` says so, and the run directory's name is the method's usual one.
+#[test]
+fn an_experiment_can_train_with_recomputed_edges() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let experiment = r#"
+name = "recompute"
+title = "Recomputed edges"
+section = "§V-B"
+
+[datasets.g]
+world = "graph-world"
+nodes = 16
+k = 4
+extent = 4.0
+
+[budgets.smoke]
+seeds = 1
+preset = "cpu"
+epochs = 1
+train = 8
+val = 4
+test = 4
+[budgets.cpu]
+seeds = 1
+preset = "cpu"
+epochs = 1
+train = 8
+val = 4
+test = 4
+[budgets.paper]
+seeds = 1
+preset = "paper"
+epochs = 1
+train = 8
+val = 4
+test = 4
+
+[[methods]]
+name = "MP-VIN R²"
+model = "mp-vin"
+variant = "r2"
+recompute_edges = true
+
+[[columns]]
+name = "Graph World 16"
+train = "g"
+"#;
+    std::fs::write(d.join("recompute.toml"), experiment).unwrap();
+    ok(
+        &[
+            "repro",
+            "recompute.toml",
+            "--budget",
+            "smoke",
+            "--out",
+            "out",
+        ],
+        d,
+    );
+    let runs: Vec<_> = walk(&d.join("out/runs"))
+        .into_iter()
+        .filter(|p| p.ends_with("config.json"))
+        .collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    let run = runs[0].parent().unwrap();
+    assert!(
+        run.file_name()
+            .unwrap()
+            .to_string_lossy()
+            .starts_with("mp-vin-r2-"),
+        "{}",
+        run.display()
+    );
+    let config: serde_json::Value = serde_json::from_str(&read(&runs[0])).unwrap();
+    assert_eq!(config["planner"]["recompute_edges"], true, "{config}");
+    assert!(run.join("test.json").exists());
+}
+
+/// Every file under `dir`.
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            files.extend(walk(&path));
+        } else {
+            files.push(path);
+        }
+    }
+    files
+}

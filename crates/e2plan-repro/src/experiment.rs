@@ -408,6 +408,12 @@ pub struct MethodSpec {
     /// With `views`: `--map-weight` λ of the occupancy loss (default 1, the paper's).
     #[serde(default)]
     pub map_weight: Option<f32>,
+    /// `--recompute-edges` (MP-VIN and Sym-MP-VIN): training recomputes activations in the
+    /// backward instead of keeping them — less memory, so more runs fit at once. Not another
+    /// planner (MP-VIN's numbers are the same to the bit, Sym-MP-VIN's to round-off), so the
+    /// run directory's name does not say it; a run keeps the choice it started with.
+    #[serde(default)]
+    pub recompute_edges: bool,
 }
 
 impl MethodSpec {
@@ -792,6 +798,10 @@ fn check_method(m: &MethodSpec) -> std::result::Result<(), String> {
             m.model != Model::SymMpVin && m.policy.is_some(),
             "policy: expected none (only sym-mp-vin has a choice of policy layer), found one",
         ),
+        (
+            !message_passing && m.recompute_edges,
+            "recompute_edges: expected it only for mp-vin and sym-mp-vin, found it",
+        ),
     ];
     if let Some((_, message)) = rules.iter().find(|(broken, _)| *broken) {
         return Err((*message).to_owned());
@@ -965,6 +975,13 @@ train = "g"
             (
                 MINIMAL.replace("variant = \"r2\"", "variant = \"r2\"\nmapper = \"lift\""),
                 "mapper, map_weight: expected them only with views = true",
+            ),
+            (
+                MINIMAL.replace(
+                    "model = \"mp-vin\"\nvariant = \"r2\"",
+                    "model = \"gcn-vin\"\nrecompute_edges = true",
+                ),
+                "recompute_edges: expected it only for mp-vin and sym-mp-vin",
             ),
             (
                 MINIMAL.replace("train = \"g\"", "train = \"g\"\nwalls_ignored = true"),

@@ -111,6 +111,9 @@ pub struct JobSpec {
     /// `--map-weight`.
     #[serde(default)]
     pub map_weight: Option<f32>,
+    /// `--recompute-edges` (a new run only: a resumed one keeps its own).
+    #[serde(default)]
+    pub recompute_edges: bool,
     /// The evaluations of the best checkpoint.
     pub evals: Vec<EvalSpec>,
 }
@@ -152,6 +155,7 @@ impl JobSpec {
             views: job.views.as_ref().map(|v| out.join(v)),
             mapper: m.views.then(|| m.mapper()),
             map_weight: m.map_weight,
+            recompute_edges: m.recompute_edges,
             evals: job
                 .evals
                 .iter()
@@ -181,6 +185,7 @@ impl JobSpec {
         a.views = self.views.clone();
         a.mapper = self.mapper;
         a.map_weight = self.map_weight;
+        a.recompute_edges = self.recompute_edges;
         a
     }
 }
@@ -975,6 +980,7 @@ pub fn run_job(spec_path: &Path) -> CliResult {
         if configured {
             args.out = None;
             args.resume = Some(dir.clone());
+            args.recompute_edges = false; // the run's config.json holds it
         }
         train(&args)?;
     }
