@@ -337,6 +337,20 @@ fn mean_std_cell(values: &[f64], planned: usize, digits: usize) -> String {
     }
 }
 
+/// [`span`] of numbers, in numeric order (as text, 80 would follow 320).
+fn span_numbers(mut values: Vec<usize>) -> String {
+    values.sort_unstable();
+    values.dedup();
+    match values.as_slice() {
+        [] => "–".into(),
+        _ => values
+            .iter()
+            .map(usize::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+    }
+}
+
 /// `a`–`b` of the values, or `a` when they agree.
 fn span(mut values: Vec<String>) -> String {
     values.sort();
@@ -456,7 +470,7 @@ impl Report<'_> {
             .iter()
             .map(|c| e.datasets[&c.train].resolve(budget, spec).sizes_label())
             .collect();
-        let steps = span(rows.iter().map(|r| r.steps.to_string()).collect());
+        let steps = span_numbers(rows.iter().map(|r| r.steps).collect());
         let _ = writeln!(
             md,
             "**Budget {budget}:** the {} preset, {} epochs ({steps} steps), {} train/val/test \
@@ -962,6 +976,13 @@ mod tests {
         assert_eq!(slug("Graph World 128"), "graph-world-128");
         assert_eq!(slug("MP-VIN R²⋊D8"), "mp-vin-r2xd8");
         assert_eq!(slug("Grid World 15×15"), "grid-world-15x15");
+    }
+
+    #[test]
+    fn step_counts_are_listed_in_numeric_order() {
+        assert_eq!(span_numbers(vec![320, 80, 160, 80]), "80, 160, 320");
+        assert_eq!(span_numbers(vec![320, 320]), "320");
+        assert_eq!(span_numbers(vec![]), "–");
     }
 
     #[test]
