@@ -304,7 +304,14 @@ fn experiments_that_cannot_work_are_refused_in_one_line() {
 fn an_experiment_can_train_with_recomputed_edges() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let experiment = r#"
+    // Every budget must be there; the test runs the smoke one.
+    let budgets: String = ["smoke", "cpu", "paper"]
+        .map(|b| {
+            format!("[budgets.{b}]\nseeds = 1\npreset = \"cpu\"\nepochs = 1\ntrain = 8\nval = 4\ntest = 4\n")
+        })
+        .concat();
+    let experiment = format!(
+        r#"
 name = "recompute"
 title = "Recomputed edges"
 section = "§V-B"
@@ -315,28 +322,7 @@ nodes = 16
 k = 4
 extent = 4.0
 
-[budgets.smoke]
-seeds = 1
-preset = "cpu"
-epochs = 1
-train = 8
-val = 4
-test = 4
-[budgets.cpu]
-seeds = 1
-preset = "cpu"
-epochs = 1
-train = 8
-val = 4
-test = 4
-[budgets.paper]
-seeds = 1
-preset = "paper"
-epochs = 1
-train = 8
-val = 4
-test = 4
-
+{budgets}
 [[methods]]
 name = "MP-VIN R²"
 model = "mp-vin"
@@ -346,7 +332,8 @@ recompute_edges = true
 [[columns]]
 name = "Graph World 16"
 train = "g"
-"#;
+"#
+    );
     std::fs::write(d.join("recompute.toml"), experiment).unwrap();
     ok(
         &[

@@ -401,10 +401,11 @@ impl<M: EdgeMlp> MessagePassing<M> {
     /// folded ([`MessagePassing::with_folded_messages`]) where that is cheaper, else
     /// [`MessagePassing::weights`].
     pub fn weights_for(&self, nodes: usize, applications: usize) -> LayerWeights {
-        if self.fold_messages && self.fold_pays(nodes, applications) {
-            self.folded_weights()
+        let weights = self.weights();
+        if self.fold_messages && self.pays(&weights, nodes, applications) {
+            self.fold(weights)
         } else {
-            self.weights()
+            weights
         }
     }
 
@@ -447,7 +448,11 @@ impl<M: EdgeMlp> MessagePassing<M> {
     /// same function to float32 round-off. [`MessagePassing::fold_pays`] says when it is
     /// cheaper.
     pub fn folded_weights(&self) -> LayerWeights {
-        let mut weights = self.weights();
+        self.fold(self.weights())
+    }
+
+    /// `weights` with ψ's last layer folded into φ's first ([`MessagePassing::folded_weights`]).
+    fn fold(&self, mut weights: LayerWeights) -> LayerWeights {
         if self.aggregation != Aggregation::Max {
             let (w_last, b_last) = weights.psi.1.clone();
             let (v, _) = &weights.phi.0;
@@ -463,11 +468,16 @@ impl<M: EdgeMlp> MessagePassing<M> {
     /// product `h_ψ · d_m · h_φ` against, per application, `nodes · d_m · (h_ψ + h_φ)`
     /// unfolded and `nodes · h_ψ · h_φ` folded (`h` the hidden widths, `d_m` the messages').
     pub fn fold_pays(&self, nodes: usize, applications: usize) -> bool {
+        self.pays(&self.weights(), nodes, applications)
+    }
+
+    /// [`MessagePassing::fold_pays`] on weights already assembled (their sizes only).
+    fn pays(&self, weights: &LayerWeights, nodes: usize, applications: usize) -> bool {
         if self.aggregation == Aggregation::Max {
             return false;
         }
-        let [h_psi, d_m] = self.psi.last().0.dims();
-        let h_phi = self.phi.first().0.dims()[1];
+        let [h_psi, d_m] = weights.psi.1.0.dims();
+        let h_phi = weights.phi.0.0.dims()[1];
         let unfolded = nodes * d_m * (h_psi + h_phi);
         let folded = nodes * h_psi * h_phi;
         applications * unfolded.saturating_sub(folded) > h_psi * d_m * h_phi

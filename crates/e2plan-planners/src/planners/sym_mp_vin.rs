@@ -473,16 +473,25 @@ mod tests {
             (PositionMode::Absolute, Aggregation::Sum),
             (PositionMode::Relative, Aggregation::Mean),
         ] {
-            let config = |fold: bool| {
-                small_config(positions)
-                    .with_aggregation(aggregation)
-                    .with_fold_messages(Some(fold))
-            };
+            let config = small_config(positions)
+                .with_aggregation(aggregation)
+                .with_fold_messages(Some(true));
             device.seed(13);
-            let folding = config(true).init(&device).unwrap();
+            let folding = config.init(&device).unwrap();
             assert!(folding.q.fold_pays(nodes, folding.k), "{nodes} nodes");
-            device.seed(13);
-            let plain = config(false).init(&device).unwrap();
+            // The same weights, every layer unfolded (a second init from the seed could
+            // draw other weights while the other tests draw from the device too).
+            let unfold = |p: &MessagePassing<SymMlp>| p.clone().with_folded_messages(false);
+            let plain = SymMpVin {
+                embed: unfold(&folding.embed),
+                reward: unfold(&folding.reward),
+                q: unfold(&folding.q),
+                policy: match &folding.policy {
+                    PolicyLayer::Equivariant(p) => PolicyLayer::Equivariant(unfold(p)),
+                    PolicyLayer::Plain(p) => PolicyLayer::Plain(p.clone()),
+                },
+                ..folding.clone()
+            };
             let a = parameter_gradients(&folding, folding.forward(&batch));
             let b = parameter_gradients(&plain, plain.forward(&batch));
             assert_same_outputs_and_gradients(&a, &b, 11);
