@@ -8,6 +8,7 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::pointwise::{EluFn, Pointwise, ReluFn};
+use super::rows::{self as row, Constants};
 use super::{Activation, NormInput, NormParams};
 use crate::batch::{EdgeIndex, GraphBatch};
 use crate::kernels::dispatch::flex_tensor;
@@ -147,21 +148,15 @@ impl Rows<'_> {
         let c = out.len();
         match *self {
             Rows::Dense { x, bias } => {
-                let row = &x[r * c..(r + 1) * c];
+                let x = &x[r * c..(r + 1) * c];
                 match bias {
-                    Some(b) => out
-                        .iter_mut()
-                        .zip(row.iter().zip(b))
-                        .for_each(|(o, (x, b))| *o = x + b),
-                    None => out.copy_from_slice(row),
+                    Some(b) => row::add(out, x, b),
+                    None => out.copy_from_slice(x),
                 }
             }
             Rows::Edges { u, v, edges } => {
                 let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
-                let (a, b) = (&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
-                out.iter_mut()
-                    .zip(a.iter().zip(b))
-                    .for_each(|(o, (a, b))| *o = a + b);
+                row::add(out, &u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
             }
         }
     }
@@ -234,17 +229,13 @@ fn normalisation(spec: &Spec, rows: Rows<'_>, chunks: &[Chunk]) -> Norm {
             let buffer = || vec![0f32; c];
             let sums = channel_sums(chunks, c, buffer, |r, buf, acc| {
                 rows.fill(r, buf);
-                acc.iter_mut()
-                    .zip(buf.iter())
-                    .for_each(|(a, &x)| *a += x as f64);
+                row::sum_to(acc, buf);
             });
             let mean_f = field_means(&sums, d, count);
             let mean_c = per_channel(&mean_f);
             let sq = channel_sums(chunks, c, buffer, |r, buf, acc| {
                 rows.fill(r, buf);
-                acc.iter_mut()
-                    .zip(buf.iter().zip(&mean_c))
-                    .for_each(|(a, (&x, &m))| *a += ((x - m) * (x - m)) as f64);
+                row::sum_squares_to(acc, buf, &mean_c);
             });
             (mean_f, field_means(&sq, d, count), true)
         }
@@ -308,16 +299,12 @@ fn apply_with<A: Pointwise>(
     norm: &Norm,
 ) -> Vec<f32> {
     let c = spec.channels;
-    let apply = |buf: &mut [f32]| {
-        buf.iter_mut()
-            .zip(norm.scale.iter().zip(&norm.shift))
-            .for_each(|(x, (&s, &t))| *x = A::apply(*x * s + t));
-    };
+    let (scale, shift) = (&norm.scale[..], &norm.shift[..]);
     let (out, _) = match &spec.sum {
         None => par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
             for (r, o) in chunks[p].rows.clone().zip(out) {
                 rows.fill(r, o);
-                apply(o);
+                row::activate::<A>(o, scale, shift);
             }
         }),
         Some(edges) => par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
@@ -325,8 +312,7 @@ fn apply_with<A: Pointwise>(
             for (i, o) in chunks[p].nodes.clone().zip(out) {
                 for r in edges.offsets[i]..edges.offsets[i + 1] {
                     rows.fill(r, &mut buf);
-                    apply(&mut buf);
-                    o.iter_mut().zip(&buf).for_each(|(o, y)| *o += y);
+                    row::add_activated::<A>(o, &buf, scale, shift);
                 }
             }
         }),
@@ -371,26 +357,22 @@ fn backward_with<A: Pointwise>(
         &grad[i * c..(i + 1) * c]
     };
     // dz and x̂ of row r into the buffers (x in `dz` on entry is overwritten).
-    let (mean, inv_std) = (&norm.mean[..c], &norm.inv_std[..c]);
-    let (scale, shift) = (&norm.scale[..c], &norm.shift[..c]);
+    let constants = Constants {
+        mean: &norm.mean,
+        inv_std: &norm.inv_std,
+        scale: &norm.scale,
+        shift: &norm.shift,
+    };
+    let scale = &norm.scale[..];
     let local = |r: usize, dz: &mut [f32], xhat: &mut [f32]| {
         rows.fill(r, dz);
-        let (g, dz, xhat) = (&grad_row(r)[..c], &mut dz[..c], &mut xhat[..c]);
-        for k in 0..c {
-            let x = dz[k];
-            xhat[k] = (x - mean[k]) * inv_std[k];
-            dz[k] = g[k] * A::derivative(x * scale[k] + shift[k]);
-        }
+        row::local_gradient::<A>(dz, xhat, grad_row(r), constants);
     };
     let buffers = || (vec![0f32; c], vec![0f32; c]);
     let sums = channel_sums(&chunks, 2 * c, buffers, |r, (dz, xhat), acc| {
         local(r, dz, xhat);
         let (s1, s2) = acc.split_at_mut(c);
-        let (s1, s2, dz, xhat) = (&mut s1[..c], &mut s2[..c], &dz[..c], &xhat[..c]);
-        for k in 0..c {
-            s1[k] += dz[k] as f64;
-            s2[k] += (dz[k] * xhat[k]) as f64;
-        }
+        row::sum_moments_to(s1, s2, dz, xhat);
     });
     let d_beta = field_means(&sums[..c], d, 1.0);
     let d_gamma = field_means(&sums[c..], d, 1.0);
@@ -411,11 +393,7 @@ fn backward_with<A: Pointwise>(
     // dx of row r into `dz`.
     let dx = |r: usize, dz: &mut [f32], xhat: &mut [f32]| {
         local(r, dz, xhat);
-        let (dz, xhat) = (&mut dz[..c], &xhat[..c]);
-        let (mean_dz, mean_dzx) = (&mean_dz[..c], &mean_dzx[..c]);
-        for k in 0..c {
-            dz[k] = scale[k] * (dz[k] - mean_dz[k] - xhat[k] * mean_dzx[k]);
-        }
+        row::input_gradient(dz, xhat, scale, &mean_dz, &mean_dzx);
     };
     let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<_>>();
     let (ga, gb) = match &spec.gather {
@@ -425,9 +403,7 @@ fn backward_with<A: Pointwise>(
                 let mut acc = vec![0f64; c];
                 for (r, o) in chunks[p].rows.clone().zip(out) {
                     dx(r, o, &mut xhat);
-                    acc.iter_mut()
-                        .zip(o.iter())
-                        .for_each(|(a, &g)| *a += g as f64);
+                    row::sum_to(&mut acc, o);
                 }
                 acc
             });
@@ -447,11 +423,8 @@ fn backward_with<A: Pointwise>(
                     for r in edges.offsets[i]..edges.offsets[i + 1] {
                         dx(r, &mut buf, &mut xhat);
                         let j = edges.src[r] as usize;
-                        o.iter_mut().zip(&buf).for_each(|(o, g)| *o += g);
-                        gv[j * c..(j + 1) * c]
-                            .iter_mut()
-                            .zip(&buf)
-                            .for_each(|(o, g)| *o += g);
+                        row::add_to(o, &buf);
+                        row::add_to(&mut gv[j * c..(j + 1) * c], &buf);
                     }
                 }
                 gv

@@ -32,6 +32,7 @@
 mod autodiff;
 mod kernel;
 mod pointwise;
+mod rows;
 
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;

@@ -40,19 +40,25 @@ impl Pointwise for EluFn {
 
 /// `exp(min(x, 0))`, branch-free so that loops over it vectorise: `2ⁿ · p(r)` with
 /// `x = n ln 2 + r`, `|r| ≤ ln 2 / 2`, and Cephes' degree-6 polynomial for `expf` (within
-/// 2 ulp of the exact value; flushes to 0 below −87).
+/// 2 ulp of the exact value; flushes to 0 below −87). `2ⁿ` is built from the bits of
+/// `t = x log₂e + 1.5 · 2²³`, whose last mantissa bits hold `n`: a float → int `as` would
+/// saturate, which compiles to scalar compares and moves in the middle of the vector loop.
 #[inline(always)]
 fn exp_non_positive(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5 · 2²³: adding and subtracting it rounds to an integer
     let x = x.clamp(-87.0, 0.0);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let t = x * std::f32::consts::LOG2_E + ROUND;
+    let n = t - ROUND;
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
         + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // For n in −126..=0, t lies in [2²³, 2²⁴), where floats are the integers one apart, so
+    // t's bits are 1.5 · 2²³'s plus n; those end in nine zero bits, so the nine bits that
+    // survive the shift are n + 127: the exponent field of 2ⁿ.
+    e * f32::from_bits((t.to_bits() + 127) << 23)
 }
 
 #[cfg(test)]
