@@ -21,9 +21,23 @@ pub(crate) struct Chunk {
 const MAX_CHUNKS: usize = 8;
 const MIN_CHUNK_ROWS: usize = 1024;
 
+/// The chunks of work whose results do not depend on where the rows are cut (every row or
+/// node computed on its own, nothing summed across chunks): as many as for sums, but of at
+/// least this many rows, so that one small graph's rows are shared by the cores too.
+const MIN_OWN_ROWS: usize = 128;
+
 /// Rows `0..rows` in at most [`MAX_CHUNKS`] pieces of at least [`MIN_CHUNK_ROWS`] rows.
 pub(crate) fn row_chunks(rows: usize) -> Vec<Chunk> {
-    let pieces = (rows / MIN_CHUNK_ROWS).clamp(1, MAX_CHUNKS);
+    row_pieces(rows, MIN_CHUNK_ROWS)
+}
+
+/// [`row_chunks`] for work whose results do not depend on the cuts ([`MIN_OWN_ROWS`]).
+pub(crate) fn own_row_chunks(rows: usize) -> Vec<Chunk> {
+    row_pieces(rows, MIN_OWN_ROWS)
+}
+
+fn row_pieces(rows: usize, min: usize) -> Vec<Chunk> {
+    let pieces = (rows / min).clamp(1, MAX_CHUNKS);
     (0..pieces)
         .map(|p| Chunk {
             rows: p * rows / pieces..(p + 1) * rows / pieces,
@@ -36,8 +50,17 @@ pub(crate) fn row_chunks(rows: usize) -> Vec<Chunk> {
 /// The edges in at most [`MAX_CHUNKS`] pieces of whole nodes' runs, of about equal numbers
 /// of edges (the rule of [`row_chunks`]).
 pub(crate) fn edge_chunks(e: &EdgeIndex) -> Vec<Chunk> {
+    edge_pieces(e, MIN_CHUNK_ROWS)
+}
+
+/// [`edge_chunks`] for work whose results do not depend on the cuts ([`MIN_OWN_ROWS`]).
+pub(crate) fn own_edge_chunks(e: &EdgeIndex) -> Vec<Chunk> {
+    edge_pieces(e, MIN_OWN_ROWS)
+}
+
+fn edge_pieces(e: &EdgeIndex, min: usize) -> Vec<Chunk> {
     let (n, rows) = (e.num_nodes(), e.num_edges());
-    let pieces = (rows / MIN_CHUNK_ROWS).clamp(1, MAX_CHUNKS);
+    let pieces = (rows / min).clamp(1, MAX_CHUNKS);
     let mut out = Vec::new();
     let mut start = 0;
     for p in 1..=pieces {

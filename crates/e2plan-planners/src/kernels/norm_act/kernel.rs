@@ -12,7 +12,9 @@ use super::rows::{self as row, Constants};
 use super::{Activation, NormInput, NormParams};
 use crate::batch::{EdgeIndex, GraphBatch};
 use crate::kernels::dispatch::flex_tensor;
-use crate::kernels::parallel::{Chunk, add_into, edge_chunks, par_rows, row_chunks};
+use crate::kernels::parallel::{
+    Chunk, add_into, edge_chunks, own_edge_chunks, own_row_chunks, par_rows, row_chunks,
+};
 
 /// What a kernel call computes, independent of the tensors.
 #[derive(Clone, Debug)]
@@ -173,10 +175,21 @@ fn rows_of<'a>(spec: &'a Spec, a: &'a [f32], b: Option<&'a [f32]>) -> Rows<'a> {
     }
 }
 
+/// The chunks of the sums (statistics, the backward): a function of the sizes only.
 fn chunks(spec: &Spec) -> Vec<Chunk> {
     match spec.edges() {
         None => row_chunks(spec.rows),
         Some(e) => edge_chunks(e),
+    }
+}
+
+/// The chunks of the output pass, which sums nothing across rows (a summed node adds its own
+/// edges in their order), so its bits do not depend on them: finer, so that one small
+/// graph's rows run on every core.
+fn output_chunks(spec: &Spec) -> Vec<Chunk> {
+    match spec.edges() {
+        None => own_row_chunks(spec.rows),
+        Some(e) => own_edge_chunks(e),
     }
 }
 
@@ -275,16 +288,17 @@ fn forward_with<A: Pointwise>(spec: &Spec, a: &[f32], b: Option<&[f32]>) -> (Fle
     let rows = rows_of(spec, a, b);
     let chunks = chunks(spec);
     let norm = normalisation(spec, rows, &chunks);
-    let out = apply_with::<A>(spec, rows, &chunks, &norm);
+    let out = apply_with::<A>(spec, rows, &output_chunks(spec), &norm);
     (flex_tensor(out, [spec.out_rows(), spec.channels]), norm)
 }
 
 /// The forward kernel's output again, `[rows, C]` (or `[nodes, C]` when summed), from the
-/// normalisation it used: the same values to the bit (the same chunks, the same order), for
+/// normalisation it used: the same values to the bit (every row alone, a node's edges in
+/// their order), for
 /// a backward that recomputes the output rather than keeping it.
 pub(super) fn recompute(spec: &Spec, a: &[f32], b: Option<&[f32]>, norm: &Norm) -> Vec<f32> {
     let rows = rows_of(spec, a, b);
-    let chunks = chunks(spec);
+    let chunks = output_chunks(spec);
     match spec.act {
         Activation::Relu => apply_with::<ReluFn>(spec, rows, &chunks, norm),
         Activation::Elu => apply_with::<EluFn>(spec, rows, &chunks, norm),
@@ -441,5 +455,55 @@ fn backward_with<A: Pointwise>(
         b: gb,
         gamma: to_f32(d_gamma),
         beta: to_f32(d_beta),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The output pass may cut the rows anywhere (finer than the sums do): each row, and each
+    /// node's sum over its edges in their order, is computed alone.
+    #[test]
+    fn the_output_pass_gives_the_same_bits_however_the_rows_are_cut() {
+        let (n, c, per_node) = (300, 20, 5);
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        for i in 0..n {
+            for k in 0..per_node {
+                dst.push(i as i64);
+                src.push(((i * 7 + k * 13) % n) as i64);
+            }
+        }
+        let edges = Arc::new(EdgeIndex::new(n, &src, &dst));
+        let u: Vec<f32> = (0..n * c).map(|i| (i as f32 * 0.37).sin()).collect();
+        let v: Vec<f32> = (0..n * c).map(|i| (i as f32 * 0.11).cos()).collect();
+        for summed in [false, true] {
+            let spec = Spec {
+                rows: n * per_node,
+                channels: c,
+                field_dim: 1,
+                epsilon: 1e-5,
+                act: Activation::Elu,
+                gather: Some(Arc::clone(&edges)),
+                sum: summed.then(|| Arc::clone(&edges)),
+                bias: false,
+                gamma: vec![1.5; c],
+                beta: vec![0.1; c],
+                running: None,
+            };
+            let rows = rows_of(&spec, &u, Some(&v));
+            let norm = normalisation(&spec, rows, &chunks(&spec));
+            let fine = output_chunks(&spec);
+            assert!(fine.len() > 1, "{} output chunks", fine.len());
+            let whole = [Chunk {
+                rows: 0..spec.rows,
+                nodes: 0..n,
+            }];
+            let bits = |chunks: &[Chunk]| {
+                let out = apply_with::<EluFn>(&spec, rows, chunks, &norm);
+                out.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            };
+            assert_eq!(bits(&fine), bits(&whole), "summed: {summed}");
+        }
     }
 }
