@@ -408,6 +408,13 @@ fn impossible_sizes_and_useless_flags_are_refused_up_front() {
     );
     fails(
         &[
+            "train", "--data", "tiny.npz", "--out", "huge-k", "--k", "20000",
+        ],
+        f.path(),
+        &["--k", "between 1 and 10000", "found 20000"],
+    );
+    fails(
+        &[
             "train",
             "--model",
             "gcn-vin",
@@ -421,7 +428,7 @@ fn impossible_sizes_and_useless_flags_are_refused_up_front() {
         f.path(),
         &["--aggregation", "mp-vin", "gcn-vin"],
     );
-    for dir in ["c1000", "zero", "agg"] {
+    for dir in ["c1000", "zero", "huge-k", "agg"] {
         assert!(!f.file(dir).exists(), "{dir}: nothing written");
     }
     fails(
