@@ -365,6 +365,67 @@ train = "g"
     assert!(run.join("test.json").exists());
 }
 
+/// A finished Sym-MP-VIN run written before `fold_messages` existed (its `config.json`
+/// without the field) is still the experiment's run: `repro` neither refuses nor redoes it.
+#[test]
+fn a_run_from_before_the_fold_is_still_the_experiments_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let budgets: String = ["smoke", "cpu", "paper"]
+        .map(|b| {
+            format!("[budgets.{b}]\nseeds = 1\npreset = \"cpu\"\nepochs = 1\ntrain = 8\nval = 4\ntest = 4\n")
+        })
+        .concat();
+    let experiment = format!(
+        r#"
+name = "fold"
+title = "Folded messages"
+section = "§V-B"
+
+[datasets.g]
+world = "graph-world"
+nodes = 16
+k = 4
+extent = 4.0
+
+{budgets}
+[[methods]]
+name = "MP-VIN R²⋊C4"
+model = "sym-mp-vin"
+variant = "r2"
+group = "c4"
+
+[[columns]]
+name = "Graph World 16"
+train = "g"
+"#
+    );
+    std::fs::write(d.join("fold.toml"), experiment).unwrap();
+    let repro = ["repro", "fold.toml", "--budget", "smoke", "--out", "out"];
+    ok(&repro, d);
+    let configs: Vec<_> = walk(&d.join("out/runs"))
+        .into_iter()
+        .filter(|p| p.ends_with("config.json"))
+        .collect();
+    assert_eq!(configs.len(), 1, "{configs:?}");
+    let mut config: serde_json::Value = serde_json::from_str(&read(&configs[0])).unwrap();
+    assert_eq!(config["planner"]["fold_messages"], true, "{config}");
+    config["planner"]
+        .as_object_mut()
+        .unwrap()
+        .remove("fold_messages");
+    std::fs::write(&configs[0], config.to_string()).unwrap();
+    let test = configs[0].with_file_name("test.json");
+    let written = |p: &Path| std::fs::metadata(p).unwrap().modified().unwrap();
+    let before = (read(&test), written(&test));
+    ok(&repro, d);
+    assert_eq!(
+        (read(&test), written(&test)),
+        before,
+        "the finished run is not redone"
+    );
+}
+
 /// Every file under `dir`.
 fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     let mut files = Vec::new();

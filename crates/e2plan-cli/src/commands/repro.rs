@@ -540,12 +540,23 @@ fn pending_runs(
     Ok(pending)
 }
 
+/// Planner options that choose how it computes, not what: a run trained with or without them
+/// is the same run. `fold_messages` (absent from Sym-MP-VIN runs written before it, which
+/// resume unfolded, as they trained) and `recompute_edges` (memory against time).
+const HOW_NOT_WHAT: [&str; 2] = ["fold_messages", "recompute_edges"];
+
 /// Refuses a run directory whose settings differ from the plan's, naming the first field.
 fn check_config(dir: &Path, expected: &RunConfig, found: &RunConfig) -> CliResult {
     let key = |c: &RunConfig| {
+        let mut planner = serde_json::json!(c.planner);
+        if let Some(fields) = planner.as_object_mut() {
+            for option in HOW_NOT_WHAT {
+                fields.remove(option);
+            }
+        }
         serde_json::json!({
             "preset": c.preset,
-            "planner": c.planner,
+            "planner": planner,
             "optimizer": c.optimizer,
             "epochs": c.epochs,
             "seed": c.seed,
