@@ -304,35 +304,10 @@ fn experiments_that_cannot_work_are_refused_in_one_line() {
 fn an_experiment_can_train_with_recomputed_edges() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    // Every budget must be there; the test runs the smoke one.
-    let budgets: String = ["smoke", "cpu", "paper"]
-        .map(|b| {
-            format!("[budgets.{b}]\nseeds = 1\npreset = \"cpu\"\nepochs = 1\ntrain = 8\nval = 4\ntest = 4\n")
-        })
-        .concat();
-    let experiment = format!(
-        r#"
-name = "recompute"
-title = "Recomputed edges"
-section = "§V-B"
-
-[datasets.g]
-world = "graph-world"
-nodes = 16
-k = 4
-extent = 4.0
-
-{budgets}
-[[methods]]
-name = "MP-VIN R²"
-model = "mp-vin"
-variant = "r2"
-recompute_edges = true
-
-[[columns]]
-name = "Graph World 16"
-train = "g"
-"#
+    let experiment = one_method_experiment(
+        "recompute",
+        "MP-VIN R²",
+        "model = \"mp-vin\"\nvariant = \"r2\"\nrecompute_edges = true",
     );
     std::fs::write(d.join("recompute.toml"), experiment).unwrap();
     ok(
@@ -371,34 +346,10 @@ train = "g"
 fn a_run_from_before_the_fold_is_still_the_experiments_run() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let budgets: String = ["smoke", "cpu", "paper"]
-        .map(|b| {
-            format!("[budgets.{b}]\nseeds = 1\npreset = \"cpu\"\nepochs = 1\ntrain = 8\nval = 4\ntest = 4\n")
-        })
-        .concat();
-    let experiment = format!(
-        r#"
-name = "fold"
-title = "Folded messages"
-section = "§V-B"
-
-[datasets.g]
-world = "graph-world"
-nodes = 16
-k = 4
-extent = 4.0
-
-{budgets}
-[[methods]]
-name = "MP-VIN R²⋊C4"
-model = "sym-mp-vin"
-variant = "r2"
-group = "c4"
-
-[[columns]]
-name = "Graph World 16"
-train = "g"
-"#
+    let experiment = one_method_experiment(
+        "fold",
+        "MP-VIN R²⋊C4",
+        "model = \"sym-mp-vin\"\nvariant = \"r2\"\ngroup = \"c4\"",
     );
     std::fs::write(d.join("fold.toml"), experiment).unwrap();
     let repro = ["repro", "fold.toml", "--budget", "smoke", "--out", "out"];
@@ -424,6 +375,39 @@ train = "g"
         before,
         "the finished run is not redone"
     );
+}
+
+/// An experiment file named `name` with one method (`settings`: its lines after the name) on
+/// one column of 16-node graphs, and every budget a one-seed, one-epoch run of 8 graphs (every
+/// budget must be there; the tests run the smoke one).
+fn one_method_experiment(name: &str, method: &str, settings: &str) -> String {
+    let budgets: String = ["smoke", "cpu", "paper"]
+        .map(|b| {
+            format!("[budgets.{b}]\nseeds = 1\npreset = \"cpu\"\nepochs = 1\ntrain = 8\nval = 4\ntest = 4\n")
+        })
+        .concat();
+    format!(
+        r#"
+name = "{name}"
+title = "{name}"
+section = "§V-B"
+
+[datasets.g]
+world = "graph-world"
+nodes = 16
+k = 4
+extent = 4.0
+
+{budgets}
+[[methods]]
+name = "{method}"
+{settings}
+
+[[columns]]
+name = "Graph World 16"
+train = "g"
+"#
+    )
 }
 
 /// Every file under `dir`.
