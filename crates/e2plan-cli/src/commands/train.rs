@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use e2plan_planners::{
-    Aggregation, Backend, EpochMetrics, MAX_K, MapperKind, Model, ModelChoice, PlannerConfig,
-    PolicyHead, PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig, VisualTask,
+    Aggregation, Backend, EpochMetrics, MapperKind, Model, ModelChoice, PlannerConfig, PolicyHead,
+    PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig, VisualTask, check_k,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
@@ -173,10 +173,9 @@ impl TrainArgs {
                 "--epochs: expected at least one epoch, found 0".into(),
             ));
         }
-        if let Some(k) = self.k.filter(|&k| k == 0 || k > MAX_K) {
-            return Err(CliError(format!(
-                "--k: expected between 1 and {MAX_K} value-iteration steps, found {k}"
-            )));
+        if let Some(k) = self.k {
+            // The planners' own bound, named as the flag.
+            check_k(k).map_err(|e| CliError(format!("--{e}")))?;
         }
         if self.resume.is_some() {
             return Ok(());
