@@ -179,7 +179,10 @@ fn matmul_rates(reps: usize, threads: usize, json: bool) {
 
 /// Multiply–adds of the image encoder per view: 8·8·32 outputs of a 10·10·3 kernel,
 /// 4·4·64 of 5·5·32, 256 of 4·4·64.
-const ENCODER_MACS: f64 = (8 * 8 * 32 * 300 + 4 * 4 * 64 * 800 + 256 * 1024) as f64;
+const ENCODER_MACS: f64 = (FIRST_LAYER_MACS + 4 * 4 * 64 * 800 + 256 * 1024) as f64;
+/// The first layer's share: the images need no gradient, so a backward pass is every layer's
+/// kernel gradient and every layer's input gradient but the first's.
+const FIRST_LAYER_MACS: usize = 8 * 8 * 32 * 300;
 
 /// `bench --encoder N`: the image encoder's forward and forward + backward on `N` views.
 fn encoder_rates(views: usize, reps: usize, threads: usize, json: bool) -> CliResult {
@@ -209,9 +212,10 @@ fn encoder_rates(views: usize, reps: usize, threads: usize, json: bool) -> CliRe
         let _ = trained.forward(images.clone()).sum().backward();
     });
     let flop = 2.0 * ENCODER_MACS * views as f64;
+    let backward_flop = 2.0 * (2.0 * ENCODER_MACS - FIRST_LAYER_MACS as f64) * views as f64;
     let rows = [
         ("forward", forward, flop),
-        ("forward + backward", both, 3.0 * flop),
+        ("forward + backward", both, flop + backward_flop),
     ];
     for (what, s, f) in rows {
         if json {
@@ -567,20 +571,8 @@ fn visual_steps(args: &BenchArgs, threads: usize) -> CliResult {
             if model.on_grid() && !grid {
                 continue; // VIN's cells of a graph have no views
             }
-            let head = if grid {
-                PolicyHead::Discrete
-            } else {
-                PolicyHead::Continuous
-            };
-            let choice = ModelChoice {
-                grid: model.on_grid().then_some((15, false)),
-                group: match model {
-                    Model::SymMpVin => Some(args.group.unwrap_or(Group::dihedral(8)?)),
-                    Model::SymVin => Some(args.group.unwrap_or(Group::dihedral(4)?)),
-                    _ => None,
-                },
-                ..ModelChoice::new(model, head)
-            };
+            let choice = ModelChoice::miniworld(model, grid, 15, args.group)?;
+            let head = choice.head;
             let cfg = PlannerConfig::Visual(VisualConfig::new(args.preset.planner(&choice)?));
             let inputs = cfg.prepare(&samples, 0)?;
             let refs: Vec<&Sample> = inputs.iter().collect();

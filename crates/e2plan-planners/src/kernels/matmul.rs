@@ -19,6 +19,8 @@
 //! passing never uses it, so the tests comparing the fast form with the reference check this
 //! product and its gradients too.
 
+use std::mem::MaybeUninit;
+
 use burn::backend::Flex;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -127,6 +129,37 @@ pub(crate) fn product(
             });
         }
     });
+    let mut out = Vec::<f32>::with_capacity(m * n);
+    // burn-flex's rule: parallel (rayon, every thread) from 192³ multiply-adds on.
+    let parallel = m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192;
+    product_into(
+        [m, k, n],
+        lhs,
+        lhs_read,
+        rhs,
+        rhs_read,
+        &mut out.spare_capacity_mut()[..m * n],
+        parallel,
+    );
+    // SAFETY: `product_into` wrote all m·n elements.
+    unsafe { out.set_len(m * n) };
+    out
+}
+
+/// [`product`] into `dst` (`m · n` elements, each written, none read), on every thread when
+/// `parallel`, else on the calling one; not recorded by [`record_products`].
+pub(crate) fn product_into(
+    [m, k, n]: [usize; 3],
+    lhs: &[f32],
+    lhs_read: Read,
+    rhs: &[f32],
+    rhs_read: Read,
+    dst: &mut [MaybeUninit<f32>],
+    parallel: bool,
+) {
+    assert_eq!(lhs.len(), m * k, "left operand");
+    assert_eq!(rhs.len(), k * n, "right operand");
+    assert_eq!(dst.len(), m * n, "destination");
     // (row stride, column stride) of the operand as the product reads it.
     let (lhs_rs, lhs_cs) = match lhs_read {
         Read::Plain => (k, 1),
@@ -136,23 +169,20 @@ pub(crate) fn product(
         Read::Plain => (n, 1),
         Read::Transposed => (1, k),
     };
-    let mut out = Vec::<f32>::with_capacity(m * n);
-    // burn-flex's rule: parallel (rayon, every thread) from 192³ multiply-adds on.
-    let parallelism = if m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
+    let parallelism = if parallel {
         gemm::Parallelism::Rayon(0)
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: the operands hold m·k and k·n elements (asserted) and the strides address
-    // exactly those; the destination has capacity m·n and with `read_dst = false` gemm writes
-    // every one of its m·n elements (zeros when k = 0) without reading any, so the length may
-    // then be set.
+    // SAFETY: the operands hold m·k and k·n elements and the destination m·n (asserted), and
+    // the strides address exactly those; with `read_dst = false` gemm writes every one of the
+    // destination's elements (zeros when k = 0) without reading any.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            out.as_mut_ptr(),
+            dst.as_mut_ptr().cast::<f32>(),
             1,
             n as isize,
             false,
@@ -169,9 +199,7 @@ pub(crate) fn product(
             false,
             parallelism,
         );
-        out.set_len(m * n);
     }
-    out
 }
 
 #[derive(Debug)]

@@ -6,6 +6,7 @@
 //!   gathered on the fly and optionally summed into the nodes (the per-edge tensor is never
 //!   built);
 //! - [`matmul`]: `x · w` by gemm straight into the output tensor's buffer;
+//! - [`conv`]: the image encoder's convolutions, a block of views unfolded at a time;
 //! - [`propagate`]: the weighted neighbour sum of GCN and GAT and GAT's attention softmax.
 //!
 //! The shared machinery is in [`dispatch`] (backend dispatch, autodiff recording, host
@@ -14,6 +15,7 @@
 //! why each kernel exists. Everything here is crate-private: the layers of [`crate::nn`] are
 //! the public face.
 
+pub(crate) mod conv;
 pub(crate) mod dispatch;
 pub(crate) mod matmul;
 pub(crate) mod norm_act;

@@ -13,6 +13,8 @@ use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use crate::kernels;
+use crate::kernels::conv::{Geometry, Layout};
 use crate::nn::init::{KAIMING_NORMAL, bias};
 
 /// Features per view.
@@ -58,38 +60,90 @@ pub(crate) fn batch_norm(c: usize, device: &Device) -> BatchNorm {
         .init(device)
 }
 
+/// The encoder's convolutions, `(in, out, kernel, stride, padding)`.
+const LAYERS: [(usize, usize, usize, usize, usize); 3] = [
+    (3, 32, 10, 4, 4),
+    (32, 64, 5, 2, 2),
+    (64, VIEW_FEATURES, 4, 1, 0),
+];
+
 impl ImageEncoder {
     /// A freshly initialised encoder.
     pub fn new(device: &Device) -> Self {
+        let layer = |(c_in, c_out, k, s, p)| conv(c_in, c_out, k, s, p, device);
         Self {
-            conv1: conv(3, 32, 10, 4, 4, device),
-            bn1: batch_norm(32, device),
-            conv2: conv(32, 64, 5, 2, 2, device),
-            bn2: batch_norm(64, device),
-            conv3: conv(64, VIEW_FEATURES, 4, 1, 0, device),
-            bn3: batch_norm(VIEW_FEATURES, device),
+            conv1: layer(LAYERS[0]),
+            bn1: batch_norm(LAYERS[0].1, device),
+            conv2: layer(LAYERS[1]),
+            bn2: batch_norm(LAYERS[1].1, device),
+            conv3: layer(LAYERS[2]),
+            bn3: batch_norm(LAYERS[2].1, device),
         }
     }
 
     /// `[views, 3, 32, 32]` → `[views, 256]`.
     ///
-    /// The last convolution covers its whole 4×4 input, so it runs as one matrix product
-    /// over every view at once (`[views, 1024] · kernelᵀ`) with the `Conv2d` module's own
-    /// weights: burn-flex's `conv2d` multiplies image by image, a matrix–vector product
-    /// each for this layer (`docs/visual.md`, Speed). Tested against the convolution.
+    /// Each convolution runs as unfolded products over blocks of views (`kernels::conv`;
+    /// burn-flex's `conv2d` multiplies image by image, `docs/visual.md`, Speed), with the
+    /// `Conv2d` modules' own weights; between layers the activations stay channels last,
+    /// `[views · pixels, channels]`, which is what batch norm and the next unfold read.
+    /// Tested against burn's convolutions, outputs and gradients.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
-        let [views, _, _, _] = images.dims();
-        let x = relu(self.bn1.forward(self.conv1.forward(images)));
-        let x = relu(self.bn2.forward(self.conv2.forward(x)));
-        let [c_out, c_in, kh, kw] = self.conv3.weight.dims();
-        let kernel = self.conv3.weight.val().reshape([c_out, c_in * kh * kw]);
-        let mut y = x
-            .reshape([views, c_in * kh * kw])
-            .matmul(kernel.transpose());
-        if let Some(b) = &self.conv3.bias {
-            y = y + b.val().unsqueeze_dim(0);
+        let [views, channels, height, width] = images.dims();
+        let mut g = Geometry {
+            views,
+            channels,
+            height,
+            width,
+            kernel: 0,
+            stride: 0,
+            pad: 0,
+            layout: Layout::ChannelsFirst,
+        };
+        let mut x = images.reshape([views * channels, height * width]);
+        for (i, (conv, bn)) in [
+            (&self.conv1, &self.bn1),
+            (&self.conv2, &self.bn2),
+            (&self.conv3, &self.bn3),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (c_in, _, kernel, stride, pad) = LAYERS[i];
+            g = Geometry {
+                channels: c_in,
+                kernel,
+                stride,
+                pad,
+                ..g
+            };
+            x = relu(bn.forward(convolve(conv, x, g)));
+            let (height, width) = g.out_side();
+            g = Geometry {
+                height,
+                width,
+                layout: Layout::ChannelsLast,
+                ..g
+            };
         }
-        relu(self.bn3.forward(y))
+        // The last layer covers its whole input: one pixel per view.
+        x
+    }
+}
+
+/// One convolution of the encoder on images stored as `g` says: the module's `[out, in, k,
+/// k]` kernel as the matrix of the layout's tap order, and its bias.
+fn convolve(conv: &Conv2d, x: Tensor<2>, g: Geometry) -> Tensor<2> {
+    let [c_out, c_in, k, _] = conv.weight.dims();
+    let w = conv.weight.val();
+    let kernel = match g.layout {
+        Layout::ChannelsFirst => w.reshape([c_out, c_in * k * k]).transpose(),
+        Layout::ChannelsLast => w.permute([2, 3, 1, 0]).reshape([k * k * c_in, c_out]),
+    };
+    let y = kernels::conv::conv(x, kernel, g);
+    match &conv.bias {
+        Some(b) => y + b.val().unsqueeze_dim(0),
+        None => y,
     }
 }
 
@@ -101,8 +155,19 @@ impl ImageEncoder {
 /// If `bytes` is not `views · h · w · 3` long.
 pub fn pixels(bytes: &[u8], views: usize, h: usize, w: usize, device: &Device) -> Tensor<4> {
     assert_eq!(bytes.len(), views * h * w * 3, "views × h × w × 3 bytes");
-    let values: Vec<f32> = bytes.iter().map(|&b| f32::from(b) / 255.0).collect();
-    Tensor::<4>::from_data(TensorData::new(values, [views, h, w, 3]), device).permute([0, 3, 1, 2])
+    let mut values = vec![0f32; bytes.len()];
+    let plane = h * w;
+    for (view, out) in bytes
+        .chunks_exact(3 * plane)
+        .zip(values.chunks_exact_mut(3 * plane))
+    {
+        for (p, rgb) in view.chunks_exact(3).enumerate() {
+            for (c, &b) in rgb.iter().enumerate() {
+                out[c * plane + p] = f32::from(b) / 255.0;
+            }
+        }
+    }
+    Tensor::<4>::from_data(TensorData::new(values, [views, 3, h, w]), device)
 }
 
 #[cfg(test)]

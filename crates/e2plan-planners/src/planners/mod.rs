@@ -388,17 +388,15 @@ impl PlannerConfig {
                 let width = q.saturating_mul(g).max(c.l_h as u64);
                 f32s((c.k.saturating_add(3) as u64).saturating_mul(cells.saturating_mul(width * 4)))
             }
-            // Per view the encoder holds the image (3·32·32 floats), each convolution's
-            // unfolded input (64·300, 16·800, 1·1024) and its output with the batch norm's
-            // and ReLU's copies (3·(32·64 + 64·16 + 256)), and as much again in gradients.
-            // (A cpu-preset MP-VIN step on 32 Miniworld-Graph 256 graphs, 20 600 views, ran
-            // at 10 GB resident with its dataset's images.)
+            // Per view the encoder holds the image (3·32·32 floats) and each convolution's
+            // output with the batch norm's and ReLU's copies (3·(32·64 + 64·16 + 256)), and
+            // as much again in gradients; the unfolded inputs are blocks of a few MB, made
+            // again by the backward (`kernels::conv`), not kept.
             // About two nodes in three are free and rendered in the Miniworld layouts (62 %
             // of the cells of 15×15 mazes, 63 % of Miniworld-Graph's nodes).
             Self::Visual(c) => {
                 let views = nodes.saturating_mul(c.cameras as u64).saturating_mul(2) / 3;
-                let unfolded = 64 * 300 + 16 * 800 + 1024;
-                let per_view = 2 * (3 * 32 * 32 + unfolded + 3 * (32 * 64 + 64 * 16 + 256));
+                let per_view = 2 * (3 * 32 * 32 + 3 * (32 * 64 + 64 * 16 + 256));
                 c.planner
                     .step_bytes(graphs, nodes, edges)
                     .saturating_add(f32s(views.saturating_mul(per_view)))
@@ -970,6 +968,57 @@ pub(crate) mod tests {
             assert!(
                 (peak..2.0 * peak).contains(&estimate),
                 "{what}: estimated {estimate:.0} MB, measured {peak} MB"
+            );
+        }
+    }
+
+    /// A visual step's estimate stays at or above the peaks `e2plan bench --visual --preset
+    /// cpu` measured (`docs/visual.md`, Speed: batches of 32, the bench's own data) and within
+    /// 2× of them.
+    #[test]
+    fn a_visual_step_estimate_bounds_the_measured_peaks() {
+        use crate::{Model, ModelChoice, Preset, VisualConfig};
+        use e2plan_worlds::{GridWorldConfig, MiniworldGraphConfig, SplitSizes, generate};
+        let sizes = SplitSizes {
+            train: 32,
+            val: 0,
+            test: 0,
+        };
+        let grid =
+            generate::miniworld_grid(&GridWorldConfig { size: 15 }, sizes, 0, &|_| {}).unwrap();
+        let graph =
+            generate::miniworld_graph(&MiniworldGraphConfig::default(), sizes, 0, &|_| {}).unwrap();
+        use Model::{MpVin, SymMpVin, SymVin, Vin};
+        // (data, model, measured peak in MB)
+        let measured = [
+            (&grid, Vin, 1_650),
+            (&grid, SymVin, 1_640),
+            (&grid, MpVin, 2_130),
+            (&grid, SymMpVin, 2_570),
+            (&graph, MpVin, 2_900),
+            (&graph, SymMpVin, 3_080),
+        ];
+        for (data, model, peak) in measured {
+            let on_grid = data.meta.grid_size.is_some();
+            let choice = ModelChoice::miniworld(model, on_grid, 15, None).unwrap();
+            let config = crate::PlannerConfig::Visual(VisualConfig::new(
+                Preset::Cpu.planner(&choice).unwrap(),
+            ));
+            let nodes: u64 = data
+                .train
+                .iter()
+                .map(|s| s.graph().num_nodes() as u64)
+                .sum();
+            let edges: u64 = data
+                .train
+                .iter()
+                .map(|s| s.graph().num_edges() as u64)
+                .sum();
+            let estimate = config.step_bytes(32, nodes, edges) as f64 / 1e6;
+            let peak = f64::from(peak);
+            assert!(
+                (peak..2.0 * peak).contains(&estimate),
+                "{model:?} on grid {on_grid}: estimated {estimate:.0} MB, measured {peak} MB"
             );
         }
     }

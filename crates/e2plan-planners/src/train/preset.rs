@@ -258,4 +258,34 @@ impl ModelChoice {
             group: None,
         }
     }
+
+    /// `model` on a Miniworld layout's `maze`×`maze` cells (`grid`: a grid layout, else a
+    /// graph one) as `e2plan bench --visual` measures it: the discrete head on grids, the
+    /// continuous one on graphs, and `group`, or D8 for Sym-MP-VIN and D4 for SymVIN.
+    ///
+    /// # Errors
+    /// Never for these groups (their orders are valid).
+    pub fn miniworld(
+        model: Model,
+        grid: bool,
+        maze: usize,
+        group: Option<Group>,
+    ) -> Result<Self, e2plan_symmetry::SymmetryError> {
+        let head = if grid {
+            PolicyHead::Discrete
+        } else {
+            PolicyHead::Continuous
+        };
+        let group = match (model, group) {
+            (Model::SymMpVin | Model::SymVin, Some(g)) => Some(g),
+            (Model::SymMpVin, None) => Some(Group::dihedral(8)?),
+            (Model::SymVin, None) => Some(Group::dihedral(4)?),
+            _ => None,
+        };
+        Ok(Self {
+            grid: model.on_grid().then_some((maze, false)),
+            group,
+            ..Self::new(model, head)
+        })
+    }
 }
