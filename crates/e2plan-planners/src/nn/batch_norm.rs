@@ -9,6 +9,7 @@
 //! `(1 − momentum) · old + momentum · batch` of application `step`.
 
 use burn::module::{Flag, Module, Param, RunningState};
+use burn::nn::BatchNorm;
 use burn::tensor::{Device, Tensor};
 use e2plan_symmetry::{FieldType, SymmetryError};
 use e2plan_worlds::Sample;
@@ -257,6 +258,43 @@ impl FieldBatchNorm {
     }
 }
 
+/// burn's [`BatchNorm`] over rows `[rows, channels]` followed by `act`, by the fused kernel
+/// (`kernels::norm_act`): the same function — batch statistics (biased variance) when
+/// training on an autodiff device and the layer is not frozen, else the running ones, which
+/// training updates as burn does, `(1 − momentum) · old + momentum · batch` — without burn's
+/// separate passes (its per-channel statistics of a rank-2 input transpose the rows first).
+/// Tested against `relu(bn.forward(x + bias))`.
+pub(crate) fn batch_norm_act(
+    bn: &BatchNorm,
+    x: Tensor<2>,
+    bias: Option<Tensor<1>>,
+    act: Activation,
+) -> Tensor<2> {
+    let device = x.device();
+    let training = device.is_autodiff() && bn.training.is_enabled();
+    let params = NormParams {
+        gamma: bn.gamma.val(),
+        beta: bn.beta.val(),
+        field_dim: 1,
+        epsilon: bn.epsilon,
+        running: (!training).then(|| {
+            let stats = |t: &RunningState<Tensor<1>>| t.value().to_device(&device);
+            (stats(&bn.running_mean), stats(&bn.running_var))
+        }),
+    };
+    let (y, stats) = norm_act(NormInput::Dense { x, bias }, &params, act, None);
+    if let Some((mean, var)) = stats {
+        let update = |state: &RunningState<Tensor<1>>, batch: Tensor<1>| {
+            let old = state.value_sync().to_device(&device);
+            let new = old.mul_scalar(1.0 - bn.momentum) + batch.detach().mul_scalar(bn.momentum);
+            state.update(new.detach());
+        };
+        update(&bn.running_mean, mean);
+        update(&bn.running_var, var);
+    }
+    y
+}
+
 /// Row `row` of running statistics `[steps, n]`, as `[n]`.
 fn statistics_row(all: Tensor<2>, row: usize) -> Tensor<1> {
     let n = all.dims()[1];
@@ -350,8 +388,9 @@ pub fn copy_batch_norm_statistics<M: BatchNormed>(to: &mut M, from: &mut M) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::nn::{BatchNorm, BatchNormConfig};
+    use burn::nn::BatchNormConfig;
     use burn::tensor::Distribution;
+    use burn::tensor::activation::relu;
 
     fn vec(t: Tensor<2>) -> Vec<f32> {
         t.into_data().try_to_vec::<f32>().unwrap()
@@ -359,6 +398,65 @@ mod tests {
 
     fn max_diff(a: &[f32], b: &[f32]) -> f32 {
         a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+    }
+
+    /// The fused batch norm and ReLU of burn's module is `relu(bn.forward(x + bias))`:
+    /// outputs and the input's, bias's, scale's and shift's gradients in training, the
+    /// running statistics after three batches, and the outputs in evaluation.
+    #[test]
+    fn the_fused_batch_norm_of_burns_module_is_burns_forward_and_a_relu() {
+        let device = Device::flex().autodiff();
+        let config = BatchNormConfig::new(6)
+            .with_epsilon(1e-5)
+            .with_momentum(0.1);
+        let (fused, burns) = (config.init(&device), config.init(&device));
+        let weights = Tensor::<2>::random([50, 6], Distribution::Normal(0.0, 1.0), &device);
+        for round in 0..3 {
+            let x = Tensor::<2>::random(
+                [50, 6],
+                Distribution::Normal(2.0 - round as f64, 1.0 + round as f64),
+                &device,
+            )
+            .require_grad();
+            let bias =
+                Tensor::<1>::random([6], Distribution::Normal(0.0, 1.0), &device).require_grad();
+            let a = batch_norm_act(&fused, x.clone(), Some(bias.clone()), Activation::Relu);
+            let b = relu(burns.forward(x.clone() + bias.clone().unsqueeze_dim(0)));
+            assert!(
+                max_diff(&vec(a.clone()), &vec(b.clone())) < 1e-5,
+                "output, round {round}"
+            );
+            let ga = (a * weights.clone()).sum().backward();
+            let gb = (b * weights.clone()).sum().backward();
+            let grad = |t: Tensor<1>, g: &burn::tensor::Gradients| {
+                t.grad(g).unwrap().into_data().try_to_vec::<f32>().unwrap()
+            };
+            let gx = |g| vec(x.grad(g).unwrap());
+            assert!(
+                max_diff(&gx(&ga), &gx(&gb)) < 1e-4,
+                "input gradient, round {round}"
+            );
+            assert!(max_diff(&grad(bias.clone(), &ga), &grad(bias.clone(), &gb)) < 1e-4);
+            assert!(max_diff(&grad(fused.gamma.val(), &ga), &grad(burns.gamma.val(), &gb)) < 1e-4);
+            assert!(max_diff(&grad(fused.beta.val(), &ga), &grad(burns.beta.val(), &gb)) < 1e-4);
+        }
+        let stats =
+            |t: &RunningState<Tensor<1>>| t.value_sync().into_data().try_to_vec::<f32>().unwrap();
+        for (a, b) in [
+            (&fused.running_mean, &burns.running_mean),
+            (&fused.running_var, &burns.running_var),
+        ] {
+            assert!(
+                stats(a) != vec![0.0; 6] && stats(a) != vec![1.0; 6],
+                "updated"
+            );
+            assert!(max_diff(&stats(a), &stats(b)) < 1e-5, "running statistics");
+        }
+        let (fused, burns) = (fused.valid(), burns.valid());
+        let x = Tensor::<2>::random([30, 6], Distribution::Normal(1.0, 2.0), &Device::flex());
+        let a = batch_norm_act(&fused, x.clone(), None, Activation::Relu);
+        let b = relu(burns.forward(x));
+        assert!(max_diff(&vec(a), &vec(b)) < 1e-5, "evaluation");
     }
 
     /// With one application per pass, the plain batch norm of the MLPs is burn's

@@ -10,11 +10,12 @@
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::kernels;
 use crate::kernels::conv::{Geometry, Layout};
+use crate::kernels::norm_act::Activation;
+use crate::nn::batch_norm::batch_norm_act;
 use crate::nn::init::{KAIMING_NORMAL, bias};
 
 /// Features per view.
@@ -117,7 +118,7 @@ impl ImageEncoder {
                 pad,
                 ..g
             };
-            x = relu(bn.forward(convolve(conv, x, g)));
+            x = convolve_norm_relu(conv, bn, x, g);
             let (height, width) = g.out_side();
             g = Geometry {
                 height,
@@ -131,9 +132,10 @@ impl ImageEncoder {
     }
 }
 
-/// One convolution of the encoder on images stored as `g` says: the module's `[out, in, k,
-/// k]` kernel as the matrix of the layout's tap order, and its bias.
-fn convolve(conv: &Conv2d, x: Tensor<2>, g: Geometry) -> Tensor<2> {
+/// One layer of the encoder on images stored as `g` says: the convolution (the module's
+/// `[out, in, k, k]` kernel as the matrix of the layout's tap order), its bias, the batch norm
+/// and the ReLU (one fused kernel, `batch_norm_act`).
+fn convolve_norm_relu(conv: &Conv2d, bn: &BatchNorm, x: Tensor<2>, g: Geometry) -> Tensor<2> {
     let [c_out, c_in, k, _] = conv.weight.dims();
     let w = conv.weight.val();
     let kernel = match g.layout {
@@ -141,10 +143,7 @@ fn convolve(conv: &Conv2d, x: Tensor<2>, g: Geometry) -> Tensor<2> {
         Layout::ChannelsLast => w.permute([2, 3, 1, 0]).reshape([k * k * c_in, c_out]),
     };
     let y = kernels::conv::conv(x, kernel, g);
-    match &conv.bias {
-        Some(b) => y + b.val().unsqueeze_dim(0),
-        None => y,
-    }
+    batch_norm_act(bn, y, conv.bias.as_ref().map(|b| b.val()), Activation::Relu)
 }
 
 /// Views stored HWC u8 (`views × h × w × 3` bytes, as in a views file) as the tensor
@@ -173,6 +172,7 @@ pub fn pixels(bytes: &[u8], views: usize, h: usize, w: usize, device: &Device) -
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::tensor::activation::relu;
 
     #[test]
     fn pixels_are_permuted_not_reinterpreted() {

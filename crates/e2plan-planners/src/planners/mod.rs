@@ -991,12 +991,12 @@ pub(crate) mod tests {
         use Model::{MpVin, SymMpVin, SymVin, Vin};
         // (data, model, measured peak in MB)
         let measured = [
-            (&grid, Vin, 1_650),
-            (&grid, SymVin, 1_640),
-            (&grid, MpVin, 2_130),
-            (&grid, SymMpVin, 2_570),
-            (&graph, MpVin, 2_900),
-            (&graph, SymMpVin, 3_080),
+            (&grid, Vin, 1_380),
+            (&grid, SymVin, 1_390),
+            (&grid, MpVin, 1_850),
+            (&grid, SymMpVin, 2_360),
+            (&graph, MpVin, 2_260),
+            (&graph, SymMpVin, 2_800),
         ];
         for (data, model, peak) in measured {
             let on_grid = data.meta.grid_size.is_some();
