@@ -991,12 +991,12 @@ pub(crate) mod tests {
         use Model::{MpVin, SymMpVin, SymVin, Vin};
         // (data, model, measured peak in MB)
         let measured = [
-            (&grid, Vin, 1_380),
-            (&grid, SymVin, 1_390),
-            (&grid, MpVin, 1_850),
-            (&grid, SymMpVin, 2_360),
-            (&graph, MpVin, 2_260),
-            (&graph, SymMpVin, 2_800),
+            (&grid, Vin, 1_240),
+            (&grid, SymVin, 1_440),
+            (&grid, MpVin, 1_740),
+            (&grid, SymMpVin, 2_040),
+            (&graph, MpVin, 2_500),
+            (&graph, SymMpVin, 2_550),
         ];
         for (data, model, peak) in measured {
             let on_grid = data.meta.grid_size.is_some();
