@@ -377,6 +377,44 @@ fn a_run_from_before_the_fold_is_still_the_experiments_run() {
     );
 }
 
+/// A run whose summary is here without its checkpoints (results commit only summaries),
+/// asked for a scoring it does not have, is refused in one line that says how to redo it.
+#[test]
+fn a_summary_without_checkpoints_is_refused_with_the_way_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let experiment = one_method_experiment("bare", "GCN-VIN", "model = \"gcn-vin\"");
+    std::fs::write(d.join("bare.toml"), experiment).unwrap();
+    let repro = ["repro", "bare.toml", "--budget", "smoke", "--out", "out"];
+    ok(&repro, d);
+    let files = walk(&d.join("out/runs"));
+    let eval = files
+        .iter()
+        .find(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("eval-")
+        })
+        .expect("a scoring");
+    let run = eval.parent().unwrap();
+    std::fs::remove_dir_all(run.join("epochs")).unwrap();
+    std::fs::remove_file(eval).unwrap();
+    let out = e2plan(&repro, d);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!out.status.success(), "{text}");
+    assert!(!text.contains("panicked"), "{text}");
+    assert!(
+        text.contains("only its summary is here, not its checkpoints: move it away"),
+        "{text}"
+    );
+    assert!(run.join("test.json").exists(), "nothing is deleted");
+}
+
 /// An experiment file named `name` with one method (`settings`: its lines after the name) on
 /// one column of 16-node graphs, and every budget a one-seed, one-epoch run of 8 graphs (every
 /// budget must be there; the tests run the smoke one).

@@ -1010,7 +1010,19 @@ pub fn run_job(spec_path: &Path) -> CliResult {
         let key = (eval.data.clone(), eval.k, grid, eval.views.clone());
         if chosen.as_ref().is_none_or(|((k, _), ..)| *k != key) {
             let mut config = run.config.planner.clone();
-            let mut model = run.best_model(&device)?;
+            let mut model = match run.best_model(&device) {
+                Ok(model) => model,
+                // A committed summary without its checkpoints (they are not committed), asked
+                // for a scoring it does not have yet.
+                Err(e) if !dir.join("epochs").is_dir() => {
+                    return Err(CliError(format!(
+                        "{e}; {} is trained, but only its summary is here, not its checkpoints: \
+                         move it away to train it again",
+                        dir.display()
+                    )));
+                }
+                Err(e) => return Err(e.into()),
+            };
             model.retarget(&mut config, eval.k, grid)?;
             let mut data = Dataset::read(&eval.data)?;
             if let Some(views) = &eval.views {
