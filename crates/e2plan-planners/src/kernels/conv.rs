@@ -62,9 +62,11 @@ pub(crate) struct Geometry {
     pub(crate) layout: Layout,
 }
 
-/// Output rows a block of views aims at: its unfolded buffer (rows × taps) stays within a few
-/// MB, and gemm still sees a tall product.
+/// Output rows a block of views aims at, so that gemm sees a tall product…
 const BLOCK_ROWS: usize = 2048;
+/// …and values its unfolded buffer (rows × taps) holds at most (8 MB; at least one view):
+/// a convolution of many channels (the grid mapper's 1 024) takes fewer rows.
+const BLOCK_VALUES: usize = 2048 * 1024;
 
 impl Geometry {
     /// The output's (height, width).
@@ -99,7 +101,10 @@ impl Geometry {
 
     /// Views per block.
     fn block_views(&self) -> usize {
-        (BLOCK_ROWS / self.pixels_out().max(1)).max(1)
+        let pixels = self.pixels_out().max(1);
+        (BLOCK_ROWS / pixels)
+            .min(BLOCK_VALUES / (pixels * self.taps()).max(1))
+            .max(1)
     }
 
     /// The views of each block.

@@ -19,7 +19,8 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use super::equivariant::{EquivariantLinear, Lift};
 use super::init::{KAIMING_NORMAL, conv2d, linear};
-use super::vision::{VIEW_FEATURES, batch_norm};
+use super::vision::{VIEW_FEATURES, batch_norm, convolve, convolve_norm_relu};
+use crate::kernels::conv::{Geometry, Layout};
 
 /// Hidden width of the mappers (the paper's 32).
 pub const MAPPER_HIDDEN: usize = 32;
@@ -152,9 +153,33 @@ impl GridMapper {
 
     /// `[mazes, K·256, m, m]` → `[mazes, m, m]`.
     pub fn forward(&self, features: Tensor<4>) -> Tensor<3> {
-        let [b, _, h, w] = features.dims();
-        let x = relu(self.norm.forward(self.hidden.forward(features)));
-        self.out.forward(x).reshape([b, h, w])
+        let [b, c, h, w] = features.dims();
+        let rows = features.permute([0, 2, 3, 1]).reshape([b * h * w, c]);
+        self.forward_rows(rows, b, h, w).reshape([b, h, w])
+    }
+
+    /// The same map from the cells' features as rows, `[mazes · h · w, K·256]` (maze, then
+    /// row, then column: how a batch of grid graphs holds its nodes) → `[mazes · h · w]`. The
+    /// convolutions run as unfolded products on channels-last rows (`kernels::conv`), the
+    /// hidden layer's bias, batch norm and ReLU as one fused kernel.
+    pub fn forward_rows(&self, rows: Tensor<2>, mazes: usize, h: usize, w: usize) -> Tensor<1> {
+        let [cells, c] = rows.dims();
+        let g = Geometry {
+            views: mazes,
+            channels: c,
+            height: h,
+            width: w,
+            kernel: 3,
+            stride: 1,
+            pad: 1,
+            layout: Layout::ChannelsLast,
+        };
+        let x = convolve_norm_relu(&self.hidden, &self.norm, rows, g);
+        let g = Geometry {
+            channels: MAPPER_HIDDEN,
+            ..g
+        };
+        convolve(&self.out, x, g).reshape([cells])
     }
 }
 
@@ -281,6 +306,39 @@ mod tests {
             &device,
         );
         assert_eq!(GridMapper::new(4, &device).forward(x).dims(), [2, 7, 7]);
+    }
+
+    /// The unfolded products and the fused batch norm compute burn's convolutions, batch
+    /// norm and ReLU: outputs and the gradients of the features and both kernels, training.
+    #[test]
+    fn the_grid_mapper_is_its_convolutions() {
+        let device = Device::flex().autodiff();
+        let m = GridMapper::new(2, &device);
+        let x: Tensor<4> = Tensor::random(
+            [3, 2 * VIEW_FEATURES, 5, 6],
+            Distribution::Normal(0.0, 1.0),
+            &device,
+        )
+        .require_grad();
+        let ours = m.forward(x.clone());
+        let theirs = m
+            .out
+            .forward(relu(m.norm.forward(m.hidden.forward(x.clone()))))
+            .reshape([3, 5, 6]);
+        let gap = |a: Vec<f32>, b: Vec<f32>| {
+            let scale = b.iter().fold(1f32, |s, v| s.max(v.abs()));
+            a.iter()
+                .zip(&b)
+                .fold(0f32, |g, (p, q)| g.max((p - q).abs()))
+                / scale
+        };
+        assert!(gap(values(ours.clone()), values(theirs.clone())) < 1e-5);
+        let (ga, gb) = (ours.sum().backward(), theirs.sum().backward());
+        assert!(gap(values(x.grad(&ga).unwrap()), values(x.grad(&gb).unwrap())) < 1e-4);
+        for w in [m.hidden.weight.val(), m.out.weight.val()] {
+            let (a, b) = (w.grad(&ga).unwrap(), w.grad(&gb).unwrap());
+            assert!(gap(values(a), values(b)) < 1e-4);
+        }
     }
 
     #[test]

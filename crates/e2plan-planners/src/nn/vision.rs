@@ -132,17 +132,37 @@ impl ImageEncoder {
     }
 }
 
-/// One layer of the encoder on images stored as `g` says: the convolution (the module's
-/// `[out, in, k, k]` kernel as the matrix of the layout's tap order), its bias, the batch norm
-/// and the ReLU (one fused kernel, `batch_norm_act`).
-fn convolve_norm_relu(conv: &Conv2d, bn: &BatchNorm, x: Tensor<2>, g: Geometry) -> Tensor<2> {
+/// A `Conv2d` module's `[out, in, k, k]` kernel as the `[taps, out]` matrix of `layout`'s tap
+/// order (`kernels::conv`).
+fn kernel_matrix(conv: &Conv2d, layout: Layout) -> Tensor<2> {
     let [c_out, c_in, k, _] = conv.weight.dims();
     let w = conv.weight.val();
-    let kernel = match g.layout {
+    match layout {
         Layout::ChannelsFirst => w.reshape([c_out, c_in * k * k]).transpose(),
         Layout::ChannelsLast => w.permute([2, 3, 1, 0]).reshape([k * k * c_in, c_out]),
-    };
-    let y = kernels::conv::conv(x, kernel, g);
+    }
+}
+
+/// A `Conv2d` module (its kernel and bias) on images stored as `g` says, by
+/// `kernels::conv`: `[views · pixels out, out]`, channels last. The module's stride and
+/// padding are not read: `g` carries them.
+pub(crate) fn convolve(conv: &Conv2d, x: Tensor<2>, g: Geometry) -> Tensor<2> {
+    let y = kernels::conv::conv(x, kernel_matrix(conv, g.layout), g);
+    match &conv.bias {
+        Some(b) => y + b.val().unsqueeze_dim(0),
+        None => y,
+    }
+}
+
+/// [`convolve`] followed by a batch norm and a ReLU, the bias and both as one fused kernel
+/// (`batch_norm_act`).
+pub(crate) fn convolve_norm_relu(
+    conv: &Conv2d,
+    bn: &BatchNorm,
+    x: Tensor<2>,
+    g: Geometry,
+) -> Tensor<2> {
+    let y = kernels::conv::conv(x, kernel_matrix(conv, g.layout), g);
     batch_norm_act(bn, y, conv.bias.as_ref().map(|b| b.val()), Activation::Relu)
 }
 

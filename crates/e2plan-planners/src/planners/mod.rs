@@ -991,8 +991,8 @@ pub(crate) mod tests {
         use Model::{MpVin, SymMpVin, SymVin, Vin};
         // (data, model, measured peak in MB)
         let measured = [
-            (&grid, Vin, 1_240),
-            (&grid, SymVin, 1_440),
+            (&grid, Vin, 1_330),
+            (&grid, SymVin, 1_380),
             (&grid, MpVin, 1_740),
             (&grid, SymMpVin, 2_040),
             (&graph, MpVin, 2_500),

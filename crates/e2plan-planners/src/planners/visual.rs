@@ -297,10 +297,7 @@ impl VisualPlanner {
                 let cells = n / graphs.max(1);
                 let side = (cells as f64).sqrt().round() as usize;
                 assert_eq!(side * side * graphs, n, "square grids of one size");
-                let maps = features
-                    .reshape([graphs, side, side, k * VIEW_FEATURES])
-                    .permute([0, 3, 1, 2]);
-                m.forward(maps).reshape([n])
+                m.forward_rows(features.reshape([n, k * VIEW_FEATURES]), graphs, side, side)
             }
         }
     }
