@@ -545,15 +545,25 @@ fn pending_runs(
 /// resume unfolded, as they trained) and `recompute_edges` (memory against time).
 const HOW_NOT_WHAT: [&str; 2] = ["fold_messages", "recompute_edges"];
 
+/// A planner's settings without [`HOW_NOT_WHAT`], at its top level and in the planner a
+/// visual one wraps (`planner.planner`), where Sym-MP-VIN's `fold_messages` of a visual run
+/// lives.
+fn what_not_how(mut planner: serde_json::Value) -> serde_json::Value {
+    if let Some(fields) = planner.as_object_mut() {
+        for option in HOW_NOT_WHAT {
+            fields.remove(option);
+        }
+        if let Some(inner) = fields.remove("planner") {
+            fields.insert("planner".into(), what_not_how(inner));
+        }
+    }
+    planner
+}
+
 /// Refuses a run directory whose settings differ from the plan's, naming the first field.
 fn check_config(dir: &Path, expected: &RunConfig, found: &RunConfig) -> CliResult {
     let key = |c: &RunConfig| {
-        let mut planner = serde_json::json!(c.planner);
-        if let Some(fields) = planner.as_object_mut() {
-            for option in HOW_NOT_WHAT {
-                fields.remove(option);
-            }
-        }
+        let planner = what_not_how(serde_json::json!(c.planner));
         serde_json::json!({
             "preset": c.preset,
             "planner": planner,
@@ -1067,7 +1077,25 @@ pub fn run_job(spec_path: &Path) -> CliResult {
 
 #[cfg(test)]
 mod tests {
-    use super::{Duration, check_dataset, generate_dataset, method_names, next_run};
+    use super::{Duration, check_dataset, generate_dataset, method_names, next_run, what_not_how};
+
+    /// A visual Sym-MP-VIN run written before the fold (no `fold_messages` in the planner it
+    /// wraps) is the experiment's run; a difference of what it computes is still one.
+    #[test]
+    fn how_a_wrapped_planner_computes_is_not_what_it_is() {
+        let inner = |extra: serde_json::Value| {
+            let mut p = serde_json::json!({"model": "sym-mp-vin", "group": "C4", "k": 20});
+            p.as_object_mut()
+                .unwrap()
+                .extend(extra.as_object().unwrap().clone());
+            serde_json::json!({"model": "visual", "mapper": "lift", "planner": p})
+        };
+        let old = inner(serde_json::json!({}));
+        let new = inner(serde_json::json!({"fold_messages": true, "recompute_edges": false}));
+        assert_eq!(what_not_how(old.clone()), what_not_how(new));
+        let other = inner(serde_json::json!({"k": 10}));
+        assert_ne!(what_not_how(old), what_not_how(other));
+    }
     use e2plan_repro::{Budget, Experiment, Plan};
 
     #[test]
