@@ -118,8 +118,6 @@ pub(crate) fn product(
     rhs: &[f32],
     rhs_read: Read,
 ) -> Vec<f32> {
-    assert_eq!(lhs.len(), m * k, "left operand");
-    assert_eq!(rhs.len(), k * n, "right operand");
     RECORDED.with(|r| {
         if let Some(list) = r.borrow_mut().as_mut() {
             list.push(Product {

@@ -19,8 +19,8 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use super::equivariant::{EquivariantLinear, Lift};
 use super::init::{KAIMING_NORMAL, conv2d, linear};
-use super::vision::{VIEW_FEATURES, batch_norm, convolve, convolve_norm_relu};
-use crate::kernels::conv::{Geometry, Layout};
+use super::vision::{VIEW_FEATURES, batch_norm, convolve, convolve_norm_relu, geometry};
+use crate::kernels::conv::Layout;
 
 /// Hidden width of the mappers (the paper's 32).
 pub const MAPPER_HIDDEN: usize = 32;
@@ -163,23 +163,10 @@ impl GridMapper {
     /// convolutions run as unfolded products on channels-last rows (`kernels::conv`), the
     /// hidden layer's bias, batch norm and ReLU as one fused kernel.
     pub fn forward_rows(&self, rows: Tensor<2>, mazes: usize, h: usize, w: usize) -> Tensor<1> {
-        let [cells, c] = rows.dims();
-        let g = Geometry {
-            views: mazes,
-            channels: c,
-            height: h,
-            width: w,
-            kernel: 3,
-            stride: 1,
-            pad: 1,
-            layout: Layout::ChannelsLast,
-        };
-        let x = convolve_norm_relu(&self.hidden, &self.norm, rows, g);
-        let g = Geometry {
-            channels: MAPPER_HIDDEN,
-            ..g
-        };
-        convolve(&self.out, x, g).reshape([cells])
+        let [cells, _] = rows.dims();
+        let g = |conv| geometry(conv, mazes, h, w, Layout::ChannelsLast);
+        let x = convolve_norm_relu(&self.hidden, &self.norm, rows, g(&self.hidden));
+        convolve(&self.out, x, g(&self.out)).reshape([cells])
     }
 }
 

@@ -61,24 +61,16 @@ pub(crate) fn batch_norm(c: usize, device: &Device) -> BatchNorm {
         .init(device)
 }
 
-/// The encoder's convolutions, `(in, out, kernel, stride, padding)`.
-const LAYERS: [(usize, usize, usize, usize, usize); 3] = [
-    (3, 32, 10, 4, 4),
-    (32, 64, 5, 2, 2),
-    (64, VIEW_FEATURES, 4, 1, 0),
-];
-
 impl ImageEncoder {
     /// A freshly initialised encoder.
     pub fn new(device: &Device) -> Self {
-        let layer = |(c_in, c_out, k, s, p)| conv(c_in, c_out, k, s, p, device);
         Self {
-            conv1: layer(LAYERS[0]),
-            bn1: batch_norm(LAYERS[0].1, device),
-            conv2: layer(LAYERS[1]),
-            bn2: batch_norm(LAYERS[1].1, device),
-            conv3: layer(LAYERS[2]),
-            bn3: batch_norm(LAYERS[2].1, device),
+            conv1: conv(3, 32, 10, 4, 4, device),
+            bn1: batch_norm(32, device),
+            conv2: conv(32, 64, 5, 2, 2, device),
+            bn2: batch_norm(64, device),
+            conv3: conv(64, VIEW_FEATURES, 4, 1, 0, device),
+            bn3: batch_norm(VIEW_FEATURES, device),
         }
     }
 
@@ -90,64 +82,76 @@ impl ImageEncoder {
     /// `[views · pixels, channels]`, which is what batch norm and the next unfold read.
     /// Tested against burn's convolutions, outputs and gradients.
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
-        let [views, channels, height, width] = images.dims();
-        let mut g = Geometry {
-            views,
-            channels,
-            height,
-            width,
-            kernel: 0,
-            stride: 0,
-            pad: 0,
-            layout: Layout::ChannelsFirst,
-        };
+        let [views, channels, mut height, mut width] = images.dims();
+        let mut layout = Layout::ChannelsFirst;
         let mut x = images.reshape([views * channels, height * width]);
-        for (i, (conv, bn)) in [
+        for (conv, bn) in [
             (&self.conv1, &self.bn1),
             (&self.conv2, &self.bn2),
             (&self.conv3, &self.bn3),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let (c_in, _, kernel, stride, pad) = LAYERS[i];
-            g = Geometry {
-                channels: c_in,
-                kernel,
-                stride,
-                pad,
-                ..g
-            };
+        ] {
+            let g = geometry(conv, views, height, width, layout);
             x = convolve_norm_relu(conv, bn, x, g);
-            let (height, width) = g.out_side();
-            g = Geometry {
-                height,
-                width,
-                layout: Layout::ChannelsLast,
-                ..g
-            };
+            (height, width) = g.out_side();
+            layout = Layout::ChannelsLast;
         }
         // The last layer covers its whole input: one pixel per view.
         x
     }
 }
 
-/// A `Conv2d` module's `[out, in, k, k]` kernel as the `[taps, out]` matrix of `layout`'s tap
-/// order (`kernels::conv`).
-fn kernel_matrix(conv: &Conv2d, layout: Layout) -> Tensor<2> {
-    let [c_out, c_in, k, _] = conv.weight.dims();
-    let w = conv.weight.val();
-    match layout {
-        Layout::ChannelsFirst => w.reshape([c_out, c_in * k * k]).transpose(),
-        Layout::ChannelsLast => w.permute([2, 3, 1, 0]).reshape([k * k * c_in, c_out]),
+/// The geometry of `conv` (its input channels, square kernel, stride and symmetric zero
+/// padding, read from the module) on `views` images of `height × width` stored as `layout`.
+///
+/// # Panics
+/// For a module this crate does not build: a non-square kernel or stride, or uneven padding.
+pub(crate) fn geometry(
+    conv: &Conv2d,
+    views: usize,
+    height: usize,
+    width: usize,
+    layout: Layout,
+) -> Geometry {
+    let [_, channels, kernel, kernel_w] = conv.weight.dims();
+    let [stride, stride_w] = conv.stride;
+    assert!(
+        kernel == kernel_w && stride == stride_w,
+        "a square kernel and stride"
+    );
+    let pad = match conv.padding {
+        PaddingConfig2d::Valid => 0,
+        PaddingConfig2d::Same if kernel % 2 == 1 => kernel / 2,
+        PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
+        ref other => panic!("conv: expected symmetric padding, found {other:?}"),
+    };
+    Geometry {
+        views,
+        channels,
+        height,
+        width,
+        kernel,
+        stride,
+        pad,
+        layout,
     }
 }
 
-/// A `Conv2d` module (its kernel and bias) on images stored as `g` says, by
-/// `kernels::conv`: `[views · pixels out, out]`, channels last. The module's stride and
-/// padding are not read: `g` carries them.
+/// A `Conv2d` module's kernel (its `[out, in, k, k]` weights as the `[taps, out]` matrix of
+/// `g`'s tap order) on images stored as `g` ([`geometry`] of the module) says, by
+/// `kernels::conv`, without the bias: `[views · pixels out, out]`, channels last.
+fn unbiased(conv: &Conv2d, x: Tensor<2>, g: Geometry) -> Tensor<2> {
+    let [c_out, c_in, k, _] = conv.weight.dims();
+    let w = conv.weight.val();
+    let kernel = match g.layout {
+        Layout::ChannelsFirst => w.reshape([c_out, c_in * k * k]).transpose(),
+        Layout::ChannelsLast => w.permute([2, 3, 1, 0]).reshape([k * k * c_in, c_out]),
+    };
+    kernels::conv::conv(x, kernel, g)
+}
+
+/// [`unbiased`] plus the module's bias.
 pub(crate) fn convolve(conv: &Conv2d, x: Tensor<2>, g: Geometry) -> Tensor<2> {
-    let y = kernels::conv::conv(x, kernel_matrix(conv, g.layout), g);
+    let y = unbiased(conv, x, g);
     match &conv.bias {
         Some(b) => y + b.val().unsqueeze_dim(0),
         None => y,
@@ -162,8 +166,8 @@ pub(crate) fn convolve_norm_relu(
     x: Tensor<2>,
     g: Geometry,
 ) -> Tensor<2> {
-    let y = kernels::conv::conv(x, kernel_matrix(conv, g.layout), g);
-    batch_norm_act(bn, y, conv.bias.as_ref().map(|b| b.val()), Activation::Relu)
+    let bias = conv.bias.as_ref().map(|b| b.val());
+    batch_norm_act(bn, unbiased(conv, x, g), bias, Activation::Relu)
 }
 
 /// Views stored HWC u8 (`views × h × w × 3` bytes, as in a views file) as the tensor
