@@ -350,6 +350,8 @@ fn train_eval_plan_end_to_end() {
             "2",
             "--variant",
             "no-sym",
+            "--batch-size",
+            "3",
         ],
         f.path(),
         &[("RAYON_NUM_THREADS", "1")],
@@ -383,6 +385,12 @@ fn train_eval_plan_end_to_end() {
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(f.file("run/config.json")).unwrap()).unwrap();
     assert_eq!(config["optimizer"]["momentum"], 0.0);
+    // --batch-size replaces the preset's 32 and nothing else of the optimizer.
+    assert_eq!(config["optimizer"]["batch_size"], 3);
+    assert_eq!(
+        config["optimizer"]["learning_rate"].as_f64().unwrap() as f32,
+        1e-3
+    );
     assert_eq!(
         config["optimizer"]["epsilon"].as_f64().unwrap() as f32,
         1e-8

@@ -408,6 +408,19 @@ fn impossible_sizes_and_useless_flags_are_refused_up_front() {
     );
     fails(
         &[
+            "train",
+            "--data",
+            "tiny.npz",
+            "--out",
+            "zero-batch",
+            "--batch-size",
+            "0",
+        ],
+        f.path(),
+        &["--batch-size", "found 0"],
+    );
+    fails(
+        &[
             "train", "--data", "tiny.npz", "--out", "huge-k", "--k", "20000",
         ],
         f.path(),

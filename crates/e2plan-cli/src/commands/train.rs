@@ -4,8 +4,9 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use e2plan_planners::{
-    Aggregation, Backend, EpochMetrics, MapperKind, Model, ModelChoice, PlannerConfig, PolicyHead,
-    PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig, VisualTask, check_k,
+    Aggregation, Backend, EpochMetrics, MapperKind, Model, ModelChoice, OptimizerSettings,
+    PlannerConfig, PolicyHead, PolicyKind, Preset, Run, RunConfig, Variant, VisualConfig,
+    VisualTask, check_k,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
@@ -47,6 +48,10 @@ pub struct TrainArgs {
     /// Epochs (default: the preset's).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Graphs per training batch (default: the preset's, 32 at both presets); every other
+    /// optimizer setting stays the preset's.
+    #[arg(long, conflicts_with = "resume")]
+    pub batch_size: Option<usize>,
     /// Every hyperparameter at once: the paper's, or smaller for a CPU.
     #[arg(long, value_enum, default_value_t = Preset::Cpu)]
     pub preset: Preset,
@@ -108,6 +113,7 @@ impl TrainArgs {
             out: Some(out),
             resume: None,
             epochs: None,
+            batch_size: None,
             preset: Preset::Cpu,
             head: None,
             seed: 0,
@@ -171,6 +177,11 @@ impl TrainArgs {
         if self.epochs == Some(0) {
             return Err(CliError(
                 "--epochs: expected at least one epoch, found 0".into(),
+            ));
+        }
+        if self.batch_size == Some(0) {
+            return Err(CliError(
+                "--batch-size: expected at least one graph a batch, found 0".into(),
             ));
         }
         if let Some(k) = self.k {
@@ -402,7 +413,12 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
     Ok(RunConfig {
         preset: args.preset,
         planner,
-        optimizer: args.preset.optimizer(),
+        optimizer: OptimizerSettings {
+            batch_size: args
+                .batch_size
+                .unwrap_or(args.preset.optimizer().batch_size),
+            ..args.preset.optimizer()
+        },
         epochs: args.epochs.unwrap_or(args.preset.epochs()),
         seed: args.seed,
         data: std::path::absolute(data_path).unwrap_or(data_path.to_owned()),
