@@ -179,6 +179,28 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         docs.contains("](../b/pictures/table1-graph128-smoke-graph-world-128-curves.png)"),
         "{docs}"
     );
+
+    // Runs moved away: the table links no picture of them, and the old picture is removed.
+    std::fs::rename(d.join("b/runs"), d.join("b-runs")).unwrap();
+    let report = ok(
+        &[
+            "repro",
+            "table1-graph128",
+            "--budget",
+            "smoke",
+            "--out",
+            "b",
+            "--report-only",
+        ],
+        d,
+    );
+    assert!(report.contains("0 of 2 cells scored"), "{report}");
+    let md = read(&d.join("b/results.md"));
+    assert!(!md.contains("curves.png"), "{md}");
+    assert!(
+        !d.join("b/pictures/table1-graph128-smoke-graph-world-128-curves.png")
+            .exists()
+    );
 }
 
 #[test]

@@ -4,7 +4,7 @@
 //! summary files of each run — `config.json`, `metrics.csv`, `state.json`, `repro.json` and
 //! the evaluation reports — never from checkpoints, so that committed summaries are enough.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -402,6 +402,8 @@ pub struct Report<'a> {
     pub paper: &'a PaperNumbers,
     /// The expert ceilings, by dataset stem ([`ceilings`]).
     pub ceilings: &'a BTreeMap<String, EvalReport>,
+    /// The pictures drawn, relative to the output directory: only these are linked.
+    pub pictures: &'a BTreeSet<PathBuf>,
     /// The path from the markdown file's folder to the output directory (`""` when the file
     /// is in it), for the pictures' links.
     pub link_prefix: String,
@@ -495,20 +497,24 @@ impl Report<'_> {
             self.pivot_table(md, e, &columns, budget, planned);
         }
         for c in &columns {
-            let _ = writeln!(
-                md,
-                "![learning curves, {}]({}{})\n",
-                c.name,
-                self.link_prefix,
-                curves_picture(&e.name, budget, &c.name).display()
-            );
+            let picture = curves_picture(&e.name, budget, &c.name);
+            if self.pictures.contains(&picture) {
+                let _ = writeln!(
+                    md,
+                    "![learning curves, {}]({}{})\n",
+                    c.name,
+                    self.link_prefix,
+                    picture.display()
+                );
+            }
         }
-        if e.plot.is_some() {
+        let picture = summary_picture(&e.name, budget);
+        if e.plot.is_some() && self.pictures.contains(&picture) {
             let _ = writeln!(
                 md,
                 "![summary]({}{})\n",
                 self.link_prefix,
-                summary_picture(&e.name, budget).display()
+                picture.display()
             );
         }
     }

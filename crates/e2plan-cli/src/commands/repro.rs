@@ -4,7 +4,7 @@
 //! thread each, `--jobs` at once), scores them, and writes `results.csv`, `results.md` and
 //! the pictures from whatever the output directory holds.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -17,7 +17,7 @@ use e2plan_planners::{
 };
 use e2plan_repro::experiment::{Generation, WorldConfig};
 use e2plan_repro::plan::EVAL_SEED;
-use e2plan_repro::results::{self, EvalFile, Report};
+use e2plan_repro::results::{self, EvalFile, Report, ResultRow};
 use e2plan_repro::{
     Budget, DatasetJob, Experiment, PaperNumbers, Plan, Provenance, RunJob, RunSummary,
 };
@@ -850,6 +850,7 @@ fn report(
     write_text(&out.join("results.csv"), &results::csv(&rows)?)?;
     let out_name = args.out.display().to_string();
     let ceilings = results::ceilings(plan, out)?;
+    let pictures = write_pictures(args, experiments, plan, &rows)?;
     let mut targets = vec![(out.join("results.md"), String::new())];
     if let Some(md) = &args.markdown {
         let from = md.parent().unwrap_or(Path::new(""));
@@ -872,6 +873,7 @@ fn report(
             rows: &rows,
             paper,
             ceilings: &ceilings,
+            pictures: &pictures,
             link_prefix,
             out_name: out_name.clone(),
             seeds: args.seeds,
@@ -889,6 +891,7 @@ fn report(
             rows: &rows,
             paper,
             ceilings: &ceilings,
+            pictures: &pictures,
             link_prefix: String::new(),
             out_name: out_name.clone(),
             seeds: args.seeds,
@@ -899,24 +902,43 @@ fn report(
             .map_err(|e| CliError(format!("{}: {e}", path.display())))?;
         write_text(path, &text)?;
     }
+    Ok(rows.len())
+}
+
+/// Draws the learning curves of every column and the summary pictures under `out`, and
+/// returns the pictures drawn (relative to `out`). A picture with nothing to draw is removed
+/// if an earlier report left one, so no table links a picture of runs it no longer holds.
+fn write_pictures(
+    args: &ReproArgs,
+    experiments: &[Experiment],
+    plan: &Plan,
+    rows: &[ResultRow],
+) -> CliResult<BTreeSet<PathBuf>> {
+    let out = &args.out;
     let budget = args.budget;
+    let mut drawn = BTreeSet::new();
     for e in experiments {
         for c in e.columns_of(budget) {
+            let relative = results::curves_picture(&e.name, budget, &c.name);
+            let path = out.join(&relative);
             let curves = results::curves(plan, out, &e.name, &c.name);
             if curves.iter().all(|c| c.points.is_empty()) {
+                remove_stale(&path)?;
                 continue;
             }
             let title = format!("{}: {} ({budget} budget)", e.name, c.name);
-            let path = out.join(results::curves_picture(&e.name, budget, &c.name));
             make_parent(&path)?;
             write_picture(&path, |tmp| draw_method_curves(&curves, &title, tmp))?;
+            drawn.insert(relative);
         }
         if let Some(kind) = e.plot {
-            let summary = results::column_summary(e, budget, &rows);
+            let relative = results::summary_picture(&e.name, budget);
+            let path = out.join(&relative);
+            let summary = results::column_summary(e, budget, rows);
             if summary.is_empty() {
+                remove_stale(&path)?;
                 continue;
             }
-            let path = out.join(results::summary_picture(&e.name, budget));
             make_parent(&path)?;
             let x_label = e.x_label.as_deref().unwrap_or("");
             let title = format!("{} ({budget} budget)", e.name);
@@ -928,9 +950,21 @@ fn report(
                     draw_lines(&summary, x_label, &title, tmp)
                 }
             })?;
+            drawn.insert(relative);
         }
     }
-    Ok(rows.len())
+    Ok(drawn)
+}
+
+/// Removes the picture at `path` if there is one.
+fn remove_stale(path: &Path) -> CliResult {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(CliError(format!(
+            "{}: cannot remove the picture of runs no longer here: {e}",
+            path.display()
+        ))),
+        _ => Ok(()),
+    }
 }
 
 /// The `e2plan repro` command that writes the tables of `args`, as the summary names it.
