@@ -5,7 +5,7 @@ mod common;
 
 use common::{Fixture, fails, ok};
 use e2plan_worlds::Dataset;
-use e2plan_worlds::views::{ViewsMeta, write};
+use e2plan_worlds::views::{ViewsMeta, write, write_features};
 
 fn layout(f: &Fixture, world: &str, out: &str) {
     let mut args = vec![
@@ -321,6 +321,81 @@ fn planners_train_and_are_scored_from_views_with_their_map() {
         f.path(),
         &["mv.npz", "layout_id"],
     );
+}
+
+#[test]
+fn precomputed_features_train_without_the_encoder_and_keep_the_lift_equivariant() {
+    let f = Fixture::new();
+    layout(&f, "miniworld-graph", "lg.npz");
+    let data = Dataset::read(&f.file("lg.npz")).unwrap();
+    let id = data.meta.layout.as_ref().unwrap().layout_id.clone();
+    // Another simulator's encoder, say: 6 values per view, different by graph, node and view.
+    write_features(
+        &f.file("gf.npz"),
+        &data,
+        &ViewsMeta::of_features(&id, 4, 6, "synthetic"),
+        |_, g, n| {
+            (0..n * 4 * 6)
+                .map(|i| ((i * 7 + g * 3) % 11) as f32 / 11.0 - 0.5)
+                .collect()
+        },
+    )
+    .unwrap();
+    let v: serde_json::Value = serde_json::from_str(&ok(
+        &["inspect", "lg.npz", "--views", "gf.npz", "--json"],
+        f.path(),
+    ))
+    .unwrap();
+    assert_eq!(v["views"]["features"], 6, "{v}");
+    assert!(v["views"].get("image").is_none(), "{v}");
+    let text = ok(&["inspect", "lg.npz", "--views", "gf.npz"], f.path());
+    assert!(text.contains("precomputed features, 6 f32 each"), "{text}");
+    let train = |model: &str, extra: &[&str], out: &str| {
+        let mut args = vec![
+            "train", "--data", "lg.npz", "--views", "gf.npz", "--model", model, "--epochs", "1",
+            "--k", "3", "--out", out,
+        ];
+        args.extend(extra);
+        ok(&args, f.path())
+    };
+    train("mp-vin", &[], "plain");
+    train("sym-mp-vin", &["--group", "d4"], "lift");
+    for run in ["plain", "lift"] {
+        let config: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(f.file(&format!("{run}/config.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(config["planner"]["features"], 6, "{run}");
+        let test: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(f.file(&format!("{run}/test.json"))).unwrap(),
+        )
+        .unwrap();
+        assert!(test["map"]["f1"].as_f64().is_some(), "{test}");
+    }
+    assert!(ok(&["eval", "--run", "plain", "--data", "lg.npz"], f.path()).contains("map_f1"));
+    // A turn of the robot moves each feature vector to the next camera, as it moves images.
+    ok(
+        &["check-equivariance", "--run", "lift", "--strict"],
+        f.path(),
+    );
+    // Images for a planner of features, and the reverse, are refused in one line.
+    views_of_side(&f, "lg.npz", "gv.npz", 32);
+    fails(
+        &[
+            "eval", "--run", "plain", "--data", "lg.npz", "--views", "gv.npz",
+        ],
+        f.path(),
+        &["feature vectors of 6 values", "images of 32×32 pixels"],
+    );
+    fails(
+        &[
+            "render", "lg.npz", "--views", "gf.npz", "--index", "0", "--node", "0", "--out",
+            "n.png",
+        ],
+        f.path(),
+        &["gf.npz", "feature vectors of 6 values", "no picture"],
+    );
+    assert!(!f.file("n.png").exists());
 }
 
 #[test]

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
-use e2plan_worlds::Sample;
+use e2plan_worlds::{Sample, ViewData, ViewKind};
 use serde::{Deserialize, Serialize};
 
 /// Graphs stacked into one disconnected graph.
@@ -56,18 +56,20 @@ pub struct GraphBatch {
     pub views: Option<BatchViews>,
 }
 
-/// The camera views of a batch's nodes, for the image encoder.
+/// The camera views of a batch's nodes, for the image encoder (or, for precomputed
+/// features, for the mapper directly).
 ///
 /// # Shapes
-/// - images: `[rendered · K + 1, 3, H, W]` in `[0, 1]`: the `K` views of each rendered node
-///   of the batch, node by node, then one black image
+/// - input: images `[rendered · K + 1, 3, H, W]` in `[0, 1]`, or features
+///   `[rendered · K + 1, F]`: the `K` views of each rendered node of the batch, node by node,
+///   then one black image (zero features)
 /// - rows: `[num_nodes · K]` the image each camera of each node sees: its own, or the black
 ///   image for a node that was not rendered (a wall: one image of "nothing", so that the
 ///   encoder runs once per real view)
 pub struct BatchViews {
-    /// The images.
-    pub images: Tensor<4>,
-    /// Per node and camera, its image's row in `images`.
+    /// The images or features.
+    pub input: ViewInput,
+    /// Per node and camera, its view's row in `input`.
     pub rows: Tensor<1, Int>,
     /// Cameras per node (counter-clockwise).
     pub cameras: usize,
@@ -76,22 +78,28 @@ pub struct BatchViews {
     pub targets: Option<Tensor<2>>,
 }
 
+/// The views of a batch as the planner reads them.
+pub enum ViewInput {
+    /// Camera images, `[views, 3, H, W]`, for the image encoder.
+    Images(Tensor<4>),
+    /// Precomputed per-view features, `[views, F]`: the encoder is skipped.
+    Features(Tensor<2>),
+}
+
 impl BatchViews {
-    /// The views of `samples`, when all of them carry views of one shape.
+    /// The views of `samples`, when all of them carry views of one kind and shape.
     fn new(samples: &[&Sample], device: &Device) -> Option<Self> {
         let first = samples.first()?.views()?;
-        let (cameras, (h, w)) = (first.cameras(), first.image_size());
+        let (cameras, kind) = (first.cameras(), first.kind());
         let mut bytes = Vec::new();
+        let mut values = Vec::new();
         let mut rows = Vec::new();
         let mut rendered = 0i64;
         let of = first.target().map_or(0, |t| t.of);
         let mut one_hot = Vec::new();
         for s in samples {
             let v = s.views()?;
-            if v.cameras() != cameras
-                || v.image_size() != (h, w)
-                || v.target().map_or(0, |t| t.of) != of
-            {
+            if v.cameras() != cameras || v.kind() != kind || v.target().map_or(0, |t| t.of) != of {
                 return None;
             }
             if let Some(t) = v.target() {
@@ -101,7 +109,10 @@ impl BatchViews {
                     one_hot.extend_from_slice(&row);
                 }
             }
-            bytes.extend_from_slice(v.bytes());
+            match v.data() {
+                ViewData::Bytes(b) => bytes.extend_from_slice(b),
+                ViewData::Values(f) => values.extend_from_slice(f),
+            }
             for r in v.rows() {
                 match r {
                     Some(r) => rows.extend(
@@ -119,14 +130,31 @@ impl BatchViews {
                 *r = black;
             }
         }
-        bytes.extend(std::iter::repeat_n(0u8, h * w * 3));
-        let images = crate::nn::pixels(&bytes, black as usize + 1, h, w, device);
+        let input = match kind {
+            ViewKind::Images { height, width } => {
+                bytes.extend(std::iter::repeat_n(0u8, height * width * 3));
+                ViewInput::Images(crate::nn::pixels(
+                    &bytes,
+                    black as usize + 1,
+                    height,
+                    width,
+                    device,
+                ))
+            }
+            ViewKind::Features { width } => {
+                values.extend(std::iter::repeat_n(0.0f32, width));
+                ViewInput::Features(Tensor::from_data(
+                    TensorData::new(values, [black as usize + 1, width]),
+                    device,
+                ))
+            }
+        };
         let n = rows.len();
         let nodes = n / cameras;
         let targets =
             (of > 0).then(|| Tensor::from_data(TensorData::new(one_hot, [nodes, of]), device));
         Some(Self {
-            images,
+            input,
             rows: Tensor::from_data(TensorData::new(rows, [n]), device),
             cameras,
             targets,

@@ -7,6 +7,7 @@
 //! | `metadata` | u8 | (bytes,) | UTF-8 JSON [`ViewsMeta`] |
 //! | `S/view_index` | i32 | `(graphs, m, m)` (grid layouts) or `(nodes of S,)` (graph layouts) | the node's row in its graph's block of views, −1 where nothing was rendered |
 //! | `S/views/GGGGGG` | u8 | `(rendered nodes of graph G, K, H, W, C)` | the K views of each rendered node, HWC |
+//! | `S/features/GGGGGG` | f32 | `(rendered nodes of graph G, K, F)` | instead of the images: a feature vector per view, computed elsewhere (the encoder is skipped) |
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -37,6 +38,50 @@ pub struct ImageSpec {
     pub layout: String,
 }
 
+/// The features part of a views file's metadata: every view one vector of `width` float32
+/// values, computed outside e2plan (another simulator's encoder, say).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FeatureSpec {
+    /// Values per view.
+    pub width: usize,
+}
+
+/// What a views file holds for every view of a node.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ViewKind {
+    /// An RGB image of `height × width` pixels, HWC bytes: e2plan's image encoder reads it.
+    Images {
+        /// Rows of pixels.
+        height: usize,
+        /// Columns of pixels.
+        width: usize,
+    },
+    /// A feature vector of `width` float32 values: the mapper reads it, no encoder.
+    Features {
+        /// Values per view.
+        width: usize,
+    },
+}
+
+impl ViewKind {
+    /// The values (bytes or floats) of one view.
+    pub fn per_view(self) -> usize {
+        match self {
+            Self::Images { height, width } => height * width * 3,
+            Self::Features { width } => width,
+        }
+    }
+}
+
+impl std::fmt::Display for ViewKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Images { height, width } => write!(f, "images of {height}×{width} pixels"),
+            Self::Features { width } => write!(f, "feature vectors of {width} values"),
+        }
+    }
+}
+
 /// The metadata of a views file (the renderer records more: camera, scene, renderer; they are
 /// kept as they are in `extra`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -50,8 +95,13 @@ pub struct ViewsMeta {
     /// The cameras of a node, counter-clockwise from north (`N, W, S, E` for Miniworld): a
     /// turn of the world by `360°/K` moves what view `k` saw to view `k + 1`.
     pub view_order: Vec<String>,
-    /// Image size and layout.
-    pub image: ImageSpec,
+    /// Image size and layout: a file of images (absent in a file of features).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<ImageSpec>,
+    /// The feature vectors' width: a file of precomputed per-view features (absent in a
+    /// file of images).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FeatureSpec>,
     /// Everything else the renderer recorded.
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
@@ -61,6 +111,7 @@ pub struct ViewsMeta {
 pub struct Views {
     reader: NpzReader,
     meta: ViewsMeta,
+    kind: ViewKind,
     /// Per split, per graph, each node's row in the graph's block (`None`: not rendered).
     rows: [Vec<Vec<Option<u32>>>; 3],
 }
@@ -108,19 +159,17 @@ impl Views {
                 layout.layout_id, meta.layout_id
             )));
         }
-        if meta.view_order.is_empty() || meta.image.layout != "HWC" {
-            return Err(fail(format!(
-                "field `metadata.view_order` / `metadata.image.layout`: expected at least one view and HWC images, found {} views and {}",
-                meta.view_order.len(),
-                meta.image.layout
-            )));
+        if meta.view_order.is_empty() {
+            return Err(fail(
+                "field `metadata.view_order`: expected at least one view, found none".into(),
+            ));
         }
-        let block = [
-            meta.view_order.len() as u64,
-            meta.image.height as u64,
-            meta.image.width as u64,
-            meta.image.channels as u64,
-        ];
+        let kind = meta.kind().map_err(fail)?;
+        let k = meta.view_order.len() as u64;
+        let (block, dtype): (Vec<u64>, &str) = match kind {
+            ViewKind::Images { height, width } => (vec![k, height as u64, width as u64, 3], "u8"),
+            ViewKind::Features { width } => (vec![k, width as u64], "f32"),
+        };
         let mut rows: [Vec<Vec<Option<u32>>>; 3] = Default::default();
         for split in SplitName::ALL {
             let samples = data.split(split);
@@ -151,13 +200,23 @@ impl Views {
                     graph_rows.push(free.then_some(next));
                     next += u32::from(free);
                 }
-                let name = views_name(split, g);
+                let name = block_name(kind, split, g);
+                if !reader.contains(&name) {
+                    return Err(fail(format!(
+                        "array `{name}`: expected the {kind} of graph {g} of {}, found no such array",
+                        split.name()
+                    )));
+                }
                 let info = reader.info(&name)?;
                 let mut want = vec![u64::from(next)];
-                want.extend(block);
-                if !info.dtype.ends_with("u1") || info.shape != want {
+                want.extend(&block);
+                let right_type = match kind {
+                    ViewKind::Images { .. } => info.dtype.ends_with("u1"),
+                    ViewKind::Features { .. } => info.dtype.ends_with("f4"),
+                };
+                if !right_type || info.shape != want {
                     return Err(fail(format!(
-                        "array `{name}`: expected u8 {want:?}, found {} {:?}",
+                        "array `{name}`: expected {dtype} {want:?}, found {} {:?}",
                         info.dtype, info.shape
                     )));
                 }
@@ -165,7 +224,12 @@ impl Views {
                 at += n;
             }
         }
-        Ok(Self { reader, meta, rows })
+        Ok(Self {
+            reader,
+            meta,
+            kind,
+            rows,
+        })
     }
 
     /// The metadata.
@@ -183,9 +247,9 @@ impl Views {
         self.meta.view_order.len()
     }
 
-    /// Bytes of one view (`H · W · C`).
-    pub fn view_bytes(&self) -> usize {
-        self.meta.image.height * self.meta.image.width * self.meta.image.channels
+    /// What every view is: an image or a feature vector.
+    pub fn kind(&self) -> ViewKind {
+        self.kind
     }
 
     /// Node `i` of graph `g`'s row in the graph's block, `None` where it was not rendered.
@@ -205,16 +269,49 @@ impl Views {
             .count()
     }
 
-    /// Graph `g`'s block: `(rendered nodes, K, H, W, C)` u8, inflated from the file.
+    /// Graph `g`'s block, inflated from the file: `(rendered nodes, K, H, W, C)` bytes in a
+    /// file of images, `(rendered nodes, K, F)` floats in a file of features.
     ///
     /// # Errors
     /// [`Error::File`] when the block is missing or damaged.
-    pub fn block(&mut self, split: SplitName, g: usize) -> Result<Vec<u8>> {
-        let name = views_name(split, g);
-        let (data, _) = self
-            .reader
-            .read::<u8>(&name, &[None, None, None, None, None])?;
-        Ok(data)
+    pub fn block(&mut self, split: SplitName, g: usize) -> Result<ViewData> {
+        let name = block_name(self.kind, split, g);
+        Ok(match self.kind {
+            ViewKind::Images { .. } => ViewData::Bytes(
+                self.reader
+                    .read::<u8>(&name, &[None, None, None, None, None])?
+                    .0,
+            ),
+            ViewKind::Features { .. } => {
+                ViewData::Values(self.reader.read::<f32>(&name, &[None, None, None])?.0)
+            }
+        })
+    }
+}
+
+/// The array of graph `g`'s block in a views file of `kind`.
+fn block_name(kind: ViewKind, split: SplitName, g: usize) -> String {
+    match kind {
+        ViewKind::Images { .. } => views_name(split, g),
+        ViewKind::Features { .. } => features_name(split, g),
+    }
+}
+
+/// A graph's views as they are stored: image bytes, or feature values.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ViewData {
+    /// `(rendered, K, H, W, 3)` bytes.
+    Bytes(Vec<u8>),
+    /// `(rendered, K, F)` float32 values.
+    Values(Vec<f32>),
+}
+
+impl ViewData {
+    fn len(&self) -> usize {
+        match self {
+            Self::Bytes(b) => b.len(),
+            Self::Values(v) => v.len(),
+        }
     }
 }
 
@@ -226,20 +323,7 @@ impl Views {
     /// [`Error::File`] when a block is missing or damaged; [`Error::Parameter`] when `data`
     /// is not the dataset the file was opened against (another number of graphs or nodes).
     pub fn attach(&mut self, data: &mut Dataset) -> Result<()> {
-        let (k, h, w) = (
-            self.views_per_node(),
-            self.meta.image.height,
-            self.meta.image.width,
-        );
-        if self.meta.image.channels != 3 {
-            return Err(Error::file(
-                &self.path(),
-                format!(
-                    "field `metadata.image.channels`: expected 3 (RGB), found {}",
-                    self.meta.image.channels
-                ),
-            ));
-        }
+        let (k, kind) = (self.views_per_node(), self.kind);
         let targets = level_b_targets(data)?;
         for split in SplitName::ALL {
             let samples = match split {
@@ -261,7 +345,7 @@ impl Views {
             }
             for (g, sample) in samples.iter_mut().enumerate() {
                 let block = self.block(split, g)?;
-                let mut views = NodeViews::new(k, h, w, rows[g].clone(), block)?;
+                let mut views = NodeViews::of(k, kind, rows[g].clone(), block)?;
                 if let Some(&target) = targets[split_index(split)].get(g) {
                     views = views.with_target(target)?;
                 }
@@ -312,14 +396,14 @@ fn level_b_targets(data: &Dataset) -> Result<[Vec<Target>; 3]> {
 }
 
 /// The camera views of one graph's nodes in memory, as a [`crate::Sample`] carries them:
-/// `K` views of `H × W` RGB bytes (HWC) per rendered node, in node order.
+/// `K` views per rendered node, in node order — RGB images of `H × W` bytes (HWC), or
+/// precomputed feature vectors.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NodeViews {
     cameras: usize,
-    height: usize,
-    width: usize,
+    kind: ViewKind,
     rows: Vec<Option<u32>>,
-    block: Vec<u8>,
+    data: ViewData,
     target: Option<Target>,
 }
 
@@ -347,6 +431,43 @@ impl NodeViews {
         rows: Vec<Option<u32>>,
         block: Vec<u8>,
     ) -> Result<Self> {
+        Self::of(
+            cameras,
+            ViewKind::Images { height, width },
+            rows,
+            ViewData::Bytes(block),
+        )
+    }
+
+    /// Precomputed views of `cameras` cameras, each a vector of `width` values: per node its
+    /// row in `values` (`None`: not rendered), `values` the `(rendered, K, width)` floats.
+    ///
+    /// # Errors
+    /// As [`NodeViews::new`].
+    pub fn features(
+        cameras: usize,
+        width: usize,
+        rows: Vec<Option<u32>>,
+        values: Vec<f32>,
+    ) -> Result<Self> {
+        Self::of(
+            cameras,
+            ViewKind::Features { width },
+            rows,
+            ViewData::Values(values),
+        )
+    }
+
+    /// Views of `kind`: [`NodeViews::new`] or [`NodeViews::features`].
+    ///
+    /// # Errors
+    /// As [`NodeViews::new`], and when `data` is not what `kind` stores.
+    pub fn of(
+        cameras: usize,
+        kind: ViewKind,
+        rows: Vec<Option<u32>>,
+        data: ViewData,
+    ) -> Result<Self> {
         let mut next = 0u32;
         for (i, r) in rows.iter().enumerate() {
             if let Some(r) = *r {
@@ -360,20 +481,28 @@ impl NodeViews {
                 next += 1;
             }
         }
-        let want = next as usize * cameras * height * width * 3;
-        if cameras == 0 || block.len() != want {
-            return Err(Error::parameter(
-                "block",
-                format!("{want} bytes ({next} nodes × {cameras} views × {height}×{width}×3)"),
-                block.len(),
-            ));
+        let want = next as usize * cameras * kind.per_view();
+        let what = match kind {
+            ViewKind::Images { height, width } => {
+                format!("{want} bytes ({next} nodes × {cameras} views × {height}×{width}×3)")
+            }
+            ViewKind::Features { width } => {
+                format!("{want} values ({next} nodes × {cameras} views × {width})")
+            }
+        };
+        let stored = matches!(
+            (kind, &data),
+            (ViewKind::Images { .. }, ViewData::Bytes(_))
+                | (ViewKind::Features { .. }, ViewData::Values(_))
+        );
+        if cameras == 0 || kind.per_view() == 0 || !stored || data.len() != want {
+            return Err(Error::parameter("block", what, data.len()));
         }
         Ok(Self {
             cameras,
-            height,
-            width,
+            kind,
             rows,
-            block,
+            data,
             target: None,
         })
     }
@@ -404,9 +533,9 @@ impl NodeViews {
         self.cameras
     }
 
-    /// `(height, width)` of every image.
-    pub fn image_size(&self) -> (usize, usize) {
-        (self.height, self.width)
+    /// What every view is: an image of some size, or a feature vector of some width.
+    pub fn kind(&self) -> ViewKind {
+        self.kind
     }
 
     /// Per node, its row among the rendered nodes (`None`: not rendered).
@@ -419,60 +548,99 @@ impl NodeViews {
         self.rows.iter().filter(|r| r.is_some()).count()
     }
 
-    /// All the images, `(rendered, K, H, W, 3)` bytes.
-    pub fn bytes(&self) -> &[u8] {
-        &self.block
+    /// Every view as stored: `(rendered, K, H, W, 3)` bytes or `(rendered, K, F)` floats.
+    pub fn data(&self) -> &ViewData {
+        &self.data
     }
 
-    /// Node `i`'s `K` views (`K · H · W · 3` bytes), `None` when it was not rendered.
+    /// Node `i`'s `K` images (`K · H · W · 3` bytes); `None` when it was not rendered or
+    /// the views are feature vectors.
     pub fn node(&self, i: usize) -> Option<&[u8]> {
-        let per = self.cameras * self.height * self.width * 3;
+        let ViewData::Bytes(block) = &self.data else {
+            return None;
+        };
+        let per = self.cameras * self.kind.per_view();
         let r = self.rows.get(i).copied().flatten()? as usize;
-        Some(&self.block[r * per..(r + 1) * per])
+        Some(&block[r * per..(r + 1) * per])
     }
 
     /// The views with every node's cameras turned by `steps` camera steps: what view `k`
     /// saw, view `k + steps` sees (mod `K`) — the views of the world turned by
     /// `steps · 360°/K` counter-clockwise.
     pub fn shifted(&self, steps: usize) -> Self {
-        let k = self.cameras;
-        let view = self.height * self.width * 3;
-        let mut block = vec![0u8; self.block.len()];
-        for (node, out) in self
-            .block
-            .chunks_exact(k * view)
-            .zip(block.chunks_exact_mut(k * view))
-        {
-            for v in 0..k {
-                let to = (v + steps) % k;
-                out[to * view..(to + 1) * view].copy_from_slice(&node[v * view..(v + 1) * view]);
+        fn turn<T: Copy + Default>(values: &[T], k: usize, view: usize, steps: usize) -> Vec<T> {
+            let mut out = vec![T::default(); values.len()];
+            for (node, to_node) in values
+                .chunks_exact(k * view)
+                .zip(out.chunks_exact_mut(k * view))
+            {
+                for v in 0..k {
+                    let to = (v + steps) % k;
+                    to_node[to * view..(to + 1) * view]
+                        .copy_from_slice(&node[v * view..(v + 1) * view]);
+                }
             }
+            out
         }
+        let (k, view) = (self.cameras, self.kind.per_view());
         Self {
-            block,
+            data: match &self.data {
+                ViewData::Bytes(b) => ViewData::Bytes(turn(b, k, view, steps)),
+                ViewData::Values(v) => ViewData::Values(turn(v, k, view, steps)),
+            },
             ..self.clone()
         }
     }
 }
 
-/// The array of graph `g`'s block.
+/// The array of graph `g`'s images.
 pub fn views_name(split: SplitName, g: usize) -> String {
     format!("{}/views/{g:06}", split.name())
 }
 
-/// Writes a views file for the layout `data` (atomically): the index of every split (the
-/// free nodes in node order), and graph by graph the block `block(split, graph, rendered)`
-/// returns, `rendered × K × H × W × C` bytes. The renderer is `scripts/miniworld_render.py`;
-/// this is the same format for views made elsewhere (another simulator, synthetic images).
+/// The array of graph `g`'s feature vectors (a views file of precomputed features).
+pub fn features_name(split: SplitName, g: usize) -> String {
+    format!("{}/features/{g:06}", split.name())
+}
+
+/// Writes a views file of images for the layout `data` (atomically): the index of every
+/// split (the free nodes in node order), and graph by graph the block `block(split, graph,
+/// rendered)` returns, `rendered × K × H × W × C` bytes. The renderer is
+/// `scripts/miniworld_render.py`; this is the same format for views made elsewhere (another
+/// simulator, synthetic images).
 ///
 /// # Errors
-/// [`Error::Parameter`] when `data` is not a layout, `meta` names another layout, or a block
-/// has the wrong length; [`Error::File`] when writing fails.
+/// [`Error::Parameter`] when `data` is not a layout, `meta` names another layout or is not
+/// a file of images, or a block has the wrong length; [`Error::File`] when writing fails.
 pub fn write(
     path: &Path,
     data: &Dataset,
     meta: &ViewsMeta,
-    mut block: impl FnMut(SplitName, usize, usize) -> Vec<u8>,
+    block: impl FnMut(SplitName, usize, usize) -> Vec<u8>,
+) -> Result<()> {
+    write_blocks(path, data, meta, true, block)
+}
+
+/// Writes a views file of precomputed features (`meta` from [`ViewsMeta::of_features`]):
+/// as [`write`], every block `rendered × K × F` float32 values.
+///
+/// # Errors
+/// As [`write`], `meta` a file of features.
+pub fn write_features(
+    path: &Path,
+    data: &Dataset,
+    meta: &ViewsMeta,
+    block: impl FnMut(SplitName, usize, usize) -> Vec<f32>,
+) -> Result<()> {
+    write_blocks(path, data, meta, false, block)
+}
+
+fn write_blocks<T: npyz::AutoSerialize + Copy>(
+    path: &Path,
+    data: &Dataset,
+    meta: &ViewsMeta,
+    images: bool,
+    mut block: impl FnMut(SplitName, usize, usize) -> Vec<T>,
 ) -> Result<()> {
     let Some(layout) = &data.meta.layout else {
         return Err(Error::parameter(
@@ -488,8 +656,18 @@ pub fn write(
             &meta.layout_id,
         ));
     }
-    let per_node =
-        meta.view_order.len() * meta.image.height * meta.image.width * meta.image.channels;
+    let kind = meta
+        .kind()
+        .map_err(|e| Error::parameter("metadata", "images or features", e))?;
+    if images != matches!(kind, ViewKind::Images { .. }) {
+        return Err(Error::parameter(
+            "metadata",
+            if images { "images" } else { "features" },
+            kind,
+        ));
+    }
+    let k = meta.view_order.len();
+    let per_node = k * kind.per_view();
     let mut splits = Vec::new();
     for split in SplitName::ALL {
         let mut index: Vec<i32> = Vec::new();
@@ -505,19 +683,19 @@ pub fn write(
                 }
             }
             let rendered = next as usize;
-            let bytes = block(split, g, rendered);
-            if bytes.len() != rendered * per_node {
+            let values = block(split, g, rendered);
+            if values.len() != rendered * per_node {
                 return Err(Error::parameter(
                     "block",
                     format!(
-                        "{} bytes for graph {g} of {}",
+                        "{} values for graph {g} of {}",
                         rendered * per_node,
                         split.name()
                     ),
-                    bytes.len(),
+                    values.len(),
                 ));
             }
-            blocks.push((rendered, bytes));
+            blocks.push((rendered, values));
         }
         let shape = match data.meta.grid_size {
             Some(m) if data.meta.world == WorldKind::GridWorld => {
@@ -528,21 +706,19 @@ pub fn write(
         splits.push((split, shape, index, blocks));
     }
     let json = serde_json::to_vec(meta).expect("metadata serialises");
-    let image = [
-        meta.view_order.len(),
-        meta.image.height,
-        meta.image.width,
-        meta.image.channels,
-    ];
+    let view: Vec<usize> = match kind {
+        ViewKind::Images { height, width } => vec![k, height, width, 3],
+        ViewKind::Features { width } => vec![k, width],
+    };
     write_atomically(path, |w| {
         let mut npz = NpzWriter::new(w);
         npz.add("metadata", &[json.len()], &json)?;
         for (split, shape, index, blocks) in &splits {
             npz.add(&format!("{}/view_index", split.name()), shape, index)?;
-            for (g, (rendered, bytes)) in blocks.iter().enumerate() {
+            for (g, (rendered, values)) in blocks.iter().enumerate() {
                 let mut dims = vec![*rendered];
-                dims.extend(image);
-                npz.add(&views_name(*split, g), &dims, bytes)?;
+                dims.extend(&view);
+                npz.add(&block_name(kind, *split, g), &dims, values)?;
             }
         }
         npz.finish().map(|_| ())
@@ -563,13 +739,65 @@ impl ViewsMeta {
             format_version: VIEWS_FORMAT_VERSION,
             layout_id: layout_id.into(),
             view_order: ["N", "W", "S", "E"].map(String::from).to_vec(),
-            image: ImageSpec {
+            image: Some(ImageSpec {
                 height,
                 width,
                 channels: 3,
                 layout: "HWC".into(),
-            },
+            }),
+            features: None,
             extra,
+        }
+    }
+
+    /// The metadata of precomputed features of `layout_id`: `cameras` views per node
+    /// counter-clockwise from north, each a vector of `width` values, computed by `source`
+    /// (recorded as given).
+    pub fn of_features(layout_id: &str, cameras: usize, width: usize, source: &str) -> Self {
+        let mut extra = serde_json::Map::new();
+        extra.insert("features_source".into(), serde_json::json!(source));
+        Self {
+            format: VIEWS_FORMAT.into(),
+            format_version: VIEWS_FORMAT_VERSION,
+            layout_id: layout_id.into(),
+            view_order: (0..cameras)
+                .map(|k| format!("{}°", k * 360 / cameras.max(1)))
+                .collect(),
+            image: None,
+            features: Some(FeatureSpec { width }),
+            extra,
+        }
+    }
+
+    /// What the file holds per view: exactly one of `image` (HWC RGB) and `features`.
+    ///
+    /// # Errors
+    /// A one-line message naming the field.
+    pub fn kind(&self) -> std::result::Result<ViewKind, String> {
+        match (&self.image, &self.features) {
+            (Some(i), None) if i.layout == "HWC" && i.channels == 3 && i.height * i.width > 0 => {
+                Ok(ViewKind::Images {
+                    height: i.height,
+                    width: i.width,
+                })
+            }
+            (Some(i), None) => Err(format!(
+                "field `metadata.image`: expected non-empty HWC images of 3 channels (RGB), found {}×{} {} of {} channels",
+                i.height, i.width, i.layout, i.channels
+            )),
+            (None, Some(f)) if f.width > 0 => Ok(ViewKind::Features { width: f.width }),
+            (None, Some(_)) => Err(
+                "field `metadata.features.width`: expected at least one value per view, found 0"
+                    .into(),
+            ),
+            (Some(_), Some(_)) => Err(
+                "fields `metadata.image` and `metadata.features`: expected one of them (images or precomputed features), found both"
+                    .into(),
+            ),
+            (None, None) => Err(
+                "fields `metadata.image` and `metadata.features`: expected one of them (images or precomputed features), found neither"
+                    .into(),
+            ),
         }
     }
 }

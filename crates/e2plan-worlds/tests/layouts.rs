@@ -1,8 +1,8 @@
 //! The visual tasks' layouts: generated, written and read back, with their invariants.
 
 use e2plan_worlds::{
-    Dataset, GridWorldConfig, LayoutKind, MiniworldGraphConfig, SplitName, SplitSizes, Views,
-    generate, views::ViewsMeta,
+    Dataset, GridWorldConfig, LayoutKind, MiniworldGraphConfig, SplitName, SplitSizes, ViewData,
+    ViewKind, Views, generate, views::ViewsMeta,
 };
 
 fn sizes() -> SplitSizes {
@@ -162,7 +162,9 @@ fn views_files_are_checked_against_their_layout() {
     if let Some(o) = obstacle {
         assert_eq!(views.row(SplitName::Test, 1, o), None);
     }
-    let block = views.block(SplitName::Test, 1).unwrap();
+    let ViewData::Bytes(block) = views.block(SplitName::Test, 1).unwrap() else {
+        panic!("a file of images")
+    };
     assert_eq!(block.len(), free.len() * 4 * 18);
     assert_eq!(block[(2 * 4 + 3) * 18], 5, "node row 2, view 3");
 
@@ -192,6 +194,64 @@ fn views_files_are_checked_against_their_layout() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("block") && e.contains('5'), "{e}");
+}
+
+#[test]
+fn precomputed_features_are_read_attached_and_turned_like_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("f.npz");
+    let mut data = graph_layout(3);
+    let id = data.meta.layout.as_ref().unwrap().layout_id.clone();
+    // Feature j of view k of the node in row r: 100 r + 10 k + j.
+    let meta = ViewsMeta::of_features(&id, 4, 5, "hand-made");
+    e2plan_worlds::views::write_features(&path, &data, &meta, |_, _, rendered| {
+        (0..rendered * 4 * 5)
+            .map(|i| (100 * (i / 20) + 10 * ((i / 5) % 4) + i % 5) as f32)
+            .collect()
+    })
+    .unwrap();
+    let mut views = Views::open(&path, &data).unwrap();
+    assert_eq!(views.kind(), ViewKind::Features { width: 5 });
+    assert_eq!(views.meta().view_order, ["0°", "90°", "180°", "270°"]);
+    views.attach(&mut data).unwrap();
+    let v = data.train[1].views().unwrap();
+    assert_eq!(v.kind(), ViewKind::Features { width: 5 });
+    assert_eq!(v.node(0), None, "features are not images");
+    let ViewData::Values(values) = v.data() else {
+        panic!("features")
+    };
+    assert_eq!(values.len(), v.rendered() * 20);
+    assert_eq!(values[20 + 2 * 5 + 3], 123.0, "row 1, view 2, value 3");
+    // One camera step moves view k's vector to view k + 1, as it moves images.
+    let ViewData::Values(turned) = v.shifted(1).data().clone() else {
+        panic!("features")
+    };
+    assert_eq!(turned[20 + 3 * 5 + 3], 123.0);
+    assert_eq!(turned[20 + 3], 133.0, "view 3 comes round to view 0");
+
+    // The writer and the reader keep images and features apart.
+    let images = ViewsMeta::new(&id, 2, 3, "x");
+    let e = e2plan_worlds::views::write_features(&path, &data, &images, |_, _, _| vec![])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("features") && e.contains("images of 2×3"), "{e}");
+    let mut both = ViewsMeta::of_features(&id, 4, 5, "x");
+    both.image = images.image.clone();
+    let e = e2plan_worlds::views::write_features(&path, &data, &both, |_, _, _| vec![])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("found both"), "{e}");
+    // A file whose metadata says features but holds images.
+    write_views(&data, &path, None);
+    let json = serde_json::to_vec(&meta).unwrap();
+    replace_member(&path, "metadata", |_| {
+        json.iter().map(|&b| b as i32).collect()
+    });
+    let e = Views::open(&path, &data).err().unwrap().to_string();
+    assert!(
+        e.contains("train/features/000000") && e.contains("no such array"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -314,7 +374,16 @@ fn attached_views_follow_their_nodes_and_turn_by_camera_steps() {
     views.attach(&mut data).unwrap();
     let s = &data.val[0];
     let v = s.views().expect("attached");
-    assert_eq!((v.cameras(), v.image_size()), (4, (2, 3)));
+    assert_eq!(
+        (v.cameras(), v.kind()),
+        (
+            4,
+            ViewKind::Images {
+                height: 2,
+                width: 3
+            }
+        )
+    );
     assert_eq!(v.target(), None, "only semantic level b names a target");
     let free: Vec<usize> = (0..s.graph().num_nodes())
         .filter(|&i| !s.graph().is_obstacle(i))

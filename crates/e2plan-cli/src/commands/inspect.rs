@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::Args;
 use e2plan_worlds::metric::{Budget, evaluate};
 use e2plan_worlds::npz::NpzReader;
-use e2plan_worlds::{ActionField, Dataset, EvalReport, Sample, SplitName, WorldKind};
+use e2plan_worlds::{ActionField, Dataset, EvalReport, Sample, SplitName, ViewKind, WorldKind};
 use serde::Serialize;
 
 use crate::files::{Pick, is_json, pick};
@@ -34,7 +34,11 @@ struct ViewsSummary {
     file: PathBuf,
     layout_id: String,
     view_order: Vec<String>,
-    image: [usize; 3],
+    /// `[height, width, 3]` for images, `[width]` for precomputed features.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    image: Option<[usize; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    features: Option<usize>,
     rendered: [usize; 3],
     renderer: serde_json::Value,
 }
@@ -46,7 +50,14 @@ fn summarise_views(path: &std::path::Path, data: &Dataset) -> Result<ViewsSummar
         file: path.to_owned(),
         layout_id: m.layout_id.clone(),
         view_order: m.view_order.clone(),
-        image: [m.image.height, m.image.width, m.image.channels],
+        image: match views.kind() {
+            ViewKind::Images { height, width } => Some([height, width, 3]),
+            ViewKind::Features { .. } => None,
+        },
+        features: match views.kind() {
+            ViewKind::Images { .. } => None,
+            ViewKind::Features { width } => Some(width),
+        },
         rendered: SplitName::ALL.map(|s| views.rendered(s)),
         renderer: m.extra.get("renderer").cloned().unwrap_or_default(),
     })
@@ -199,13 +210,15 @@ pub fn run(args: &InspectArgs) -> CliResult {
         say!();
         say!("views           {}", v.file.display());
         say!("layout_id       {} (matches the dataset)", v.layout_id);
+        let each = match (v.image, v.features) {
+            (Some([h, w, c]), _) => format!("{h}×{w}×{c} HWC u8"),
+            (None, Some(f)) => format!("precomputed features, {f} f32 each"),
+            (None, None) => unreachable!("Views::open reads one of them"),
+        };
         say!(
-            "per node        {} views ({}), {}×{}×{} HWC u8",
+            "per node        {} views ({}), {each}",
             v.view_order.len(),
             v.view_order.join(", "),
-            v.image[0],
-            v.image[1],
-            v.image[2]
         );
         say!(
             "rendered nodes  {} train / {} val / {} test (wall cells and obstacle nodes have none: their missing images reveal occupancy)",
@@ -214,12 +227,14 @@ pub fn run(args: &InspectArgs) -> CliResult {
             v.rendered[2]
         );
         let r = &v.renderer;
-        say!(
-            "renderer        {}, {} MSAA samples, miniworld {}",
-            r["gl_renderer"].as_str().unwrap_or("?"),
-            r["msaa_samples"],
-            r["miniworld"].as_str().unwrap_or("?")
-        );
+        if !r.is_null() {
+            say!(
+                "renderer        {}, {} MSAA samples, miniworld {}",
+                r["gl_renderer"].as_str().unwrap_or("?"),
+                r["msaa_samples"],
+                r["miniworld"].as_str().unwrap_or("?")
+            );
+        }
     }
     Ok(())
 }

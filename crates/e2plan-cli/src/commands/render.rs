@@ -49,6 +49,13 @@ fn render_views(args: &RenderArgs, views_path: &std::path::Path, node: usize) ->
         ))
     })?;
     let mut views = e2plan_worlds::Views::open(views_path, &data)?;
+    let e2plan_worlds::ViewKind::Images { height, width } = views.kind() else {
+        return Err(CliError(format!(
+            "--views: expected a views file of images to draw, found {} ({}): they have no picture",
+            views.kind(),
+            views_path.display()
+        )));
+    };
     let n = sample.graph().num_nodes();
     let row = (node < n)
         .then(|| views.row(split, args.pick.index, node))
@@ -60,8 +67,10 @@ fn render_views(args: &RenderArgs, views_path: &std::path::Path, node: usize) ->
                 if node < n { ", which is a wall" } else { "" }
             ))
         })?;
-    let block = views.block(split, args.pick.index)?;
-    let per_node = views.views_per_node() * views.view_bytes();
+    let e2plan_worlds::ViewData::Bytes(block) = views.block(split, args.pick.index)? else {
+        unreachable!("a views file of images holds bytes")
+    };
+    let per_node = views.views_per_node() * views.kind().per_view();
     let grid_walls: Vec<bool>;
     let maze = match (data.meta.grid_size, data.walls_of(split, args.pick.index)) {
         (Some(m), _) => {
@@ -80,7 +89,7 @@ fn render_views(args: &RenderArgs, views_path: &std::path::Path, node: usize) ->
                 node,
                 views: &block[row * per_node..(row + 1) * per_node],
                 order: &meta.view_order,
-                image: (meta.image.height, meta.image.width),
+                image: (height, width),
             },
             tmp,
         )

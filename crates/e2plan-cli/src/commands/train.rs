@@ -11,7 +11,7 @@ use e2plan_planners::{
 use e2plan_symmetry::Group;
 use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::grid::MAX_SIZE;
-use e2plan_worlds::{Dataset, EvalReport, Views, WorldKind};
+use e2plan_worlds::{Dataset, EvalReport, ViewKind, Views, WorldKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::files::ensure_fits;
@@ -392,6 +392,12 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
             .first()
             .and_then(|s| s.views())
             .map_or(visual.cameras, |v| v.cameras());
+        // A views file of precomputed features: the mapper reads them, no image encoder.
+        if let Some(ViewKind::Features { width }) =
+            data.train.first().and_then(|s| s.views()).map(|v| v.kind())
+        {
+            visual.features = Some(width);
+        }
         if let Generator::MiniworldSemantic(c) = &data.meta.generator {
             visual.task = VisualTask::Goal {
                 success_radius: f64::from(c.success_radius),

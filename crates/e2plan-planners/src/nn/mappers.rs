@@ -19,7 +19,7 @@ use e2plan_symmetry::{FieldType, Group, Representation, SymmetryError};
 
 use super::equivariant::{EquivariantLinear, Lift};
 use super::init::{KAIMING_NORMAL, conv2d, linear};
-use super::vision::{VIEW_FEATURES, batch_norm, convolve, convolve_norm_relu, geometry};
+use super::vision::{batch_norm, convolve, convolve_norm_relu, geometry};
 use crate::kernels::conv::Layout;
 
 /// Hidden width of the mappers (the paper's 32).
@@ -36,11 +36,11 @@ pub struct GraphMapper {
 }
 
 impl GraphMapper {
-    /// A mapper for `views` cameras, and a one-hot of `targets` categories beside them (0:
-    /// none).
-    pub fn new(views: usize, targets: usize, device: &Device) -> Self {
+    /// A mapper for `views` cameras of `width` features each ([`super::VIEW_FEATURES`] from
+    /// the image encoder), and a one-hot of `targets` categories beside them (0: none).
+    pub fn new(views: usize, width: usize, targets: usize, device: &Device) -> Self {
         Self {
-            hidden: linear(views * VIEW_FEATURES + targets, MAPPER_HIDDEN, device),
+            hidden: linear(views * width + targets, MAPPER_HIDDEN, device),
             norm: batch_norm(MAPPER_HIDDEN, device),
             out: linear(MAPPER_HIDDEN, 1, device),
             views,
@@ -77,19 +77,21 @@ pub struct LiftMapper {
 }
 
 impl LiftMapper {
-    /// A mapper for `views` cameras lifting to `fields` regular fields of `group`, with a
-    /// one-hot of `targets` categories (trivial fields) mixed in after the lift (0: none).
+    /// A mapper for `views` cameras of `width` features each lifting to `fields` regular
+    /// fields of `group`, with a one-hot of `targets` categories (trivial fields) mixed in
+    /// after the lift (0: none).
     ///
     /// # Errors
     /// [`SymmetryError::NotASubgroup`] unless `C_K ≤ G`.
     pub fn new(
         views: usize,
+        width: usize,
         group: Group,
         fields: usize,
         targets: usize,
         device: &Device,
     ) -> Result<Self, SymmetryError> {
-        let lift = Lift::new(views, VIEW_FEATURES, group, fields, device)?;
+        let lift = Lift::new(views, width, group, fields, device)?;
         let hidden = FieldType::repeated(&Representation::regular(group), fields);
         let out = FieldType::repeated(&Representation::trivial(group), 1);
         let mix = if targets > 0 {
@@ -135,11 +137,11 @@ pub struct GridMapper {
 }
 
 impl GridMapper {
-    /// A mapper for `views` cameras.
-    pub fn new(views: usize, device: &Device) -> Self {
+    /// A mapper for `views` cameras of `width` features each.
+    pub fn new(views: usize, width: usize, device: &Device) -> Self {
         Self {
             hidden: conv2d(
-                views * VIEW_FEATURES,
+                views * width,
                 MAPPER_HIDDEN,
                 3,
                 true,
@@ -172,6 +174,7 @@ impl GridMapper {
 
 #[cfg(test)]
 mod tests {
+    use super::super::vision::VIEW_FEATURES;
     use super::*;
     use burn::tensor::Distribution;
 
@@ -196,7 +199,8 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        let lifted = LiftMapper::new(4, Group::dihedral(8).unwrap(), 3, 0, &device).unwrap();
+        let lifted =
+            LiftMapper::new(4, VIEW_FEATURES, Group::dihedral(8).unwrap(), 3, 0, &device).unwrap();
         let (a, b) = (
             values(lifted.forward(x.clone(), None)),
             values(lifted.forward(shift(x.clone()), None)),
@@ -210,7 +214,7 @@ mod tests {
         let twice = values(lifted.forward(shift(shift(x.clone())), None));
         assert!(a.iter().zip(&twice).all(|(p, q)| (p - q).abs() <= 1e-5));
 
-        let plain = GraphMapper::new(4, 0, &device);
+        let plain = GraphMapper::new(4, VIEW_FEATURES, 0, &device);
         let (a, b) = (
             values(plain.forward(x.clone(), None)),
             values(plain.forward(shift(x), None)),
@@ -252,7 +256,8 @@ mod tests {
             &device,
         );
         let (red, green) = (one_hot(&[0; 6], 3, &device), one_hot(&[1; 6], 3, &device));
-        let lifted = LiftMapper::new(4, Group::dihedral(8).unwrap(), 3, 3, &device).unwrap();
+        let lifted =
+            LiftMapper::new(4, VIEW_FEATURES, Group::dihedral(8).unwrap(), 3, 3, &device).unwrap();
         let a = values(lifted.forward(x.clone(), Some(red.clone())));
         let b = values(lifted.forward(shift(x.clone()), Some(red.clone())));
         let worst = largest_gap(&a, &b);
@@ -262,7 +267,7 @@ mod tests {
             a.iter().zip(&c).any(|(p, q)| (p - q).abs() > 1e-4),
             "target ignored"
         );
-        let plain = GraphMapper::new(4, 3, &device);
+        let plain = GraphMapper::new(4, VIEW_FEATURES, 3, &device);
         let (p, q) = (
             values(plain.forward(x.clone(), Some(red))),
             values(plain.forward(x, Some(green))),
@@ -276,10 +281,14 @@ mod tests {
     #[test]
     fn the_lift_needs_the_cameras_group_inside_the_planners() {
         let device = Device::flex();
-        assert!(LiftMapper::new(4, Group::dihedral(8).unwrap(), 2, 0, &device).is_ok());
-        assert!(LiftMapper::new(4, Group::cyclic(4).unwrap(), 2, 3, &device).is_ok());
         assert!(
-            LiftMapper::new(4, Group::cyclic(6).unwrap(), 2, 0, &device).is_err(),
+            LiftMapper::new(4, VIEW_FEATURES, Group::dihedral(8).unwrap(), 2, 0, &device).is_ok()
+        );
+        assert!(
+            LiftMapper::new(4, VIEW_FEATURES, Group::cyclic(4).unwrap(), 2, 3, &device).is_ok()
+        );
+        assert!(
+            LiftMapper::new(4, VIEW_FEATURES, Group::cyclic(6).unwrap(), 2, 0, &device).is_err(),
             "C4 ≰ C6"
         );
     }
@@ -292,7 +301,10 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        assert_eq!(GridMapper::new(4, &device).forward(x).dims(), [2, 7, 7]);
+        assert_eq!(
+            GridMapper::new(4, VIEW_FEATURES, &device).forward(x).dims(),
+            [2, 7, 7]
+        );
     }
 
     /// The unfolded products and the fused batch norm compute burn's convolutions, batch
@@ -300,7 +312,7 @@ mod tests {
     #[test]
     fn the_grid_mapper_is_its_convolutions() {
         let device = Device::flex().autodiff();
-        let m = GridMapper::new(2, &device);
+        let m = GridMapper::new(2, VIEW_FEATURES, &device);
         let x: Tensor<4> = Tensor::random(
             [3, 2 * VIEW_FEATURES, 5, 6],
             Distribution::Normal(0.0, 1.0),
@@ -336,8 +348,9 @@ mod tests {
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        let lifted = LiftMapper::new(4, Group::dihedral(4).unwrap(), 2, 3, &device).unwrap();
-        let plain = GraphMapper::new(4, 3, &device);
+        let lifted =
+            LiftMapper::new(4, VIEW_FEATURES, Group::dihedral(4).unwrap(), 2, 3, &device).unwrap();
+        let plain = GraphMapper::new(4, VIEW_FEATURES, 3, &device);
         let x = x.require_grad();
         let t = one_hot(&[0, 1, 2, 0, 1], 3, &device);
         let loss = lifted.forward(x.clone(), Some(t.clone())).sum()

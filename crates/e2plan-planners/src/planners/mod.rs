@@ -595,7 +595,7 @@ impl PlannerConfig {
     pub fn prepare<'a>(&self, samples: &'a [Sample], seed: u64) -> Result<Cow<'a, [Sample]>> {
         if let Self::Visual(c) = self {
             c.check()?;
-            let side = crate::nn::IMAGE_SIDE;
+            let kind = c.view_kind();
             for (i, s) in samples.iter().enumerate() {
                 let found = match s.views() {
                     None => "has none".to_owned(),
@@ -613,20 +613,15 @@ impl PlannerConfig {
                             },
                         });
                     }
-                    Some(v) if v.cameras() == c.cameras && v.image_size() == (side, side) => {
+                    Some(v) if v.cameras() == c.cameras && v.kind() == kind => {
                         continue;
                     }
-                    Some(v) => format!(
-                        "has {} views of {}×{} pixels",
-                        v.cameras(),
-                        v.image_size().0,
-                        v.image_size().1
-                    ),
+                    Some(v) => format!("has {} views, {}", v.cameras(), v.kind()),
                 };
                 return Err(Error::Data {
                     model: self.model(),
                     expected: format!(
-                        "graphs with {} camera views of {side}×{side} pixels per free node (the layout's views file, `--views`)",
+                        "graphs with {} camera views per free node, {kind} (the layout's views file, `--views`)",
                         c.cameras
                     ),
                     graph: i,

@@ -14,10 +14,13 @@ use serde::{Deserialize, Serialize};
 
 use super::value_iteration::PlannerOutput;
 use super::{Model, Planner, PlannerConfig};
-use crate::batch::GraphBatch;
+use crate::batch::{GraphBatch, ViewInput};
 use crate::nn::boxed::Boxed;
-use crate::nn::{GraphMapper, GridMapper, ImageEncoder, LiftMapper, MAPPER_HIDDEN, VIEW_FEATURES};
+use crate::nn::{
+    GraphMapper, GridMapper, IMAGE_SIDE, ImageEncoder, LiftMapper, MAPPER_HIDDEN, VIEW_FEATURES,
+};
 use crate::{Error, Result};
+use e2plan_worlds::ViewKind;
 
 /// Which mapper turns a node's views into its occupancy.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -92,6 +95,11 @@ pub struct VisualConfig {
     /// views (semantic level b); 0 when the task names none.
     #[serde(default)]
     pub targets: usize,
+    /// The width of precomputed per-view features, when the views file holds features
+    /// instead of images: the image encoder is left out and the mapper reads them. Absent:
+    /// images through the encoder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<usize>,
 }
 
 impl VisualConfig {
@@ -104,6 +112,18 @@ impl VisualConfig {
             planner: Box::new(planner),
             task: VisualTask::Occupancy,
             targets: 0,
+            features: None,
+        }
+    }
+
+    /// What the planner reads per view: images of the encoder's size, or the features.
+    pub fn view_kind(&self) -> ViewKind {
+        match self.features {
+            Some(width) => ViewKind::Features { width },
+            None => ViewKind::Images {
+                height: IMAGE_SIDE,
+                width: IMAGE_SIDE,
+            },
         }
     }
 
@@ -133,6 +153,9 @@ impl VisualConfig {
         }
         if self.cameras == 0 {
             return Err(Error::setting("cameras", "at least one camera", 0));
+        }
+        if self.features == Some(0) {
+            return Err(Error::setting("features", "at least one value per view", 0));
         }
         if self.targets > 0 && !matches!(self.task, VisualTask::Goal { .. }) {
             return Err(Error::setting(
@@ -193,15 +216,16 @@ impl VisualConfig {
         self.check()?;
         let planner = self.planner.init(device)?;
         let k = self.cameras;
+        let width = self.features.unwrap_or(VIEW_FEATURES);
         let mapper = match (self.mapper, &*self.planner) {
             (MapperKind::Plain, _) => {
-                OccupancyMapper::Plain(GraphMapper::new(k, self.targets, device))
+                OccupancyMapper::Plain(GraphMapper::new(k, width, self.targets, device))
             }
-            (MapperKind::Grid, _) => OccupancyMapper::Grid(GridMapper::new(k, device)),
+            (MapperKind::Grid, _) => OccupancyMapper::Grid(GridMapper::new(k, width, device)),
             (MapperKind::Lift, PlannerConfig::SymMpVin(c)) => {
                 let fields = crate::nn::regular_fields(MAPPER_HIDDEN, c.group);
                 OccupancyMapper::Lift(
-                    LiftMapper::new(k, c.group, fields, self.targets, device).map_err(
+                    LiftMapper::new(k, width, c.group, fields, self.targets, device).map_err(
                         |source| Error::Symmetry {
                             model: self.planner.model(),
                             group: c.group,
@@ -213,7 +237,7 @@ impl VisualConfig {
             (MapperKind::Lift, _) => unreachable!("refused by check"),
         };
         Ok(VisualPlanner {
-            encoder: ImageEncoder::new(device),
+            encoder: self.features.is_none().then(|| ImageEncoder::new(device)),
             occupancy: mapper,
             planner: Boxed::new(planner),
             map_weight: match self.task {
@@ -239,7 +263,8 @@ pub enum OccupancyMapper {
 /// Encoder, mapper and planner (see the module's documentation).
 #[derive(Module, Debug)]
 pub struct VisualPlanner {
-    encoder: ImageEncoder,
+    /// The image encoder; none for precomputed features.
+    encoder: Option<ImageEncoder>,
     occupancy: OccupancyMapper,
     planner: Boxed<Planner>,
     map_weight: f32,
@@ -274,8 +299,9 @@ impl VisualPlanner {
     /// `[num_nodes]`.
     ///
     /// # Panics
-    /// If the batch has no views (its samples were not given a views file): the command line
-    /// and [`crate::Run`] attach them before they build a batch for a visual planner.
+    /// If the batch has no views (its samples were not given a views file), or views of the
+    /// other kind (images for a planner of features, or the reverse): the command line and
+    /// [`crate::Run`] attach them, checked, before they build a batch for a visual planner.
     pub fn occupancy_logits(&self, batch: &GraphBatch) -> Tensor<1> {
         let views = batch
             .views
@@ -283,11 +309,17 @@ impl VisualPlanner {
             .expect("a visual planner needs batches whose samples carry views");
         let n = batch.num_nodes();
         let k = views.cameras;
-        let features = self
-            .encoder
-            .forward(views.images.clone())
+        let per_view = match (&self.encoder, &views.input) {
+            (Some(encoder), ViewInput::Images(images)) => encoder.forward(images.clone()),
+            (None, ViewInput::Features(features)) => features.clone(),
+            _ => panic!(
+                "a visual planner is given the views it was built for (checked by PlannerConfig::prepare)"
+            ),
+        };
+        let width = per_view.dims()[1];
+        let features = per_view
             .select(0, views.rows.clone())
-            .reshape([n, k, VIEW_FEATURES]);
+            .reshape([n, k, width]);
         let targets = views.targets.clone();
         match &self.occupancy {
             OccupancyMapper::Plain(m) => m.forward(features, targets),
@@ -297,7 +329,7 @@ impl VisualPlanner {
                 let cells = n / graphs.max(1);
                 let side = (cells as f64).sqrt().round() as usize;
                 assert_eq!(side * side * graphs, n, "square grids of one size");
-                m.forward_rows(features.reshape([n, k * VIEW_FEATURES]), graphs, side, side)
+                m.forward_rows(features.reshape([n, k * width]), graphs, side, side)
             }
         }
     }
