@@ -144,8 +144,8 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         "# x\n\n<!-- e2plan repro summary: begin -->\nold\n<!-- e2plan repro summary: end -->\n\ntail\n",
     )
     .unwrap();
-    let report = ok(
-        &[
+    let report_only = |extra: &[&str]| {
+        let mut args = vec![
             "repro",
             "table1-graph128",
             "--budget",
@@ -153,13 +153,11 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
             "--out",
             "b",
             "--report-only",
-            "--markdown",
-            "docs/results.md",
-            "--summary",
-            "README.md",
-        ],
-        d,
-    );
+        ];
+        args.extend(extra);
+        ok(&args, d)
+    };
+    let report = report_only(&["--markdown", "docs/results.md", "--summary", "README.md"]);
     let readme = read(&d.join("README.md"));
     assert!(
         readme.starts_with("# x\n\n<!-- e2plan repro summary: begin -->\n| method | Graph World 128 | paper |")
@@ -182,18 +180,7 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
 
     // Runs moved away: the table links no picture of them, and the old picture is removed.
     std::fs::rename(d.join("b/runs"), d.join("b-runs")).unwrap();
-    let report = ok(
-        &[
-            "repro",
-            "table1-graph128",
-            "--budget",
-            "smoke",
-            "--out",
-            "b",
-            "--report-only",
-        ],
-        d,
-    );
+    let report = report_only(&[]);
     assert!(report.contains("0 of 2 cells scored"), "{report}");
     let md = read(&d.join("b/results.md"));
     assert!(!md.contains("curves.png"), "{md}");
