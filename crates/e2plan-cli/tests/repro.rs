@@ -178,8 +178,16 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         "{docs}"
     );
 
-    // Runs moved away: the table links no picture of them, and the old picture is removed.
-    std::fs::rename(d.join("b/runs"), d.join("b-runs")).unwrap();
+    // Runs not finished (their metrics there, their test.json not yet): the table links no
+    // picture of them, and the old picture is removed.
+    let mut summaries = 0;
+    for run in walk(&d.join("b/runs")) {
+        if run.file_name().is_some_and(|n| n == "test.json") {
+            std::fs::remove_file(run).unwrap();
+            summaries += 1;
+        }
+    }
+    assert_eq!(summaries, 2);
     let report = report_only(&[]);
     assert!(report.contains("0 of 2 cells scored"), "{report}");
     let md = read(&d.join("b/results.md"));

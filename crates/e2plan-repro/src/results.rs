@@ -845,7 +845,8 @@ pub struct Curve {
     pub points: Vec<CurvePoint>,
 }
 
-/// The learning curves of every method of `column` of `experiment`, from the runs' metrics.
+/// The learning curves of every method of `column` of `experiment`, from the metrics of its
+/// finished runs.
 pub fn curves(plan: &Plan, out: &Path, experiment: &str, column: &str) -> Vec<Curve> {
     let mut by_method: BTreeMap<&str, Vec<&RunJob>> = BTreeMap::new();
     let mut order = Vec::new();
@@ -869,6 +870,9 @@ pub fn curves(plan: &Plan, out: &Path, experiment: &str, column: &str) -> Vec<Cu
         .map(|method| {
             let runs: Vec<(Vec<e2plan_planners::MetricsRow>, usize)> = by_method[method]
                 .iter()
+                // Finished runs only: a run still training would draw a curve that the
+                // table beside it does not count, and change under a committed picture.
+                .filter(|job| out.join(&job.dir).join("test.json").exists())
                 .filter_map(|job| {
                     let run = Run::open(&out.join(&job.dir)).ok()?;
                     let per_epoch = job
