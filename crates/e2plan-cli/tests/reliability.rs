@@ -89,6 +89,16 @@ fn a_resumed_run_trains_exactly_as_an_uninterrupted_one() {
         after_two,
         "the optimizer state does not grow (tensors)"
     );
+    assert_eq!(
+        std::fs::read(last_model(&parts).with_file_name("optimizer.bpk")).unwrap(),
+        std::fs::read(last_model(&whole).with_file_name("optimizer.bpk")).unwrap(),
+        "the same optimizer state, and the same bytes"
+    );
+    assert_eq!(
+        read(&parts.join("state.json")),
+        read(&whole.join("state.json")),
+        "the same checkpoints' checksums"
+    );
 }
 
 /// Every file change of a training run is a rename of a finished temporary file. The run is

@@ -237,14 +237,31 @@ impl Trainer {
         Ok(total / batches.max(1) as f32)
     }
 
-    /// The optimizer's state as bytes (burn's record format), for a checkpoint.
+    /// The optimizer's state as bytes (burn's record format), for a checkpoint: the same
+    /// bytes for the same state (burn lists the parameters' tensors in a hash map's order;
+    /// they are written here sorted by name).
     ///
     /// # Errors
     /// [`Error::Checkpoint`] naming `path` when burn cannot serialise it.
     pub fn optimizer_bytes(&self, path: &std::path::Path) -> Result<Vec<u8>> {
-        let bytes = self.optimizer.into_bytes().map_err(|e| {
-            Error::checkpoint(path, format!("cannot save the optimizer state: {e}"))
-        })?;
+        let fail =
+            |e: String| Error::checkpoint(path, format!("cannot save the optimizer state: {e}"));
+        let bytes = self
+            .optimizer
+            .into_bytes()
+            .map_err(|e| fail(e.to_string()))?;
+        let reader = burn_pack::Reader::from_bytes(bytes).map_err(|e| fail(e.to_string()))?;
+        let (scalars, metadata) = (reader.scalars().clone(), reader.metadata().clone());
+        let mut tensors = reader.into_tensors().map_err(|e| fail(e.to_string()))?;
+        tensors.sort_by(|a, b| a.name.cmp(&b.name));
+        let mut writer = burn_pack::Writer::new(tensors);
+        for (key, value) in &scalars {
+            writer = writer.with_scalar(key, *value);
+        }
+        for (key, value) in &metadata {
+            writer = writer.with_metadata(key, value);
+        }
+        let bytes = writer.into_bytes().map_err(|e| fail(e.to_string()))?;
         Ok(bytes.to_vec())
     }
 
