@@ -373,9 +373,29 @@ fn precomputed_features_train_without_the_encoder_and_keep_the_lift_equivariant(
         assert!(test["map"]["f1"].as_f64().is_some(), "{test}");
     }
     assert!(ok(&["eval", "--run", "plain", "--data", "lg.npz"], f.path()).contains("map_f1"));
-    // A turn of the robot moves each feature vector to the next camera, as it moves images.
+    // A turn of the robot moves each feature vector to the next camera, as it moves images:
+    // a trained run, and fresh weights built for the views file's features.
     ok(
         &["check-equivariance", "--run", "lift", "--strict"],
+        f.path(),
+    );
+    ok(
+        &[
+            "check-equivariance",
+            "--data",
+            "lg.npz",
+            "--views",
+            "gf.npz",
+            "--model",
+            "sym-mp-vin",
+            "--group",
+            "c4",
+            "--k",
+            "3",
+            "--mode",
+            "eval",
+            "--strict",
+        ],
         f.path(),
     );
     // Images for a planner of features, and the reverse, are refused in one line.
@@ -383,6 +403,19 @@ fn precomputed_features_train_without_the_encoder_and_keep_the_lift_equivariant(
     fails(
         &[
             "eval", "--run", "plain", "--data", "lg.npz", "--views", "gv.npz",
+        ],
+        f.path(),
+        &["feature vectors of 6 values", "images of 32×32 pixels"],
+    );
+    fails(
+        &[
+            "check-equivariance",
+            "--run",
+            "lift",
+            "--views",
+            "gv.npz",
+            "--data",
+            "lg.npz",
         ],
         f.path(),
         &["feature vectors of 6 values", "images of 32×32 pixels"],

@@ -153,7 +153,7 @@ pub fn run(args: &CheckArgs) -> CliResult {
     };
     let d8 = Group::dihedral(8).expect("D8 exists");
     let mut group = args.group;
-    let (config, run) = match &args.run {
+    let (mut config, run) = match &args.run {
         Some(dir) => {
             let run = Run::open(dir)?;
             group = group.or_else(|| own_group(&run.config.planner));
@@ -202,6 +202,11 @@ pub fn run(args: &CheckArgs) -> CliResult {
             .flatten()
     });
     let graphs = samples(args, config.head(), data.as_deref(), views.as_deref())?;
+    if let (None, PlannerConfig::Visual(visual)) = (&run, &mut config) {
+        super::train::fit_to_views(visual, &graphs);
+    }
+    // Views of the other kind or shape than the planner reads are refused in one line.
+    config.prepare(&graphs, 0)?;
     let nodes: u64 = graphs.iter().map(|s| s.graph().num_nodes() as u64).sum();
     let edges: u64 = graphs.iter().map(|s| s.graph().num_edges() as u64).sum();
     ensure_fits(

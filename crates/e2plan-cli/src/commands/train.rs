@@ -387,17 +387,7 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
             }
             visual.map_weight = w;
         }
-        visual.cameras = data
-            .train
-            .first()
-            .and_then(|s| s.views())
-            .map_or(visual.cameras, |v| v.cameras());
-        // A views file of precomputed features: the mapper reads them, no image encoder.
-        if let Some(ViewKind::Features { width }) =
-            data.train.first().and_then(|s| s.views()).map(|v| v.kind())
-        {
-            visual.features = Some(width);
-        }
+        fit_to_views(&mut visual, &data.train);
         if let Generator::MiniworldSemantic(c) = &data.meta.generator {
             visual.task = VisualTask::Goal {
                 success_radius: f64::from(c.success_radius),
@@ -436,6 +426,18 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
             .as_ref()
             .map(|v| std::path::absolute(v).unwrap_or(v.to_owned())),
     })
+}
+
+/// Fits a visual planner's configuration to the views `samples` carry: their cameras, and
+/// the width of precomputed features when they are not images (the mapper reads them, no
+/// image encoder).
+pub fn fit_to_views(visual: &mut VisualConfig, samples: &[e2plan_worlds::Sample]) {
+    if let Some(v) = samples.first().and_then(|s| s.views()) {
+        visual.cameras = v.cameras();
+        if let ViewKind::Features { width } = v.kind() {
+            visual.features = Some(width);
+        }
+    }
 }
 
 /// Opens the views file `path` against `data` (its layout) and attaches every graph's images
