@@ -197,9 +197,29 @@ fn semantic_layouts_are_generated_refused_without_their_views_and_level_b_trains
         assert_eq!(config["planner"]["targets"], 3, "{out}");
         assert!(ok(&["eval", "--run", out, "--data", "s.npz"], f.path()).contains("success_rate"));
     }
-    // The one-hot is invariant, so the lift keeps Sym-MP-VIN equivariant from the images.
+    // The one-hot is invariant, so the lift keeps Sym-MP-VIN equivariant from the images:
+    // trained, and with fresh weights built for the level-b data.
     ok(
         &["check-equivariance", "--run", "b-lift", "--strict"],
+        f.path(),
+    );
+    ok(
+        &[
+            "check-equivariance",
+            "--data",
+            "s.npz",
+            "--views",
+            "sv.npz",
+            "--model",
+            "sym-mp-vin",
+            "--group",
+            "c4",
+            "--k",
+            "3",
+            "--mode",
+            "eval",
+            "--strict",
+        ],
         f.path(),
     );
     fails(

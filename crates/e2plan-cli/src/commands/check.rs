@@ -11,6 +11,7 @@ use e2plan_planners::{
     check_equivariance,
 };
 use e2plan_symmetry::Group;
+use e2plan_worlds::dataset::Generator;
 use e2plan_worlds::{
     Dataset, GraphWorldConfig, GridWorldConfig, Sample, SplitName, SplitSizes, WorldKind, generate,
 };
@@ -89,12 +90,14 @@ pub struct CheckArgs {
     pub mapper: Option<MapperKind>,
 }
 
+/// The graphs to check on, and the generator of the dataset they come from (none for the
+/// graphs drawn here).
 fn samples(
     args: &CheckArgs,
     head: PolicyHead,
     data: Option<&Path>,
     views: Option<&Path>,
-) -> CliResult<Vec<Sample>> {
+) -> CliResult<(Vec<Sample>, Option<Generator>)> {
     if views.is_some() && data.is_none() {
         return Err(CliError(
             "--views: expected --data, the layout the views were rendered from, found none".into(),
@@ -119,7 +122,7 @@ fn samples(
                 data.meta.world.name()
             )));
         }
-        return Ok(test);
+        return Ok((test, Some(data.meta.generator)));
     }
     if head == PolicyHead::Discrete {
         let sizes = SplitSizes {
@@ -128,9 +131,9 @@ fn samples(
             test: args.graphs,
         };
         let mazes = generate::grid_world(&GridWorldConfig { size: 15 }, sizes, args.seed, &|_| {})?;
-        return Ok(mazes.test);
+        return Ok((mazes.test, None));
     }
-    (0..args.graphs)
+    let graphs = (0..args.graphs)
         .map(|i| {
             Ok(generate::graph_world_sample(
                 &GraphWorldConfig::default(),
@@ -139,7 +142,8 @@ fn samples(
                 i,
             )?)
         })
-        .collect()
+        .collect::<CliResult<_>>()?;
+    Ok((graphs, None))
 }
 
 /// `e2plan check-equivariance`.
@@ -201,9 +205,10 @@ pub fn run(args: &CheckArgs) -> CliResult {
             .then(|| run.as_ref().map(|r| r.config.data.clone()))
             .flatten()
     });
-    let graphs = samples(args, config.head(), data.as_deref(), views.as_deref())?;
-    if let (None, PlannerConfig::Visual(visual)) = (&run, &mut config) {
-        super::train::fit_to_views(visual, &graphs);
+    let (graphs, generator) = samples(args, config.head(), data.as_deref(), views.as_deref())?;
+    if let (None, PlannerConfig::Visual(visual), Some(generator)) = (&run, &mut config, &generator)
+    {
+        super::train::fit_to_data(visual, generator, &graphs);
     }
     // Views of the other kind or shape than the planner reads are refused in one line.
     config.prepare(&graphs, 0)?;

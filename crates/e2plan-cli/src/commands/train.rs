@@ -387,19 +387,7 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
             }
             visual.map_weight = w;
         }
-        fit_to_views(&mut visual, &data.train);
-        if let Generator::MiniworldSemantic(c) = &data.meta.generator {
-            visual.task = VisualTask::Goal {
-                success_radius: f64::from(c.success_radius),
-            };
-            // Level b names a target category per graph, given beside the views.
-            visual.targets = data
-                .train
-                .first()
-                .and_then(|s| s.views())
-                .and_then(|v| v.target())
-                .map_or(0, |t| t.of);
-        }
+        fit_to_data(&mut visual, &data.meta.generator, &data.train);
         visual.check()?;
         planner = PlannerConfig::Visual(visual);
         // Views of the wrong shape are refused before the run directory exists.
@@ -428,15 +416,27 @@ pub fn new_config(args: &TrainArgs, data: &Dataset, data_path: &Path) -> CliResu
     })
 }
 
-/// Fits a visual planner's configuration to the views `samples` carry: their cameras, and
-/// the width of precomputed features when they are not images (the mapper reads them, no
-/// image encoder).
-pub fn fit_to_views(visual: &mut VisualConfig, samples: &[e2plan_worlds::Sample]) {
-    if let Some(v) = samples.first().and_then(|s| s.views()) {
+/// Fits a visual planner's configuration to the data it reads: the cameras of the views
+/// `samples` carry, the width of precomputed features when they are not images (the mapper
+/// reads them, no image encoder), and for the semantic task (`generator`) its goal, success
+/// radius and, at level b, the target categories given beside the views.
+pub fn fit_to_data(
+    visual: &mut VisualConfig,
+    generator: &Generator,
+    samples: &[e2plan_worlds::Sample],
+) {
+    let first = samples.first().and_then(|s| s.views());
+    if let Some(v) = first {
         visual.cameras = v.cameras();
         if let ViewKind::Features { width } = v.kind() {
             visual.features = Some(width);
         }
+    }
+    if let Generator::MiniworldSemantic(c) = generator {
+        visual.task = VisualTask::Goal {
+            success_radius: f64::from(c.success_radius),
+        };
+        visual.targets = first.and_then(|v| v.target()).map_or(0, |t| t.of);
     }
 }
 
