@@ -392,11 +392,16 @@ impl PlannerConfig {
             // output with the batch norm's and ReLU's copies (3·(32·64 + 64·16 + 256)), and
             // as much again in gradients; the unfolded inputs are blocks of a few MB, made
             // again by the backward (`kernels::conv`), not kept.
+            // Precomputed features have no encoder: a view is its vector and the copy the
+            // mapper gathers.
             // About two nodes in three are free and rendered in the Miniworld layouts (62 %
             // of the cells of 15×15 mazes, 63 % of Miniworld-Graph's nodes).
             Self::Visual(c) => {
                 let views = nodes.saturating_mul(c.cameras as u64).saturating_mul(2) / 3;
-                let per_view = 2 * (3 * 32 * 32 + 3 * (32 * 64 + 64 * 16 + 256));
+                let per_view = match c.features {
+                    Some(width) => 2 * width as u64,
+                    None => 2 * (3 * 32 * 32 + 3 * (32 * 64 + 64 * 16 + 256)),
+                };
                 c.planner
                     .step_bytes(graphs, nodes, edges)
                     .saturating_add(f32s(views.saturating_mul(per_view)))
@@ -1014,6 +1019,18 @@ pub(crate) mod tests {
             assert!(
                 (peak..2.0 * peak).contains(&estimate),
                 "{model:?} on grid {on_grid}: estimated {estimate:.0} MB, measured {peak} MB"
+            );
+            // Precomputed features leave the encoder out: the planner's own estimate plus
+            // each view's vector twice.
+            let crate::PlannerConfig::Visual(mut visual) = config else {
+                unreachable!()
+            };
+            visual.features = Some(64);
+            let planner = visual.planner.step_bytes(32, nodes, edges);
+            let views = nodes * 4 * 2 / 3;
+            assert_eq!(
+                crate::PlannerConfig::Visual(visual).step_bytes(32, nodes, edges),
+                planner + views * 2 * 64 * 4
             );
         }
     }
