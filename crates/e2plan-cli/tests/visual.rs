@@ -40,6 +40,30 @@ fn views_of_side(f: &Fixture, layout: &str, out: &str, side: usize) {
     .unwrap();
 }
 
+/// `check-equivariance --strict` passes for a fresh Sym-MP-VIN C4 with the lift, built for
+/// the layout `data` and its views file `views`.
+fn fresh_lift_is_equivariant(f: &Fixture, data: &str, views: &str) {
+    ok(
+        &[
+            "check-equivariance",
+            "--data",
+            data,
+            "--views",
+            views,
+            "--model",
+            "sym-mp-vin",
+            "--group",
+            "c4",
+            "--k",
+            "3",
+            "--mode",
+            "eval",
+            "--strict",
+        ],
+        f.path(),
+    );
+}
+
 #[test]
 fn layouts_are_generated_inspected_with_their_views_and_drawn() {
     let f = Fixture::new();
@@ -203,25 +227,7 @@ fn semantic_layouts_are_generated_refused_without_their_views_and_level_b_trains
         &["check-equivariance", "--run", "b-lift", "--strict"],
         f.path(),
     );
-    ok(
-        &[
-            "check-equivariance",
-            "--data",
-            "s.npz",
-            "--views",
-            "sv.npz",
-            "--model",
-            "sym-mp-vin",
-            "--group",
-            "c4",
-            "--k",
-            "3",
-            "--mode",
-            "eval",
-            "--strict",
-        ],
-        f.path(),
-    );
+    fresh_lift_is_equivariant(&f, "s.npz", "sv.npz");
     fails(
         &[
             "generate",
@@ -399,25 +405,7 @@ fn precomputed_features_train_without_the_encoder_and_keep_the_lift_equivariant(
         &["check-equivariance", "--run", "lift", "--strict"],
         f.path(),
     );
-    ok(
-        &[
-            "check-equivariance",
-            "--data",
-            "lg.npz",
-            "--views",
-            "gf.npz",
-            "--model",
-            "sym-mp-vin",
-            "--group",
-            "c4",
-            "--k",
-            "3",
-            "--mode",
-            "eval",
-            "--strict",
-        ],
-        f.path(),
-    );
+    fresh_lift_is_equivariant(&f, "lg.npz", "gf.npz");
     // Images for a planner of features, and the reverse, are refused in one line.
     views_of_side(&f, "lg.npz", "gv.npz", 32);
     fails(
