@@ -76,7 +76,50 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         let line = format!("test success {success:.2} % (eval-");
         assert!(first.contains(&line), "`{line}` missing from:\n{first}");
     }
+    // Each row's loss change is its last epoch's loss against its first (2 epochs: q = 1),
+    // from the run's own metrics.
+    let table = csv_rows(&read(&d.join("a/results.csv")));
+    let column = |name: &str| table[0].iter().position(|h| h == name).unwrap();
+    for row in &table[1..] {
+        let metrics = read(&d.join("a").join(&row[column("run")]).join("metrics.csv"));
+        let losses: Vec<f64> = metrics
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+            .collect();
+        let change: f64 = row[column("loss_change")].parse().unwrap();
+        let expected = 100.0 * (losses[1] - losses[0]) / losses[0];
+        assert!((change - expected).abs() < 1e-4, "{change} vs {expected}");
+        let last: f64 = row[column("final_loss")].parse().unwrap();
+        assert!((last - losses[1]).abs() < 1e-6);
+    }
     let md = read(&d.join("a/results.md"));
+    // The sentence under the table names exactly the methods whose every seed still learned.
+    let learning: Vec<&str> = table[1..]
+        .iter()
+        .filter(|r| r[column("loss_change")].parse::<f64>().unwrap() < -1.0)
+        .map(|r| r[column("method")].as_str())
+        .collect();
+    match learning.as_slice() {
+        [] => assert!(!md.contains("Still learning"), "{md}"),
+        names => assert!(
+            md.contains(&format!(
+                "**Still learning when the budget ended** (a fall of more than 1 % in every seed): {}.",
+                names.join(", ")
+            )),
+            "{names:?} in:\n{md}"
+        ),
+    }
+    // ... and the seeds whose loss rose by more than 10 %, each with its change.
+    for r in &table[1..] {
+        let change: f64 = r[column("loss_change")].parse().unwrap();
+        let named = format!(
+            "{} seed {} ({change:+.1} %)",
+            r[column("method")],
+            r[column("seed")]
+        );
+        assert_eq!(md.contains(&named), change > 10.0, "`{named}` in:\n{md}");
+    }
     for needle in [
         "## Table I, Graph World 128 nodes (symmetric obstacle rule)",
         "`e2plan repro table1-graph128 --budget smoke --out a`",
@@ -84,6 +127,8 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         "70.24 ± 2.69",
         "| *the expert's own labels (ceiling)* | 100.00 |",
         "**Budget smoke:** the cpu preset, 2 epochs (4 steps), 64/16/16",
+        "| best epoch | training loss, last ¼ of the epochs | wall time per run |",
+        "\"Training loss, last ¼\" is how the training loss moved",
     ] {
         assert!(md.contains(needle), "`{needle}` missing from:\n{md}");
     }

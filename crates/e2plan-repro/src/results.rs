@@ -56,6 +56,11 @@ pub struct ResultRow {
     pub map_f1: Option<f64>,
     /// The epoch of the checkpoint scored (chosen by validation success).
     pub best_epoch: usize,
+    /// The mean training loss of the last epoch.
+    pub final_loss: f64,
+    /// How the training loss moved over the last quarter of the epochs, in % of its value
+    /// then ([`loss_change`]): negative while the run was still learning.
+    pub loss_change: Option<f64>,
     /// The commits of the e2plan that trained it (several if it was resumed by another).
     pub commit: String,
     /// The machines it was trained on.
@@ -220,6 +225,13 @@ pub fn collect(plan: &Plan, out: &Path) -> Result<(Vec<ResultRow>, Vec<Cell>)> {
             map_accuracy_rendered: map(|m| m.rendered_accuracy),
             map_f1: map(|m| m.f1),
             best_epoch: state.best_epoch,
+            final_loss: metrics.last().map_or(f64::NAN, |m| f64::from(m.train_loss)),
+            loss_change: loss_change(
+                &metrics
+                    .iter()
+                    .map(|m| f64::from(m.train_loss))
+                    .collect::<Vec<_>>(),
+            ),
             commit: provenance.commits(),
             machine: provenance.machines(),
             finished: provenance.finished().unwrap_or_default(),
@@ -228,6 +240,29 @@ pub fn collect(plan: &Plan, out: &Path) -> Result<(Vec<ResultRow>, Vec<Cell>)> {
     }
     Ok((rows, missing))
 }
+
+/// The relative change of the training loss over the last quarter of a run's epochs, in %:
+/// `100 · (l_E − l_{E−q}) / l_{E−q}` with `q = max(1, ⌊E/4⌋)` for `E` epochs (`None` for a
+/// single epoch). A run whose loss still falls by more than [`STILL_LEARNING`] % at the end
+/// of its budget had not converged: a gap to a longer-trained number is then, at least in
+/// part, the budget.
+pub fn loss_change(losses: &[f64]) -> Option<f64> {
+    let n = losses.len();
+    if n < 2 {
+        return None;
+    }
+    let q = (n / 4).max(1);
+    let (then, last) = (losses[n - 1 - q], losses[n - 1]);
+    Some(100.0 * (last - then) / then)
+}
+
+/// The fall of the training loss over the last quarter of the epochs, in %, beyond which a
+/// run counts as still learning at its budget's end ([`loss_change`]).
+pub const STILL_LEARNING: f64 = 1.0;
+
+/// The rise of the training loss over the last quarter of the epochs, in %, beyond which a
+/// run's training counts as having become unstable ([`loss_change`]).
+pub const UNSTABLE: f64 = 10.0;
 
 /// `ceilings/<stem>.json`: the rollout of a dataset's own expert labels on its test split.
 pub fn ceiling_path(out: &Path, generation: &Generation) -> PathBuf {
@@ -348,6 +383,20 @@ fn span_numbers(mut values: Vec<usize>) -> String {
             .map(usize::to_string)
             .collect::<Vec<_>>()
             .join(", "),
+    }
+}
+
+/// The loss changes of the rows, seed by seed (`−3.1 %, −0.4 %`), `–` when none has one.
+fn loss_changes(rows: &[&ResultRow]) -> String {
+    let changes: Vec<String> = rows
+        .iter()
+        .filter_map(|r| r.loss_change)
+        .map(|c| format!("{c:+.1} %").replace('-', "−"))
+        .collect();
+    if changes.is_empty() {
+        "–".into()
+    } else {
+        changes.join(", ")
     }
 }
 
@@ -544,14 +593,15 @@ impl Report<'_> {
         let extra_head: String = extra.iter().map(|(h, _)| format!(" {h} |")).collect();
         let _ = writeln!(
             md,
-            "| method | test success % | all starts % | SPL | action agreement % |{extra_head} best epoch | wall time per run |{paper_head}"
+            "| method | test success % | all starts % | SPL | action agreement % |{extra_head} best epoch | training loss, last ¼ of the epochs | wall time per run |{paper_head}"
         );
         let _ = writeln!(
             md,
-            "|---|---|---|---|---|{}---|---|{}",
+            "|---|---|---|---|---|{}---|---|---|{}",
             "---|".repeat(extra.len()),
             if paper.is_some() { "---|" } else { "" }
         );
+        let (mut learning, mut unstable) = (Vec::new(), Vec::new());
         for m in e.methods_of(column, budget) {
             let rows = cell_rows(self.rows, &e.name, &m.name, &column.name);
             let paper_cell = paper.map_or(String::new(), |p| {
@@ -563,15 +613,28 @@ impl Report<'_> {
                 .collect();
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} |{extra_cells} {} | {} |{paper_cell}",
+                "| {} | {} | {} | {} | {} |{extra_cells} {} | {} | {} |{paper_cell}",
                 m.name,
                 summary(&rows, planned, |r| r.success, 2),
                 summary(&rows, planned, |r| r.success_all_starts, 2),
                 summary(&rows, planned, |r| r.spl, 3),
                 summary(&rows, planned, |r| r.action_agreement, 2),
                 span(rows.iter().map(|r| r.best_epoch.to_string()).collect()),
+                loss_changes(&rows),
                 seconds_span(&rows),
             );
+            if !rows.is_empty()
+                && rows
+                    .iter()
+                    .all(|r| r.loss_change.is_some_and(|c| c < -STILL_LEARNING))
+            {
+                learning.push(m.name.as_str());
+            }
+            for r in &rows {
+                if let Some(c) = r.loss_change.filter(|&c| c > UNSTABLE) {
+                    unstable.push(format!("{} seed {} ({c:+.1} %)", m.name, r.seed));
+                }
+            }
         }
         let stem = e.datasets[column.test_key()]
             .resolve(budget, e.budgets.get(budget))
@@ -579,7 +642,7 @@ impl Report<'_> {
         if let Some(c) = self.ceilings.get(&stem) {
             let _ = writeln!(
                 md,
-                "| *the expert's own labels (ceiling)* | {:.2} | {:.2} | {:.3} | {:.2} |{} – | – |{}",
+                "| *the expert's own labels (ceiling)* | {:.2} | {:.2} | {:.3} | {:.2} |{} – | – | – |{}",
                 100.0 * c.success_rate,
                 100.0 * c.success_rate_all_starts,
                 c.spl,
@@ -588,6 +651,32 @@ impl Report<'_> {
                 if paper.is_some() { " – |" } else { "" }
             );
         }
+        let _ = writeln!(
+            md,
+            "\n\"Training loss, last ¼\" is how the training loss moved over the last quarter of \
+             each run's epochs, in % (the final loss in `results.csv`): a loss still falling \
+             says the run had not converged at this budget.{}{}",
+            if learning.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " **Still learning when the budget ended** (a fall of more than \
+                     {STILL_LEARNING} % in every seed): {}. Their distance to the paper's \
+                     numbers is, at least in part, the budget.",
+                    learning.join(", ")
+                )
+            },
+            if unstable.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " **The loss rose** by more than {UNSTABLE} % over the last quarter in {}: \
+                     training became unstable there (the score is that of the run's best \
+                     checkpoint by validation, its best epoch).",
+                    unstable.join(", ")
+                )
+            }
+        );
         if visual {
             let _ = writeln!(
                 md,
@@ -979,6 +1068,20 @@ mod tests {
                 .unwrap_err()
                 .contains("wrong order")
         );
+    }
+
+    #[test]
+    fn the_loss_change_compares_the_last_epoch_with_a_quarter_of_the_epochs_before() {
+        assert_eq!(loss_change(&[]), None);
+        assert_eq!(loss_change(&[1.0]), None);
+        // Two epochs: the last against the first.
+        assert!((loss_change(&[2.0, 1.5]).unwrap() + 25.0).abs() < 1e-12);
+        // Ten epochs: q = 2, epoch 10 against epoch 8; earlier epochs do not count.
+        let mut ten = vec![9.0; 7];
+        ten.extend([1.0, 0.5, 0.9]);
+        assert!((loss_change(&ten).unwrap() + 10.0).abs() < 1e-12);
+        // A loss that rose reads positive.
+        assert!(loss_change(&[1.0, 1.0, 1.0, 1.0, 1.1]).unwrap() > 9.9);
     }
 
     #[test]
