@@ -105,7 +105,7 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         names => assert!(
             md.contains(&format!(
                 "**Still learning when the budget ended** (a fall of more than 1 % in every seed): {}.",
-                names.join(", ")
+                names.join("; ")
             )),
             "{names:?} in:\n{md}"
         ),

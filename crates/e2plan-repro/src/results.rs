@@ -601,6 +601,7 @@ impl Report<'_> {
             "---|".repeat(extra.len()),
             if paper.is_some() { "---|" } else { "" }
         );
+        // Methods and seeds named under the table, separated by "; " (a name may hold ", ").
         let (mut learning, mut unstable) = (Vec::new(), Vec::new());
         for m in e.methods_of(column, budget) {
             let rows = cell_rows(self.rows, &e.name, &m.name, &column.name);
@@ -663,7 +664,7 @@ impl Report<'_> {
                     " **Still learning when the budget ended** (a fall of more than \
                      {STILL_LEARNING} % in every seed): {}. Their distance to the paper's \
                      numbers is, at least in part, the budget.",
-                    learning.join(", ")
+                    learning.join("; ")
                 )
             },
             if unstable.is_empty() {
@@ -673,7 +674,7 @@ impl Report<'_> {
                     " **The loss rose** by more than {UNSTABLE} % over the last quarter in {}: \
                      training became unstable there (the score is that of the run's best \
                      checkpoint by validation, its best epoch).",
-                    unstable.join(", ")
+                    unstable.join("; ")
                 )
             }
         );
