@@ -149,6 +149,29 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
     );
     assert_eq!(read(&d.join("a/results.csv")), csv);
 
+    // --dry-run says what is done and what a fresh directory would need, and writes nothing.
+    let dry = |out: &str| {
+        let mut args = SMOKE.to_vec();
+        args.extend(["--out", out, "--dry-run"]);
+        ok(&args, d)
+    };
+    let said = dry("a");
+    assert!(
+        said.contains("2 run(s): 2 done, 0 begun, 0 to start; 0 file(s) to make")
+            && said.contains("done         runs/graph-world-128-k10-s15-symmetric-seed0-64-16-16/mp-vin-r2-cpu-e2-s0"),
+        "{said}"
+    );
+    let said = dry("fresh");
+    assert!(
+        said.contains("to make      data/graph-world-128-k10-s15-symmetric-seed0-64-16-16.npz")
+            && said.contains(
+                "to start     runs/graph-world-128-k10-s15-symmetric-seed0-64-16-16/vin-cpu-e2-s0"
+            )
+            && said.contains("2 run(s): 0 done, 0 begun, 2 to start; 1 file(s) to make"),
+        "{said}"
+    );
+    assert!(!d.join("fresh").exists());
+
     // Both runs killed during their second epoch (their 10th file replacement) ...
     let mut args = SMOKE.to_vec();
     args.extend(["--out", "b"]);
@@ -160,6 +183,13 @@ fn the_smoke_table_is_written_redone_never_and_resumed_to_the_same_numbers() {
         "{err}"
     );
     assert!(String::from_utf8_lossy(&killed.stdout).contains("FAILED"));
+    let said = dry("b");
+    assert!(
+        said.contains(
+            "epoch 1/2    runs/graph-world-128-k10-s15-symmetric-seed0-64-16-16/mp-vin-r2-cpu-e2-s0"
+        ) && said.contains("2 run(s): 0 done, 2 begun, 0 to start"),
+        "{said}"
+    );
     // ... resume from their first epoch to the numbers of the uninterrupted runs.
     let resumed = repro("b", d);
     assert!(resumed.contains("2 of 2 cells scored"), "{resumed}");

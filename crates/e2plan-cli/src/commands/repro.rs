@@ -71,6 +71,10 @@ pub struct ReproArgs {
     /// List the built-in experiments and exit.
     #[arg(long)]
     pub list: bool,
+    /// Say what the command would do — the dataset and views files to make, and every run
+    /// done, begun (at which epoch) or to start — and exit, writing nothing.
+    #[arg(long, conflicts_with = "report_only")]
+    pub dry_run: bool,
     /// The Python that renders the Miniworld layouts' views (`pip install miniworld==2.1.0`;
     /// default: $E2PLAN_PYTHON, else python3).
     #[arg(long)]
@@ -223,6 +227,9 @@ pub fn run(args: &ReproArgs) -> CliResult {
     let paper = PaperNumbers::built_in()?;
     let plan = Plan::new(&experiments, args.budget, args.seeds);
     let out = &args.out;
+    if args.dry_run {
+        return dry_run(out, &plan);
+    }
     std::fs::create_dir_all(out).map_err(|e| {
         CliError(format!(
             "{}: cannot create the directory: {e}",
@@ -251,6 +258,43 @@ pub fn run(args: &ReproArgs) -> CliResult {
             failed.join(", ")
         )))
     }
+}
+
+/// `--dry-run`: each file to make and each run's state, one line each, then the counts.
+fn dry_run(out: &Path, plan: &Plan) -> CliResult {
+    let mut to_make = 0;
+    for d in &plan.datasets {
+        for file in std::iter::once(&d.file).chain(&d.views) {
+            if !out.join(file).exists() {
+                to_make += 1;
+                say!("{:<12} {}", "to make", file.display());
+            }
+        }
+    }
+    let (mut done, mut begun, mut fresh) = (0, 0, 0);
+    for job in &plan.runs {
+        let summary = RunSummary::read(&out.join(&job.dir), job)?;
+        let state = if summary.done(job) {
+            done += 1;
+            "done".to_owned()
+        } else if summary.trained {
+            begun += 1;
+            "to score".to_owned()
+        } else if summary.epochs_done > 0 {
+            begun += 1;
+            format!("epoch {}/{}", summary.epochs_done, job.epochs)
+        } else {
+            fresh += 1;
+            "to start".to_owned()
+        };
+        say!("{state:<12} {}", job.dir.display());
+    }
+    say!(
+        "{} run(s): {done} done, {begun} begun, {fresh} to start; {to_make} file(s) to make; \
+         nothing written (--dry-run)",
+        plan.runs.len()
+    );
+    Ok(())
 }
 
 /// The method names of `--methods`: each value split at every comma not followed by a space,
