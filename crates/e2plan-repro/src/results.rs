@@ -200,6 +200,7 @@ pub fn collect(plan: &Plan, out: &Path) -> Result<(Vec<ResultRow>, Vec<Cell>)> {
         let report = &file.report;
         let map = |f: fn(&MapReport) -> f64| file.map.as_ref().map(|m| 100.0 * f(m));
         let metrics = run.metrics();
+        let losses: Vec<f64> = metrics.iter().map(|m| f64::from(m.train_loss)).collect();
         let state = run
             .state()
             .map_err(|e| Error::file(&dir, e.to_string()))?
@@ -225,13 +226,8 @@ pub fn collect(plan: &Plan, out: &Path) -> Result<(Vec<ResultRow>, Vec<Cell>)> {
             map_accuracy_rendered: map(|m| m.rendered_accuracy),
             map_f1: map(|m| m.f1),
             best_epoch: state.best_epoch,
-            final_loss: metrics.last().map_or(f64::NAN, |m| f64::from(m.train_loss)),
-            loss_change: loss_change(
-                &metrics
-                    .iter()
-                    .map(|m| f64::from(m.train_loss))
-                    .collect::<Vec<_>>(),
-            ),
+            final_loss: losses.last().copied().unwrap_or(f64::NAN),
+            loss_change: loss_change(&losses),
             commit: provenance.commits(),
             machine: provenance.machines(),
             finished: provenance.finished().unwrap_or_default(),
@@ -384,6 +380,32 @@ fn span_numbers(mut values: Vec<usize>) -> String {
             .collect::<Vec<_>>()
             .join(", "),
     }
+}
+
+/// The sentence under a detail table: what its loss column means, the methods still
+/// learning when the budget ended, and the seeds whose loss rose (unstable training).
+fn loss_note(learning: &[&str], unstable: &[String]) -> String {
+    let mut note = "\"Training loss, last ¼\" is how the training loss moved over the last \
+                    quarter of each run's epochs, in % (the final loss in `results.csv`): a \
+                    loss still falling says the run had not converged at this budget."
+        .to_owned();
+    if !learning.is_empty() {
+        note += &format!(
+            " **Still learning when the budget ended** (a fall of more than {STILL_LEARNING} % \
+             in every seed): {}. Their distance to the paper's numbers is, at least in part, \
+             the budget.",
+            learning.join("; ")
+        );
+    }
+    if !unstable.is_empty() {
+        note += &format!(
+            " **The loss rose** by more than {UNSTABLE} % over the last quarter in {}: training \
+             became unstable there (the score is that of the run's best checkpoint by \
+             validation, its best epoch).",
+            unstable.join("; ")
+        );
+    }
+    note
 }
 
 /// The loss changes of the rows, seed by seed (`−3.1 %, −0.4 %`), `–` when none has one.
@@ -652,32 +674,7 @@ impl Report<'_> {
                 if paper.is_some() { " – |" } else { "" }
             );
         }
-        let _ = writeln!(
-            md,
-            "\n\"Training loss, last ¼\" is how the training loss moved over the last quarter of \
-             each run's epochs, in % (the final loss in `results.csv`): a loss still falling \
-             says the run had not converged at this budget.{}{}",
-            if learning.is_empty() {
-                String::new()
-            } else {
-                format!(
-                    " **Still learning when the budget ended** (a fall of more than \
-                     {STILL_LEARNING} % in every seed): {}. Their distance to the paper's \
-                     numbers is, at least in part, the budget.",
-                    learning.join("; ")
-                )
-            },
-            if unstable.is_empty() {
-                String::new()
-            } else {
-                format!(
-                    " **The loss rose** by more than {UNSTABLE} % over the last quarter in {}: \
-                     training became unstable there (the score is that of the run's best \
-                     checkpoint by validation, its best epoch).",
-                    unstable.join("; ")
-                )
-            }
-        );
+        let _ = writeln!(md, "\n{}", loss_note(&learning, &unstable));
         if visual {
             let _ = writeln!(
                 md,
