@@ -272,6 +272,14 @@ fn planners_train_and_are_scored_from_views_with_their_map() {
     train("lg.npz", "gv.npz", "mp-vin", &[], "plain");
     train("lg.npz", "gv.npz", "sym-mp-vin", &["--group", "d4"], "lift");
     train("lm.npz", "mv.npz", "vin", &[], "vin");
+    // VIN on a graph layout: the graph discretised onto its maze's 11×11 cells, each cell
+    // the mean of its rendered nodes' features; the map is scored on the cells.
+    train("lg.npz", "gv.npz", "vin", &[], "graph-vin");
+    let test: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(f.file("graph-vin/test.json")).unwrap())
+            .unwrap();
+    assert_eq!(test["map"]["nodes"], 2 * 11 * 11, "{test}");
+    assert!(test["test"]["success_rate"].as_f64().is_some(), "{test}");
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(f.file("lift/config.json")).unwrap())
             .unwrap();
@@ -325,19 +333,12 @@ fn planners_train_and_are_scored_from_views_with_their_map() {
     );
     fails(
         &[
-            "train", "--data", "lg.npz", "--views", "gv.npz", "--model", "vin", "--out", "r3",
-        ],
-        f.path(),
-        &["no camera views"],
-    );
-    fails(
-        &[
             "train", "--data", "lm.npz", "--views", "gv.npz", "--out", "r4",
         ],
         f.path(),
         &["gv.npz", "layout_id"],
     );
-    for r in ["r1", "r2", "r3", "r4"] {
+    for r in ["r1", "r2", "r4"] {
         assert!(!f.file(r).exists(), "{r} was created");
     }
     fails(

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
-use e2plan_worlds::{Sample, ViewData, ViewKind};
+use e2plan_worlds::{NodeViews, Sample, ViewData, ViewKind};
 use serde::{Deserialize, Serialize};
 
 /// Graphs stacked into one disconnected graph.
@@ -63,19 +63,50 @@ pub struct GraphBatch {
 /// - input: images `[rendered · K + 1, 3, H, W]` in `[0, 1]`, or features
 ///   `[rendered · K + 1, F]`: the `K` views of each rendered node of the batch, node by node,
 ///   then one black image (zero features)
-/// - rows: `[num_nodes · K]` the image each camera of each node sees: its own, or the black
-///   image for a node that was not rendered (a wall: one image of "nothing", so that the
-///   encoder runs once per real view)
+/// - rows: `[members · K]` the image each camera of each member sees. A node's one member is
+///   itself: its own views, or the black image for a node that was not rendered (a wall: one
+///   image of "nothing", so that the encoder runs once per real view). A cell of a
+///   discretised graph has as members the rendered nodes in it, or the black image alone.
+/// - pool: for cells, which cell each member belongs to and `1 / members` per cell (the
+///   mapper averages a cell's members); `None` when every node is its one member
 pub struct BatchViews {
     /// The images or features.
     pub input: ViewInput,
-    /// Per node and camera, its view's row in `input`.
+    /// Per member and camera, its view's row in `input`.
     pub rows: Tensor<1, Int>,
     /// Cameras per node (counter-clockwise).
     pub cameras: usize,
     /// The target one-hot of every node `[num_nodes, T]`, when the samples name a target
     /// category (semantic level b).
     pub targets: Option<Tensor<2>>,
+    /// How the members make up the cells of discretised graphs.
+    pub pool: Option<Pool>,
+}
+
+/// The members of the cells of discretised graphs ([`BatchViews`]).
+///
+/// # Shapes
+/// - cell: `[members]` the node (cell) of the batch each member belongs to
+/// - scale: `[num_nodes, 1]` `1 / (members of the cell)`
+pub struct Pool {
+    /// The cell of each member.
+    pub cell: Tensor<1, Int>,
+    /// One over the members of each cell.
+    pub scale: Tensor<2>,
+}
+
+impl Pool {
+    /// The mean over each cell's members of `per_member` `[members, C]`: `[cells, C]`.
+    pub fn mean(&self, per_member: Tensor<2>) -> Tensor<2> {
+        let [cells, _] = self.scale.dims();
+        let [_, c] = per_member.dims();
+        Tensor::<2>::zeros([cells, c], &per_member.device()).select_assign(
+            0,
+            self.cell.clone(),
+            per_member,
+            IndexingUpdateOp::Add,
+        ) * self.scale.clone()
+    }
 }
 
 /// The views of a batch as the planner reads them.
@@ -87,25 +118,37 @@ pub enum ViewInput {
 }
 
 impl BatchViews {
-    /// The views of `samples`, when all of them carry views of one kind and shape.
+    /// The views of `samples`, when all of them carry views of one kind and shape: of their
+    /// own nodes, or all of them of the cells of discretised graphs.
     fn new(samples: &[&Sample], device: &Device) -> Option<Self> {
-        let first = samples.first()?.views()?;
+        let first = samples.first()?;
+        let pooled = first.cell_views().is_some();
+        fn of_sample(s: &Sample, pooled: bool) -> Option<&NodeViews> {
+            match (s.views(), s.cell_views()) {
+                (Some(v), None) if !pooled => Some(v),
+                (None, Some(c)) if pooled => Some(c.views()),
+                _ => None,
+            }
+        }
+        let first = of_sample(first, pooled)?;
         let (cameras, kind) = (first.cameras(), first.kind());
+        let k = cameras as i64;
         let mut bytes = Vec::new();
         let mut values = Vec::new();
-        let mut rows = Vec::new();
+        let (mut rows, mut cell, mut scale) = (Vec::new(), Vec::new(), Vec::new());
         let mut rendered = 0i64;
         let of = first.target().map_or(0, |t| t.of);
         let mut one_hot = Vec::new();
+        let mut nodes = 0i64;
         for s in samples {
-            let v = s.views()?;
+            let v = of_sample(s, pooled)?;
             if v.cameras() != cameras || v.kind() != kind || v.target().map_or(0, |t| t.of) != of {
                 return None;
             }
             if let Some(t) = v.target() {
                 let mut row = vec![0.0f32; of];
                 row[t.index] = 1.0;
-                for _ in v.rows() {
+                for _ in 0..s.graph().num_nodes() {
                     one_hot.extend_from_slice(&row);
                 }
             }
@@ -113,18 +156,37 @@ impl BatchViews {
                 ViewData::Bytes(b) => bytes.extend_from_slice(b),
                 ViewData::Values(f) => values.extend_from_slice(f),
             }
-            for r in v.rows() {
+            let mut member = |node: i64, r: Option<u32>| {
                 match r {
-                    Some(r) => rows.extend(
-                        (0..cameras as i64)
-                            .map(|k| (rendered + i64::from(*r)) * cameras as i64 + k),
-                    ),
+                    Some(r) => rows.extend((0..k).map(|c| (rendered + i64::from(r)) * k + c)),
                     None => rows.extend(std::iter::repeat_n(-1, cameras)),
+                }
+                cell.push(node);
+            };
+            match s.cell_views() {
+                None => {
+                    for &r in v.rows() {
+                        member(nodes, r);
+                        nodes += 1;
+                    }
+                }
+                Some(c) => {
+                    for i in 0..c.cells() {
+                        let m = c.members(i);
+                        if m.is_empty() {
+                            member(nodes, None);
+                        }
+                        for &r in m {
+                            member(nodes, Some(r));
+                        }
+                        scale.push(1.0 / m.len().max(1) as f32);
+                        nodes += 1;
+                    }
                 }
             }
             rendered += v.rendered() as i64;
         }
-        let black = rendered * cameras as i64;
+        let black = rendered * k;
         for r in &mut rows {
             if *r < 0 {
                 *r = black;
@@ -149,15 +211,21 @@ impl BatchViews {
                 ))
             }
         };
-        let n = rows.len();
-        let nodes = n / cameras;
+        let nodes = nodes as usize;
         let targets =
             (of > 0).then(|| Tensor::from_data(TensorData::new(one_hot, [nodes, of]), device));
+        let members = cell.len();
+        let pool = pooled.then(|| Pool {
+            cell: Tensor::from_data(TensorData::new(cell, [members]), device),
+            scale: Tensor::from_data(TensorData::new(scale, [nodes, 1]), device),
+        });
+        let n = rows.len();
         Some(Self {
             input,
             rows: Tensor::from_data(TensorData::new(rows, [n]), device),
             cameras,
             targets,
+            pool,
         })
     }
 }

@@ -206,7 +206,9 @@ pub fn score_actions(
 /// where its logit is positive), counted over every node of the graphs. Nodes that were not
 /// rendered (walls) are seen by the mapper as one black image, which reveals that they are
 /// walls: `rendered_accuracy` counts the rendered (free) nodes alone, where the mapper has to
-/// recognise free space from the images.
+/// recognise free space from the images. For VIN and SymVIN on a graph the nodes counted are
+/// the cells of its discretisation (a cell is occupied when an obstacle node falls in it), and
+/// "rendered" are the cells holding a rendered node.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MapReport {
     /// Nodes counted.
@@ -263,7 +265,7 @@ pub fn map_scores(
                     (false, true) => fn_ += 1,
                     (false, false) => tn += 1,
                 }
-                if s.views().and_then(|v| v.rows()[i]).is_some() {
+                if s.is_seen(i) {
                     rendered += 1;
                     rendered_right += usize::from(said == is);
                 }

@@ -60,7 +60,7 @@ mod planners;
 mod train;
 
 pub use backend::Backend;
-pub use batch::{Aggregation, BatchViews, EdgeIndex, GraphBatch, ViewInput};
+pub use batch::{Aggregation, BatchViews, EdgeIndex, GraphBatch, Pool, ViewInput};
 pub use check::{
     Check, CheckOptions, EquivarianceReport, Mode, Transform, calibrate_batch_norm,
     check_equivariance,

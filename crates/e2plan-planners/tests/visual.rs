@@ -11,12 +11,14 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use e2plan_planners::{
     GraphBatch, MapperKind, Model, ModelChoice, OptimizerSettings, Planner, PlannerConfig,
-    PolicyHead, Preset, Trainer, VisualConfig, imitation_loss, map_loss, map_scores, predict,
-    score,
+    PolicyHead, Preset, Trainer, ViewInput, VisualConfig, VisualTask, imitation_loss, map_loss,
+    map_scores, predict, score,
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::metric::{Budget, evaluate};
-use e2plan_worlds::{GridWorldConfig, NodeViews, Sample, SplitSizes, generate};
+use e2plan_worlds::{
+    GridWorldConfig, MiniworldGraphConfig, NodeViews, Sample, SplitSizes, generate,
+};
 
 const SIDE: usize = 9;
 
@@ -140,13 +142,150 @@ fn combinations_that_cannot_be_built_are_refused() {
         let err = with(planner, mapper).check().unwrap_err().to_string();
         assert!(err.contains(says), "{err}");
     }
+    // On graphs VIN reads the discretisation's cells; the semantic task is the graph
+    // planners' (the grid mapper predicts occupancy, not the goal).
     let mut graph_vin = ModelChoice::new(Model::Vin, PolicyHead::Discrete);
     graph_vin.grid = Some((SIDE, true));
-    let err = VisualConfig::new(Preset::Cpu.planner(&graph_vin).unwrap())
-        .check()
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("no camera views"), "{err}");
+    let mut config = VisualConfig::new(Preset::Cpu.planner(&graph_vin).unwrap());
+    config.check().expect("VIN on a discretised graph's views");
+    config.task = VisualTask::Goal {
+        success_radius: 1.0,
+    };
+    let err = config.check().unwrap_err().to_string();
+    assert!(err.contains("semantic"), "{err}");
+}
+
+/// Miniworld graphs of 60 nodes on 9×9 mazes, without views.
+fn bare_graphs(count: usize) -> Vec<Sample> {
+    let config = MiniworldGraphConfig {
+        maze_size: SIDE,
+        nodes: 60,
+        ..MiniworldGraphConfig::default()
+    };
+    let sizes = SplitSizes {
+        train: count,
+        val: 0,
+        test: 0,
+    };
+    generate::miniworld_graph(&config, sizes, 5, &|_| {})
+        .expect("graphs")
+        .train
+}
+
+/// [`bare_graphs`] whose free nodes carry four views of precomputed features (8 values
+/// each, distinct per node and camera).
+fn graphs(count: usize) -> Vec<Sample> {
+    bare_graphs(count)
+        .into_iter()
+        .map(|s| {
+            let g = s.graph();
+            let mut rows = Vec::new();
+            let mut values = Vec::new();
+            for i in 0..g.num_nodes() {
+                if g.is_obstacle(i) {
+                    rows.push(None);
+                    continue;
+                }
+                rows.push(Some(values.len() as u32 / 32));
+                values.extend((0..32).map(|v| (i * 32 + v) as f32 / 100.0));
+            }
+            let views = NodeViews::features(4, 8, rows, values).expect("views");
+            s.with_views(Arc::new(views))
+                .expect("views of the free nodes")
+        })
+        .collect()
+}
+
+/// VIN on a graph's views: the discretised cells see the mean of their rendered nodes'
+/// features (a cell without one sees the black image's zeros).
+#[test]
+fn the_cells_of_a_discretised_graph_average_their_nodes_views() {
+    let samples = graphs(2);
+    let mut choice = ModelChoice::new(Model::Vin, PolicyHead::Discrete);
+    choice.grid = Some((SIDE, true));
+    let mut visual = VisualConfig::new(Preset::Cpu.planner(&choice).unwrap());
+    visual.features = Some(8);
+    let config = PlannerConfig::Visual(visual);
+    let cells = config.prepare(&samples, 0).expect("graphs with views");
+    let device = Device::flex();
+    let refs: Vec<&Sample> = cells.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    assert_eq!(batch.num_nodes(), 2 * SIDE * SIDE);
+    let views = batch.views.as_ref().expect("the cells' views");
+    let pool = views.pool.as_ref().expect("cells pool their members");
+    let ViewInput::Features(input) = &views.input else {
+        panic!("features")
+    };
+    let members = views.rows.dims()[0] / 4;
+    let per_member = input
+        .clone()
+        .select(0, views.rows.clone())
+        .reshape([members, 32]);
+    let got: Vec<f32> = pool.mean(per_member).into_data().try_to_vec().unwrap();
+    let mut seen = 0;
+    for (g, (graph, cell)) in samples.iter().zip(cells.iter()).enumerate() {
+        let mut sum = vec![vec![0f32; 32]; SIDE * SIDE];
+        let mut count = vec![0usize; SIDE * SIDE];
+        for (i, &p) in graph.graph().positions().iter().enumerate() {
+            if graph.graph().is_obstacle(i) {
+                continue;
+            }
+            let (r, c) = e2plan_worlds::discretise::cell_of(p, SIDE);
+            count[r * SIDE + c] += 1;
+            for (v, s) in sum[r * SIDE + c].iter_mut().enumerate() {
+                *s += (i * 32 + v) as f32 / 100.0;
+            }
+        }
+        for c in 0..SIDE * SIDE {
+            assert_eq!(cell.is_seen(c), count[c] > 0);
+            seen += usize::from(count[c] > 0);
+            for (v, total) in sum[c].iter().enumerate() {
+                let want = total / count[c].max(1) as f32;
+                let at = (g * SIDE * SIDE + c) * 32 + v;
+                assert!(
+                    (got[at] - want).abs() < 1e-5,
+                    "cell {c} of graph {g}: {} ≠ {want}",
+                    got[at]
+                );
+            }
+        }
+    }
+    assert!(
+        seen > SIDE * SIDE / 2 && seen < 2 * SIDE * SIDE,
+        "{seen} cells seen"
+    );
+}
+
+/// VIN and SymVIN train on a graph's views through the discretisation, the map is scored on
+/// the cells, and the rollouts run on the graph's own walls.
+#[test]
+fn grid_planners_train_on_the_views_of_discretised_graphs() {
+    let _guard = common::serial();
+    let samples = graphs(2);
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    for model in [Model::Vin, Model::SymVin] {
+        let mut choice = ModelChoice::new(model, PolicyHead::Discrete);
+        choice.grid = Some((SIDE, true));
+        if model == Model::SymVin {
+            choice.group = Some(Group::dihedral(4).unwrap());
+        }
+        let mut planner = Preset::Cpu.planner(&choice).unwrap();
+        planner.set_k(3);
+        let mut visual = VisualConfig::new(planner);
+        visual.features = Some(8);
+        let config = PlannerConfig::Visual(visual);
+        let cells = config.prepare(&samples, 0).unwrap();
+        let mut trainer = Trainer::new(config.init(&device).unwrap(), settings(), config.head());
+        let loss = trainer.epoch(&cells, 0, 1, &device);
+        assert!(loss.is_finite(), "{model}: {loss}");
+        let maps = map_scores(&config, &trainer.model, &samples, &Device::flex())
+            .unwrap()
+            .expect("a map");
+        assert_eq!(maps.nodes, 2 * SIDE * SIDE);
+        let report = score(&config, &trainer.model, &samples, 0, &Device::flex()).unwrap();
+        assert_eq!(report.graphs, 2);
+    }
 }
 
 /// Whether any parameter under the encoder's first convolution has a nonzero gradient.
@@ -205,6 +344,23 @@ fn gradients_reach_the_encoder_through_both_losses() {
     assert!(
         encoder_learns(&planner, &grads),
         "the map loss does not reach the encoder"
+    );
+    // VIN on a graph's images: through the mean over each cell's nodes too.
+    let mut choice = ModelChoice::new(Model::Vin, PolicyHead::Discrete);
+    choice.grid = Some((SIDE, true));
+    let config = PlannerConfig::Visual(VisualConfig::new(Preset::Cpu.planner(&choice).unwrap()));
+    let planner = config.init(&device).unwrap();
+    let graphs = with_synthetic_views(bare_graphs(2));
+    let cells = config.prepare(&graphs, 0).unwrap();
+    let refs: Vec<&Sample> = cells.iter().collect();
+    let batch = GraphBatch::new(&refs, &device);
+    let (out, logits) = planner.forward_mapped(&batch);
+    let loss = imitation_loss(&out, &batch, PolicyHead::Discrete)
+        + map_loss(logits.expect("logits"), &batch);
+    let grads = GradientsParams::from_grads(loss.backward(), &planner);
+    assert!(
+        encoder_learns(&planner, &grads),
+        "VIN's losses on a graph do not reach the encoder"
     );
 }
 

@@ -43,4 +43,4 @@ pub use layout::{Layout, LayoutKind, MiniworldGraphConfig};
 pub use metric::{ActionField, EvalReport};
 pub use sample::Sample;
 pub use semantic::{MiniworldSemanticConfig, SceneInfo, SemanticLevel};
-pub use views::{NodeViews, Target, ViewData, ViewKind, Views};
+pub use views::{CellViews, NodeViews, Target, ViewData, ViewKind, Views};

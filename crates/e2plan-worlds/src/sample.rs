@@ -4,7 +4,7 @@ use crate::error::{Error, Result};
 use crate::expert::ExpertSolution;
 use crate::graph::Graph;
 use crate::grid::GridAction;
-use crate::views::NodeViews;
+use crate::views::{CellViews, NodeViews};
 use std::sync::Arc;
 
 /// A graph with the expert's answer. Node `i` is *reachable* when it is the goal or has an
@@ -18,6 +18,9 @@ pub struct Sample {
     /// The camera views of the nodes, once a views file is attached
     /// ([`crate::views::Views::attach`]); shared, so cloning a sample does not copy images.
     views: Option<Arc<NodeViews>>,
+    /// For a graph discretised onto a grid (this sample's nodes are its cells), the views
+    /// each cell sees ([`crate::discretise::discretise`]).
+    cell_views: Option<Arc<CellViews>>,
 }
 
 impl Sample {
@@ -38,6 +41,7 @@ impl Sample {
             values,
             next: solution.next.clone(),
             views: None,
+            cell_views: None,
         }
     }
 
@@ -85,6 +89,7 @@ impl Sample {
             values,
             next,
             views: None,
+            cell_views: None,
         })
     }
 
@@ -134,6 +139,48 @@ impl Sample {
     /// The camera views of the nodes, if attached.
     pub fn views(&self) -> Option<&NodeViews> {
         self.views.as_deref()
+    }
+
+    /// The camera views of the nodes as shared, to hand on without copying the images.
+    pub(crate) fn shared_views(&self) -> Option<&Arc<NodeViews>> {
+        self.views.as_ref()
+    }
+
+    /// The sample with the views its nodes see as cells of a discretised graph.
+    ///
+    /// # Errors
+    /// [`Error::Mismatch`] unless there is one cell per node, or when the sample carries
+    /// views of its own nodes.
+    pub fn with_cell_views(mut self, cells: Arc<CellViews>) -> Result<Self> {
+        if cells.cells() != self.graph.num_nodes() || self.views.is_some() {
+            return Err(Error::Mismatch(format!(
+                "expected the views of {} cells of a sample without views of its own, found {} cells{}",
+                self.graph.num_nodes(),
+                cells.cells(),
+                if self.views.is_some() {
+                    " beside its own views"
+                } else {
+                    ""
+                }
+            )));
+        }
+        self.cell_views = Some(cells);
+        Ok(self)
+    }
+
+    /// The views the nodes see as cells of a discretised graph, if attached.
+    pub fn cell_views(&self) -> Option<&CellViews> {
+        self.cell_views.as_deref()
+    }
+
+    /// Whether node `i` was seen by a camera: it has views of its own, or as a cell of a
+    /// discretised graph it holds a rendered node.
+    pub fn is_seen(&self, i: usize) -> bool {
+        self.views.as_ref().is_some_and(|v| v.rows()[i].is_some())
+            || self
+                .cell_views
+                .as_ref()
+                .is_some_and(|c| !c.members(i).is_empty())
     }
 
     /// The sample for a rollout that ignores walls (`e2plan eval --rollout-walls ignore`,

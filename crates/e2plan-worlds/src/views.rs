@@ -593,6 +593,57 @@ impl NodeViews {
     }
 }
 
+/// The views the grid cells of a discretised graph see (VIN and SymVIN on Miniworld-Graph,
+/// `docs/visual.md`): the graph's own [`NodeViews`], and per cell the rows (in their block)
+/// of the rendered nodes that fall in it. The grid mapper averages the features of a cell's
+/// nodes; a cell without a rendered node — a wall cell, or a cell no node fell in — sees the
+/// black image, like an unrendered node.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CellViews {
+    views: Arc<NodeViews>,
+    members: Vec<Vec<u32>>,
+}
+
+impl CellViews {
+    /// Per cell, the block rows of `views` it sees.
+    ///
+    /// # Errors
+    /// [`Error::Parameter`] when a row is not one of the rendered nodes, or a row is seen
+    /// by two cells (a node lies in one cell).
+    pub fn new(views: Arc<NodeViews>, members: Vec<Vec<u32>>) -> Result<Self> {
+        let rendered = views.rendered();
+        let mut seen = vec![false; rendered];
+        for (c, rows) in members.iter().enumerate() {
+            for &r in rows {
+                let r = r as usize;
+                if r >= rendered || std::mem::replace(&mut seen[r], true) {
+                    return Err(Error::parameter(
+                        "members",
+                        format!("rows below {rendered}, each in one cell"),
+                        format!("row {r} in cell {c}"),
+                    ));
+                }
+            }
+        }
+        Ok(Self { views, members })
+    }
+
+    /// The graph's views.
+    pub fn views(&self) -> &NodeViews {
+        &self.views
+    }
+
+    /// Cells.
+    pub fn cells(&self) -> usize {
+        self.members.len()
+    }
+
+    /// The block rows of the rendered nodes in cell `c` (empty: it sees the black image).
+    pub fn members(&self, c: usize) -> &[u32] {
+        &self.members[c]
+    }
+}
+
 /// The array of graph `g`'s images.
 pub fn views_name(split: SplitName, g: usize) -> String {
     format!("{}/views/{g:06}", split.name())

@@ -568,12 +568,9 @@ fn visual_steps(args: &BenchArgs, threads: usize) -> CliResult {
             .map(|s| s.views().map_or(0, |v| v.rendered() * v.cameras()))
             .sum();
         for &model in &args.models {
-            if model.on_grid() && !grid {
-                continue; // VIN's cells of a graph have no views
-            }
             let choice = ModelChoice::miniworld(model, grid, 15, args.group)?;
-            let head = choice.head;
             let cfg = PlannerConfig::Visual(VisualConfig::new(args.preset.planner(&choice)?));
+            let head = cfg.head();
             let inputs = cfg.prepare(&samples, 0)?;
             let refs: Vec<&Sample> = inputs.iter().collect();
             let nodes: u64 = samples.iter().map(|s| s.graph().num_nodes() as u64).sum();

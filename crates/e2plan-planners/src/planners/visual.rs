@@ -34,7 +34,8 @@ pub enum MapperKind {
     /// (Sym-MP-VIN: the whole planner stays `G`-equivariant).
     Lift,
     /// Per grid cell, the features as channels → two convolutions (VIN and SymVIN on
-    /// Miniworld grids).
+    /// Miniworld grids, and on Miniworld graphs discretised onto their maze's cells, each cell
+    /// the mean of its rendered nodes' features).
     Grid,
 }
 
@@ -136,9 +137,8 @@ impl VisualConfig {
     }
 
     /// Refuses combinations that cannot be built: a planner that is itself visual, the grid
-    /// mapper off the grid planners (or on VIN's discretised graphs, whose cells have no
-    /// views), the plain or lift mapper for a grid planner, and the lift without a group
-    /// that holds the cameras' rotations.
+    /// mapper off the grid planners or on the semantic task, the plain or lift mapper for a
+    /// grid planner, and the lift without a group that holds the cameras' rotations.
     ///
     /// # Errors
     /// [`Error::Setting`] naming `mapper` (or `model`) with what was expected.
@@ -166,14 +166,14 @@ impl VisualConfig {
         }
         let name = planner.name();
         match (self.mapper, planner.grid()) {
-            (MapperKind::Grid, Some((_, false))) => Ok(()),
-            (MapperKind::Grid, Some((m, true))) => Err(Error::setting(
-                "mapper",
-                format!(
-                    "Miniworld grid layouts for {name} with views (its {m}×{m} cells of a discretised graph have no camera views)"
-                ),
-                "graph data",
-            )),
+            (MapperKind::Grid, Some(_)) if matches!(self.task, VisualTask::Goal { .. }) => {
+                Err(Error::setting(
+                    "model",
+                    "a graph planner for the semantic task (the grid mapper predicts occupancy)",
+                    name,
+                ))
+            }
+            (MapperKind::Grid, Some(_)) => Ok(()),
             (MapperKind::Grid, None) => Err(Error::setting(
                 "mapper",
                 "plain or lift for a graph planner (grid is VIN's and SymVIN's)",
@@ -317,9 +317,16 @@ impl VisualPlanner {
             ),
         };
         let width = per_view.dims()[1];
-        let features = per_view
+        let members = views.rows.dims()[0] / k;
+        let per_member = per_view
             .select(0, views.rows.clone())
-            .reshape([n, k, width]);
+            .reshape([members, k * width]);
+        // The cells of a discretised graph see the mean of their rendered nodes' features.
+        let features = match &views.pool {
+            Some(pool) => pool.mean(per_member),
+            None => per_member,
+        }
+        .reshape([n, k, width]);
         let targets = views.targets.clone();
         match &self.occupancy {
             OccupancyMapper::Plain(m) => m.forward(features, targets),

@@ -260,8 +260,9 @@ impl ModelChoice {
     }
 
     /// `model` on a Miniworld layout's `maze`×`maze` cells (`grid`: a grid layout, else a
-    /// graph one) as `e2plan bench --visual` measures it: the discrete head on grids, the
-    /// continuous one on graphs, and `group`, or D8 for Sym-MP-VIN and D4 for SymVIN.
+    /// graph one, which VIN and SymVIN see discretised onto the cells) as `e2plan bench
+    /// --visual` measures it: the discrete head on grids, the continuous one on graphs (VIN
+    /// and SymVIN: always discrete), and `group`, or D8 for Sym-MP-VIN and D4 for SymVIN.
     ///
     /// # Errors
     /// Never for these groups (their orders are valid).
@@ -283,7 +284,7 @@ impl ModelChoice {
             _ => None,
         };
         Ok(Self {
-            grid: model.on_grid().then_some((maze, false)),
+            grid: model.on_grid().then_some((maze, !grid)),
             group,
             ..Self::new(model, head)
         })
