@@ -583,6 +583,46 @@ walls_ignored = true
     .unwrap();
     assert_eq!(ignored["rollout_walls"], "ignore");
     assert!(ignored["map"]["rendered_accuracy"].is_number());
+    // The README's visual summary: its own named block, walls blocking and ignored side by
+    // side; the unnamed block is left alone.
+    std::fs::write(
+        f.file("R.md"),
+        "<!-- e2plan repro summary: begin -->\nkept\n<!-- e2plan repro summary: end -->\n\
+         <!-- e2plan repro summary visual: begin -->\nold\n<!-- e2plan repro summary visual: end -->\n",
+    )
+    .unwrap();
+    let mut summary = repro.to_vec();
+    summary.extend([
+        "--report-only",
+        "--summary",
+        "R.md",
+        "--summary-block",
+        "visual",
+    ]);
+    ok(&summary, f.path());
+    let readme = std::fs::read_to_string(f.file("R.md")).unwrap();
+    assert!(readme.contains("begin -->\nkept\n"), "{readme}");
+    assert!(
+        readme.contains("| method | Miniworld grid 11×11 | Miniworld grid 11×11, walls ignored |"),
+        "{readme}"
+    );
+    let line = readme
+        .lines()
+        .find(|l| l.starts_with("| VIN |"))
+        .expect("a VIN row");
+    let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+    assert!(
+        cells[2].parse::<f64>().is_ok() && cells[3].parse::<f64>().is_ok(),
+        "{line}"
+    );
+    assert!(
+        readme.contains("\"Walls ignored\" is the same planners' success"),
+        "{readme}"
+    );
+    assert!(
+        readme.contains("--summary R.md --summary-block visual`"),
+        "{readme}"
+    );
     // Done is done: the second invocation trains and scores nothing.
     let again = ok(&repro, f.path());
     assert!(!again.contains("started"), "{again}");

@@ -811,6 +811,9 @@ impl Report<'_> {
         let _ = write!(md, "| method |");
         for (_, c) in &columns {
             let _ = write!(md, " {} |", c.name);
+            if c.walls_ignored {
+                let _ = write!(md, " {}, walls ignored |", c.name);
+            }
             if paper_of(c).is_some() {
                 let _ = write!(md, " paper |");
             }
@@ -818,63 +821,87 @@ impl Report<'_> {
         let _ = writeln!(md);
         let _ = write!(md, "|---|");
         for (_, c) in &columns {
-            let _ = write!(
-                md,
-                "{}",
-                if paper_of(c).is_some() {
-                    "---|---|"
-                } else {
-                    "---|"
-                }
-            );
+            let subcolumns = 1 + usize::from(c.walls_ignored) + usize::from(paper_of(c).is_some());
+            let _ = write!(md, "{}", "---|".repeat(subcolumns));
         }
         let _ = writeln!(md);
         for m in methods {
             let _ = write!(md, "| {m} |");
             for (e, c) in &columns {
                 let planned = self.seeds.unwrap_or(e.budgets.get(budget).seeds);
-                let cell = if e.methods_of(c, budget).any(|x| x.name == m) {
-                    summary(
-                        &cell_rows(self.rows, &e.name, m, &c.name),
-                        planned,
-                        |r| r.success,
-                        2,
-                    )
+                let runs = e.methods_of(c, budget).any(|x| x.name == m);
+                let rows = cell_rows(self.rows, &e.name, m, &c.name);
+                let cell = if runs {
+                    summary(&rows, planned, |r| r.success, 2)
                 } else {
                     String::new()
                 };
                 let _ = write!(md, " {cell} |");
+                if c.walls_ignored {
+                    let cell = if runs {
+                        optional_summary(&rows, planned, |r| r.success_walls_ignored, 2)
+                    } else {
+                        String::new()
+                    };
+                    let _ = write!(md, " {cell} |");
+                }
                 if let Some(p) = paper_of(c) {
                     let _ = write!(md, " {} |", p.cell(m).unwrap_or_else(|| "–".into()));
                 }
             }
             let _ = writeln!(md);
         }
+        let walls = if columns.iter().any(|(_, c)| c.walls_ignored) {
+            " \"Walls ignored\" is the same planners' success when walls do not stop the agent \
+             (the authors' rollout of the visual tasks, under which the paper's visual numbers \
+             were measured); e2plan's own metric has walls blocking."
+        } else {
+            ""
+        };
         let _ = writeln!(
             md,
             "\nTest success in %, mean ± std over seeds, e2plan at the **{budget} budget**; the \
-             paper's columns are at the paper's budget, not the same one. Written by `{command}`."
+             paper's columns are at the paper's budget, not the same one.{walls} Written by \
+             `{command}`."
         );
         md
     }
 }
 
-/// `text` with the part between [`SUMMARY_BEGIN`] and [`SUMMARY_END`] replaced by `block`.
+/// The lines around a summary block: [`SUMMARY_BEGIN`] and [`SUMMARY_END`], or for a named
+/// block `<!-- e2plan repro summary NAME: begin -->` and its `end`.
+pub fn summary_markers(name: Option<&str>) -> (String, String) {
+    match name {
+        None => (SUMMARY_BEGIN.to_owned(), SUMMARY_END.to_owned()),
+        Some(n) => (
+            format!("<!-- e2plan repro summary {n}: begin -->"),
+            format!("<!-- e2plan repro summary {n}: end -->"),
+        ),
+    }
+}
+
+/// `text` with the part between the markers of the summary block `name`
+/// ([`summary_markers`]) replaced by `block`.
 ///
 /// # Errors
 /// A message when the markers are missing or out of order.
-pub fn splice_summary(text: &str, block: &str) -> std::result::Result<String, String> {
-    let begin = text.find(SUMMARY_BEGIN);
-    let end = text.find(SUMMARY_END);
+pub fn splice_summary(
+    text: &str,
+    block: &str,
+    name: Option<&str>,
+) -> std::result::Result<String, String> {
+    let (open, close) = summary_markers(name);
+    let begin = text.find(&open);
+    let end = text.find(&close);
     match (begin, end) {
         (Some(b), Some(e)) if b < e => Ok(format!(
-            "{}{SUMMARY_BEGIN}\n{}\n{}",
+            "{}{open}\n{}\n{}",
             &text[..b],
             block.trim_end(),
             &text[e..]
         )),
         _ => Err(format!(
-            "expected the lines `{SUMMARY_BEGIN}` and then `{SUMMARY_END}`, found {}",
+            "expected the lines `{open}` and then `{close}`, found {}",
             match (begin, end) {
                 (None, None) => "neither",
                 (None, Some(_)) => "only the second",
@@ -1052,20 +1079,28 @@ mod tests {
     #[test]
     fn the_summary_replaces_only_the_text_between_its_markers() {
         let text = format!("# e2plan\n\n{SUMMARY_BEGIN}\nold table\n{SUMMARY_END}\n\nmore\n");
-        let new = splice_summary(&text, "| a |\n").unwrap();
+        let new = splice_summary(&text, "| a |\n", None).unwrap();
         assert_eq!(
             new,
             format!("# e2plan\n\n{SUMMARY_BEGIN}\n| a |\n{SUMMARY_END}\n\nmore\n")
         );
-        assert_eq!(splice_summary(&new, "| a |").unwrap(), new);
-        let e = splice_summary("no markers", "x").unwrap_err();
+        assert_eq!(splice_summary(&new, "| a |", None).unwrap(), new);
+        let e = splice_summary("no markers", "x", None).unwrap_err();
         assert!(e.contains("found neither"), "{e}");
         let reversed = format!("{SUMMARY_END}\n{SUMMARY_BEGIN}");
         assert!(
-            splice_summary(&reversed, "x")
+            splice_summary(&reversed, "x", None)
                 .unwrap_err()
                 .contains("wrong order")
         );
+        // A named block beside the unnamed one: each is replaced alone.
+        let (open, close) = summary_markers(Some("visual"));
+        let both = format!("{new}{open}\nold\n{close}\n");
+        let spliced = splice_summary(&both, "| b |", Some("visual")).unwrap();
+        assert_eq!(spliced, format!("{new}{open}\n| b |\n{close}\n"));
+        assert_eq!(splice_summary(&spliced, "| a |", None).unwrap(), spliced);
+        let e = splice_summary(&new, "x", Some("visual")).unwrap_err();
+        assert!(e.contains("summary visual: begin"), "{e}");
     }
 
     #[test]

@@ -68,6 +68,11 @@ pub struct ReproArgs {
     /// lines `<!-- e2plan repro summary: begin -->` and `<!-- e2plan repro summary: end -->`.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// With --summary: the block to replace is the named one, between
+    /// `<!-- e2plan repro summary NAME: begin -->` and `<!-- e2plan repro summary NAME: end -->`
+    /// (a file can hold several summaries, e.g. one per output directory).
+    #[arg(long, requires = "summary", value_name = "NAME")]
+    pub summary_block: Option<String>,
     /// List the built-in experiments and exit.
     #[arg(long)]
     pub list: bool,
@@ -942,7 +947,7 @@ fn report(
             methods: &args.methods,
         };
         let block = report.summary(&command_line(args));
-        let text = results::splice_summary(&text, &block)
+        let text = results::splice_summary(&text, &block, args.summary_block.as_deref())
             .map_err(|e| CliError(format!("{}: {e}", path.display())))?;
         write_text(path, &text)?;
     }
@@ -1030,6 +1035,9 @@ fn command_line(args: &ReproArgs) -> String {
     }
     if let Some(s) = &args.summary {
         c += &format!(" --summary {}", s.display());
+    }
+    if let Some(b) = &args.summary_block {
+        c += &format!(" --summary-block {b}");
     }
     c
 }
