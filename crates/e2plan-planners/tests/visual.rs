@@ -196,16 +196,28 @@ fn graphs(count: usize) -> Vec<Sample> {
         .collect()
 }
 
+/// VIN or SymVIN D4 (K = 3) on graphs discretised onto the 9×9 cells, reading images, or
+/// `features` values per view.
+fn graph_vin(model: Model, features: Option<usize>) -> PlannerConfig {
+    let mut choice = ModelChoice::new(model, PolicyHead::Discrete);
+    choice.grid = Some((SIDE, true));
+    if model == Model::SymVin {
+        choice.group = Some(Group::dihedral(4).unwrap());
+    }
+    let mut planner = Preset::Cpu.planner(&choice).unwrap();
+    planner.set_k(3);
+    let mut visual = VisualConfig::new(planner);
+    visual.features = features;
+    visual.check().expect("a valid combination");
+    PlannerConfig::Visual(visual)
+}
+
 /// VIN on a graph's views: the discretised cells see the mean of their rendered nodes'
 /// features (a cell without one sees the black image's zeros).
 #[test]
 fn the_cells_of_a_discretised_graph_average_their_nodes_views() {
     let samples = graphs(2);
-    let mut choice = ModelChoice::new(Model::Vin, PolicyHead::Discrete);
-    choice.grid = Some((SIDE, true));
-    let mut visual = VisualConfig::new(Preset::Cpu.planner(&choice).unwrap());
-    visual.features = Some(8);
-    let config = PlannerConfig::Visual(visual);
+    let config = graph_vin(Model::Vin, Some(8));
     let cells = config.prepare(&samples, 0).expect("graphs with views");
     let device = Device::flex();
     let refs: Vec<&Sample> = cells.iter().collect();
@@ -265,16 +277,7 @@ fn grid_planners_train_on_the_views_of_discretised_graphs() {
     let device = Device::flex().autodiff();
     device.seed(3);
     for model in [Model::Vin, Model::SymVin] {
-        let mut choice = ModelChoice::new(model, PolicyHead::Discrete);
-        choice.grid = Some((SIDE, true));
-        if model == Model::SymVin {
-            choice.group = Some(Group::dihedral(4).unwrap());
-        }
-        let mut planner = Preset::Cpu.planner(&choice).unwrap();
-        planner.set_k(3);
-        let mut visual = VisualConfig::new(planner);
-        visual.features = Some(8);
-        let config = PlannerConfig::Visual(visual);
+        let config = graph_vin(model, Some(8));
         let cells = config.prepare(&samples, 0).unwrap();
         let mut trainer = Trainer::new(config.init(&device).unwrap(), settings(), config.head());
         let loss = trainer.epoch(&cells, 0, 1, &device);
@@ -346,9 +349,7 @@ fn gradients_reach_the_encoder_through_both_losses() {
         "the map loss does not reach the encoder"
     );
     // VIN on a graph's images: through the mean over each cell's nodes too.
-    let mut choice = ModelChoice::new(Model::Vin, PolicyHead::Discrete);
-    choice.grid = Some((SIDE, true));
-    let config = PlannerConfig::Visual(VisualConfig::new(Preset::Cpu.planner(&choice).unwrap()));
+    let config = graph_vin(Model::Vin, None);
     let planner = config.init(&device).unwrap();
     let graphs = with_synthetic_views(bare_graphs(2));
     let cells = config.prepare(&graphs, 0).unwrap();
