@@ -164,6 +164,11 @@ mod tests {
         assert!((1..8).all(|c| cells.members(c).is_empty()));
         assert!(grid.is_seen(0) && grid.is_seen(8) && !grid.is_seen(4) && !grid.is_seen(1));
         assert!(grid.views().is_none());
+        let own = Arc::new(s.views().unwrap().clone());
+        assert!(
+            grid.clone().with_views(own).is_err(),
+            "cells or nodes, not both"
+        );
         // Without views the grid has none either.
         let bare = Sample::new(s.graph().clone(), vec![0.0; 4], vec![None; 4]).unwrap();
         assert!(

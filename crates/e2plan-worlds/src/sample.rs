@@ -106,8 +106,14 @@ impl Sample {
     ///
     /// # Errors
     /// [`Error::Mismatch`] unless `views` has one row per node and images exactly for the
-    /// free nodes (obstacles are walls, which no camera stands in).
+    /// free nodes (obstacles are walls, which no camera stands in), or when the nodes are the
+    /// cells of a discretised graph that carry their own [`CellViews`].
     pub fn set_views(&mut self, views: Arc<NodeViews>) -> Result<()> {
+        if self.cell_views.is_some() {
+            return Err(Error::Mismatch(
+                "expected a sample without its cells' views (a discretised graph's), found them: nodes see views as nodes or as cells, not both".into(),
+            ));
+        }
         let g = &self.graph;
         if views.rows().len() != g.num_nodes() {
             return Err(Error::Mismatch(format!(
