@@ -280,6 +280,11 @@ fn planners_train_and_are_scored_from_views_with_their_map() {
             .unwrap();
     assert_eq!(test["map"]["nodes"], 2 * 11 * 11, "{test}");
     assert!(test["test"]["success_rate"].as_f64().is_some(), "{test}");
+    fails(
+        &["check-equivariance", "--run", "graph-vin"],
+        f.path(),
+        &["--run graph-vin", "found vin (a grid planner"],
+    );
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(f.file("lift/config.json")).unwrap())
             .unwrap();

@@ -160,6 +160,13 @@ pub fn run(args: &CheckArgs) -> CliResult {
     let (mut config, run) = match &args.run {
         Some(dir) => {
             let run = Run::open(dir)?;
+            let model = run.config.planner.model();
+            if model.on_grid() {
+                return Err(CliError(format!(
+                    "--run {}: expected a run of a graph planner (sym-mp-vin, mp-vin, gcn-vin, gat-vin), found {model} (a grid planner: its tests turn the mazes instead)",
+                    dir.display()
+                )));
+            }
             group = group.or_else(|| own_group(&run.config.planner));
             (run.config.planner.clone(), Some(run))
         }
