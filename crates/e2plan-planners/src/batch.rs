@@ -161,7 +161,9 @@ impl BatchViews {
                     Some(r) => rows.extend((0..k).map(|c| (rendered + i64::from(r)) * k + c)),
                     None => rows.extend(std::iter::repeat_n(-1, cameras)),
                 }
-                cell.push(node);
+                if pooled {
+                    cell.push(node);
+                }
             };
             match s.cell_views() {
                 None => {

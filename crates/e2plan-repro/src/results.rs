@@ -829,21 +829,23 @@ impl Report<'_> {
             let _ = write!(md, "| {m} |");
             for (e, c) in &columns {
                 let planned = self.seeds.unwrap_or(e.budgets.get(budget).seeds);
-                let runs = e.methods_of(c, budget).any(|x| x.name == m);
-                let rows = cell_rows(self.rows, &e.name, m, &c.name);
-                let cell = if runs {
-                    summary(&rows, planned, |r| r.success, 2)
+                // A method the column does not run gets empty cells.
+                let (blocking, ignored) = if e.methods_of(c, budget).any(|x| x.name == m) {
+                    let rows = cell_rows(self.rows, &e.name, m, &c.name);
+                    (
+                        summary(&rows, planned, |r| r.success, 2),
+                        if c.walls_ignored {
+                            optional_summary(&rows, planned, |r| r.success_walls_ignored, 2)
+                        } else {
+                            String::new()
+                        },
+                    )
                 } else {
-                    String::new()
+                    Default::default()
                 };
-                let _ = write!(md, " {cell} |");
+                let _ = write!(md, " {blocking} |");
                 if c.walls_ignored {
-                    let cell = if runs {
-                        optional_summary(&rows, planned, |r| r.success_walls_ignored, 2)
-                    } else {
-                        String::new()
-                    };
-                    let _ = write!(md, " {cell} |");
+                    let _ = write!(md, " {ignored} |");
                 }
                 if let Some(p) = paper_of(c) {
                     let _ = write!(md, " {} |", p.cell(m).unwrap_or_else(|| "–".into()));

@@ -146,6 +146,17 @@ fn samples(
     Ok((graphs, None))
 }
 
+/// Refuses a grid planner (VIN, SymVIN), named by `flag`: the checker turns graphs, and the
+/// grid planners' own tests turn their mazes.
+fn graph_planner_only(flag: &str, model: Model) -> CliResult {
+    if model.on_grid() {
+        return Err(CliError(format!(
+            "{flag}: expected a graph planner (sym-mp-vin, mp-vin, gcn-vin, gat-vin), found {model} (a grid planner: its tests turn the mazes instead)"
+        )));
+    }
+    Ok(())
+}
+
 /// `e2plan check-equivariance`.
 pub fn run(args: &CheckArgs) -> CliResult {
     let device = Device::flex().autodiff();
@@ -160,23 +171,15 @@ pub fn run(args: &CheckArgs) -> CliResult {
     let (mut config, run) = match &args.run {
         Some(dir) => {
             let run = Run::open(dir)?;
-            let model = run.config.planner.model();
-            if model.on_grid() {
-                return Err(CliError(format!(
-                    "--run {}: expected a run of a graph planner (sym-mp-vin, mp-vin, gcn-vin, gat-vin), found {model} (a grid planner: its tests turn the mazes instead)",
-                    dir.display()
-                )));
-            }
+            graph_planner_only(
+                &format!("--run {}", dir.display()),
+                run.config.planner.model(),
+            )?;
             group = group.or_else(|| own_group(&run.config.planner));
             (run.config.planner.clone(), Some(run))
         }
         None => {
-            if args.model.on_grid() {
-                return Err(CliError(format!(
-                    "--model: expected a graph planner (sym-mp-vin, mp-vin, gcn-vin, gat-vin), found {} (a grid planner: its tests turn the mazes instead)",
-                    args.model
-                )));
-            }
+            graph_planner_only("--model", args.model)?;
             let choice = ModelChoice {
                 variant: args.variant,
                 group: Some(group.unwrap_or(d8)),
