@@ -662,8 +662,24 @@ fn every_baseline_trains_evaluates_and_plans() {
         &["sym-vin C6", "rotation order 1, 2, 4 or 8"],
     );
     assert!(!f.file("bad-symvin").exists());
-    // A GPU run in a build without the wgpu feature: one line naming the feature, no run.
-    if !cfg!(feature = "wgpu") {
+    // A GPU run in a build without the wgpu feature: one line naming the feature, no run;
+    // with it (CI, on a software Vulkan driver), a run on wgpu that records its backend.
+    if cfg!(feature = "wgpu") {
+        ok(
+            &[
+                "train", "--model", "gcn-vin", "--data", "tiny.npz", "--out", "gpu-run",
+                "--device", "wgpu", "--epochs", "1", "--k", "3",
+            ],
+            f.path(),
+        );
+        let run_json = std::fs::read_to_string(f.file("gpu-run/run.json")).unwrap();
+        let run_json: serde_json::Value = serde_json::from_str(&run_json).unwrap();
+        assert_eq!(
+            run_json["backend"],
+            "burn-wgpu (GPU), autodiff for training"
+        );
+        assert!(f.file("gpu-run/test.json").exists());
+    } else {
         fails(
             &[
                 "train", "--model", "gcn-vin", "--data", "tiny.npz", "--out", "gpu-run",
