@@ -99,12 +99,16 @@ mod tests {
         assert!(err.contains("cpu or wgpu") && err.contains("cuda"), "{err}");
         assert!(Backend::Cpu.device().is_ok());
         assert_eq!(Backend::Wgpu.available(), cfg!(feature = "wgpu"));
-        if !cfg!(feature = "wgpu") {
-            let msg = Backend::Wgpu.device().unwrap_err().to_string();
-            assert!(
-                msg.contains("--features wgpu") && !msg.contains('\n'),
-                "{msg}"
-            );
+        // The refusal a build without the feature gives, checked in every build (CI's has
+        // the feature, where the device is there).
+        let msg = crate::Error::Unavailable { device: "wgpu" }.to_string();
+        assert!(
+            msg.contains("--features wgpu") && !msg.contains('\n'),
+            "{msg}"
+        );
+        match Backend::Wgpu.device() {
+            Ok(_) => assert!(Backend::Wgpu.available()),
+            Err(e) => assert_eq!(e.to_string(), msg),
         }
     }
 }
