@@ -116,7 +116,6 @@ fn assert_close(what: &str, flex: &[f32], wgpu: &[f32], tolerance: f32, scale: f
 
 /// What one device computes from the weights in `weights`.
 struct Computed {
-    initial: Vec<Vec<f32>>,
     actions: Vec<f32>,
     q: Vec<f32>,
     loss: f32,
@@ -124,12 +123,15 @@ struct Computed {
     stepped: Vec<Vec<f32>>,
 }
 
-fn compute(config: &PlannerConfig, weights: &std::path::Path, device: &Device) -> Computed {
-    let samples = graphs();
+fn compute(
+    config: &PlannerConfig,
+    weights: &std::path::Path,
+    samples: &[Sample],
+    device: &Device,
+) -> Computed {
     let refs: Vec<&Sample> = samples.iter().collect();
     let batch = GraphBatch::new(&refs, device);
     let model = load_weights(config, weights, device).unwrap();
-    let initial = collect(&model, None);
     let out = model.forward(&batch);
     let (actions, q) = (values(out.actions.clone()), values(out.q.clone()));
     let loss = imitation_loss(&out, &batch, config.head());
@@ -146,7 +148,6 @@ fn compute(config: &PlannerConfig, weights: &std::path::Path, device: &Device) -
     let mut trainer = Trainer::new(model, settings, config.head());
     let loss = trainer.step(&batch);
     Computed {
-        initial,
         actions,
         q,
         loss,
@@ -162,15 +163,18 @@ fn flex_and_wgpu_agree(model: Model) {
     flex.seed(0);
     let dir = tempfile::tempdir().unwrap();
     let weights = dir.path().join("model.safetensors");
-    save_weights(&config.init(&flex).unwrap(), &weights).unwrap();
+    let initial = config.init(&flex).unwrap();
+    save_weights(&initial, &weights).unwrap();
+    let initial = collect(&initial, None);
+    let samples = graphs();
 
     let wgpu = e2plan_planners::Backend::Wgpu.training_device().unwrap();
     let probe = Tensor::<1>::zeros([1], &wgpu);
     let on_flex = probe.try_into_primitive::<Autodiff<Flex>>().is_ok();
     assert!(!on_flex, "the wgpu training device is burn-flex");
     let (a, b) = (
-        compute(&config, &weights, &flex),
-        compute(&config, &weights, &wgpu),
+        compute(&config, &weights, &samples, &flex),
+        compute(&config, &weights, &samples, &wgpu),
     );
     let name = model.name();
     let own = |x: &[f32]| largest(x, 1.0);
@@ -200,7 +204,7 @@ fn flex_and_wgpu_agree(model: Model) {
         assert_close(&what, ga, gb, LEARNING, gradient_scale);
     }
     // The step is larger than the tolerance, so a device that did not take it would fail.
-    let moved = a.initial.iter().flatten().zip(a.stepped.iter().flatten());
+    let moved = initial.iter().flatten().zip(a.stepped.iter().flatten());
     let moved = moved.fold(0f32, |m, (p, q)| m.max((p - q).abs()));
     assert!(
         moved > 2.0 * LEARNING,
