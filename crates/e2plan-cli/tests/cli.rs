@@ -835,6 +835,16 @@ fn bench_splits_the_training_step_and_rates_the_hidden_layer_products() {
         .find(|v| v.get("train_step_s").is_some())
         .unwrap();
     assert_eq!(step["params"], 56_359);
+    // The floors are timed in pairs with the work: one pair at --reps 1, so the range is
+    // that pair's ratio.
+    for work in ["train_step", "infer_one_graph"] {
+        let floor = step[format!("{work}_floor_s")].as_f64().unwrap();
+        let ratio = step[format!("{work}_floor_ratio")].as_f64().unwrap();
+        let range = &step[format!("{work}_floor_ratio_range")];
+        assert!(floor > 0.0 && ratio > 0.0, "{step}");
+        assert_eq!(range[0].as_f64(), Some(ratio), "{step}");
+        assert_eq!(range[1].as_f64(), Some(ratio), "{step}");
+    }
     let parts = lines.iter().find(|v| v.get("forward_s").is_some()).unwrap();
     let total: f64 = ["forward_s", "backward_s", "clip_update_s"]
         .iter()

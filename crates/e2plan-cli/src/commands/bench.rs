@@ -95,26 +95,78 @@ fn median_seconds(reps: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// The floor of the work that recorded `products` ([`record_products`]): each distinct
-/// product timed alone (median of `reps` after a warm-up, on fixed operands allocated
-/// outside the timing, one shape at a time) times how often it ran, summed.
-fn floor_seconds(products: &[Product], reps: usize) -> f64 {
-    let mut distinct: Vec<(Product, usize)> = Vec::new();
-    for p in products {
-        match distinct.iter_mut().find(|(q, _)| q == p) {
-            Some((_, count)) => *count += 1,
-            None => distinct.push((*p, 1)),
+/// product with how often it ran.
+struct Floor(Vec<(Product, usize)>);
+
+impl Floor {
+    /// The distinct products of `products`, or none where nothing was recorded (off
+    /// burn-flex, or a planner whose work is not in these products).
+    fn new(products: &[Product]) -> Option<Self> {
+        let mut distinct: Vec<(Product, usize)> = Vec::new();
+        for p in products {
+            match distinct.iter_mut().find(|(q, _)| q == p) {
+                Some((_, count)) => *count += 1,
+                None => distinct.push((*p, 1)),
+            }
+        }
+        (!distinct.is_empty()).then_some(Self(distinct))
+    }
+
+    /// One timing of the floor: each distinct product run once on fixed operands after a
+    /// warm-up run on them (operands allocated outside the timing, one shape at a time),
+    /// times how often it ran, summed.
+    fn seconds(&self) -> f64 {
+        self.0
+            .iter()
+            .map(|(p, count)| {
+                let (lhs, rhs) = p.operands();
+                std::hint::black_box(p.run(&lhs, &rhs));
+                let t = Instant::now();
+                std::hint::black_box(p.run(&lhs, &rhs));
+                t.elapsed().as_secs_f64() * *count as f64
+            })
+            .sum()
+    }
+}
+
+/// The ratio of some work to its floor, measured in pairs so that both see the same speed of
+/// a machine whose speed swings: `reps` times the work timed once, then the floor once.
+struct Paired {
+    /// The median floor, in seconds.
+    floor: f64,
+    /// The median, smallest and largest of the pairs' ratios.
+    ratio: [f64; 3],
+}
+
+impl Paired {
+    fn measure(reps: usize, floor: &Floor, mut work: impl FnMut()) -> Self {
+        let (mut floors, mut ratios) = (Vec::new(), Vec::new());
+        for _ in 0..reps.max(1) {
+            let t = Instant::now();
+            work();
+            let seconds = t.elapsed().as_secs_f64();
+            let f = floor.seconds();
+            floors.push(f);
+            ratios.push(seconds / f);
+        }
+        let [low, high] =
+            [f64::min, f64::max].map(|pick| ratios.iter().copied().fold(ratios[0], pick));
+        Self {
+            floor: median(floors),
+            ratio: [median(ratios), low, high],
         }
     }
-    distinct
-        .iter()
-        .map(|(p, count)| {
-            let (lhs, rhs) = p.operands();
-            let once = median_seconds(reps, || {
-                std::hint::black_box(p.run(&lhs, &rhs));
-            });
-            once * *count as f64
-        })
-        .sum()
+
+    /// `2041.9 ms (1.83× its floor)`, with the pairs' range when there are several.
+    fn text(&self) -> String {
+        let [ratio, low, high] = self.ratio;
+        let range = if high > low {
+            format!("; pairs {low:.2}–{high:.2}×")
+        } else {
+            String::new()
+        };
+        format!("{:.1} ms ({ratio:.2}× its floor{range})", 1e3 * self.floor)
+    }
 }
 
 /// The process's peak resident size (`VmHWM` of `/proc/self/status`), where there is one.
@@ -386,12 +438,20 @@ pub fn run(args: &BenchArgs) -> CliResult {
             });
             // The step's and the inferences' peak, before the floors allocate their operands.
             let peak = peak_resident_bytes();
-            // The floors: the products alone (none recorded off burn-flex, or for planners
-            // whose work is not in these products).
-            let floor = |products: &Vec<Product>| {
-                (!products.is_empty()).then(|| floor_seconds(products, args.reps))
-            };
-            let (step_floor, one_floor) = (floor(&step_products), floor(&one_products));
+            // The floors: the products alone, each timed right after the work it is the floor
+            // of, `reps` pairs after one floor pass to warm up.
+            let step_floor = Floor::new(&step_products).map(|floor| {
+                floor.seconds();
+                let mut trainer = Trainer::new(planner.clone(), args.preset.optimizer(), head);
+                trainer.step_timed(&train_batch);
+                Paired::measure(args.reps, &floor, || {
+                    trainer.step_timed(&train_batch);
+                })
+            });
+            let one_floor = Floor::new(&one_products).map(|floor| {
+                floor.seconds();
+                Paired::measure(args.reps, &floor, || sync(inference.forward(&one).actions))
+            });
             let fmt = |s: Option<f64>| s.map_or("-".to_string(), |s| format!("{:.1} ms", 1e3 * s));
             if args.json {
                 say!(
@@ -400,8 +460,13 @@ pub fn run(args: &BenchArgs) -> CliResult {
                         "model": model, "nodes": nodes, "graphs": count, "params": params,
                         "edges": edges, "preset": args.preset, "threads": threads,
                         "train_step_s": step, "infer_one_graph_s": infer_one,
-                        "infer_batch_s": infer_batch, "train_step_floor_s": step_floor,
-                        "infer_one_graph_floor_s": one_floor,
+                        "infer_batch_s": infer_batch,
+                        "train_step_floor_s": step_floor.as_ref().map(|p| p.floor),
+                        "train_step_floor_ratio": step_floor.as_ref().map(|p| p.ratio[0]),
+                        "train_step_floor_ratio_range": step_floor.as_ref().map(|p| [p.ratio[1], p.ratio[2]]),
+                        "infer_one_graph_floor_s": one_floor.as_ref().map(|p| p.floor),
+                        "infer_one_graph_floor_ratio": one_floor.as_ref().map(|p| p.ratio[0]),
+                        "infer_one_graph_floor_ratio_range": one_floor.as_ref().map(|p| [p.ratio[1], p.ratio[2]]),
                         "peak_resident_bytes": peak, "peak_is_own": own_peak,
                     })
                 );
@@ -420,15 +485,12 @@ pub fn run(args: &BenchArgs) -> CliResult {
                     fmt(Some(infer_one)),
                     fmt(infer_batch)
                 );
-                let ratio = |t: Option<f64>, floor: Option<f64>| match (t, floor) {
-                    (Some(t), Some(f)) => format!("{} ({:.2}× its floor)", fmt(Some(f)), t / f),
-                    _ => "-".to_string(),
-                };
+                let text = |p: &Option<Paired>| p.as_ref().map_or("-".to_string(), Paired::text);
                 if step_floor.is_some() || one_floor.is_some() {
                     say!(
-                        "  products alone (the floor): train step {}, 1 graph {}",
-                        ratio(step, step_floor),
-                        ratio(Some(infer_one), one_floor)
+                        "  products alone (the floor), each timed right after the work: train step {}, 1 graph {}",
+                        text(&step_floor),
+                        text(&one_floor)
                     );
                 }
                 if peak.is_some() {
