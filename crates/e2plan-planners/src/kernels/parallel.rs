@@ -80,6 +80,57 @@ fn edge_pieces(e: &EdgeIndex, min: usize) -> Vec<Chunk> {
     out
 }
 
+/// Per-node sums that a chunk of edges scatters to the edges' sources: the rows
+/// `first..first + rows.len() / width` of a `[nodes, width]` buffer, the only ones the chunk
+/// touches (its destinations are whole graphs' nodes, whose sources are the same graphs'
+/// nodes), so that a chunk neither zeroes nor hands on the rest.
+pub(crate) struct NodeRows {
+    pub(crate) first: usize,
+    pub(crate) rows: Vec<f32>,
+}
+
+impl NodeRows {
+    /// Zeroed rows for the sources of `chunk`'s edges (none for an empty chunk).
+    pub(crate) fn for_sources(e: &EdgeIndex, chunk: &Chunk, width: usize) -> Self {
+        let sources = &e.src[chunk.rows.clone()];
+        let (lo, hi) = sources.iter().fold((usize::MAX, 0), |(lo, hi), &j| {
+            (lo.min(j as usize), hi.max(j as usize + 1))
+        });
+        let first = lo.min(hi);
+        Self {
+            first,
+            rows: vec![0.0; (hi - first) * width],
+        }
+    }
+
+    /// Node `j`'s row (`j` among the sources the rows were made for).
+    pub(crate) fn row(&mut self, j: usize, width: usize) -> &mut [f32] {
+        let r = j - self.first;
+        &mut self.rows[r * width..(r + 1) * width]
+    }
+}
+
+/// The `[nodes, width]` sum of the chunks' [`NodeRows`], added in chunk order, the nodes
+/// shared out among the threads. The same bits as adding full-size buffers in chunk order
+/// ([`add_into`]): the rows a chunk does not touch would add `+0.0`, which changes no sum of
+/// terms accumulated from `+0.0` (such a sum is never `−0.0`).
+pub(crate) fn sum_node_rows(nodes: usize, width: usize, parts: &[NodeRows]) -> Vec<f32> {
+    let pieces = own_row_chunks(nodes);
+    let (sum, _) = par_rows(width, pieces.iter().map(|p| p.rows.len()), |p, out| {
+        for (i, o) in pieces[p].rows.clone().zip(out) {
+            for part in parts {
+                let held = part.rows.len() / width.max(1);
+                if (part.first..part.first + held).contains(&i) {
+                    let r = i - part.first;
+                    let row = &part.rows[r * width..(r + 1) * width];
+                    o.iter_mut().zip(row).for_each(|(o, x)| *o += x);
+                }
+            }
+        }
+    });
+    sum
+}
+
 /// `a += b`, element-wise (partial results are combined in chunk order, never in the order
 /// rayon's threads finish).
 pub(crate) fn add_into<T: Copy + std::ops::AddAssign>(mut a: Vec<T>, b: Vec<T>) -> Vec<T> {
@@ -146,4 +197,63 @@ pub(crate) fn par_rows<T: Send>(
     // zeroed when handed out or after `fill` returned.
     unsafe { out.set_len(total) };
     (out, results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{EdgeIndex, NodeRows, add_into, edge_chunks, sum_node_rows};
+
+    /// Each chunk scattering into its own sources' rows, summed in chunk order, gives the
+    /// bits of one full-size buffer per chunk added in chunk order (what the kernels did
+    /// before): on a batch whose chunks cut graphs in two (so that chunks share sources),
+    /// with negative zeros and terms that cancel among the values.
+    #[test]
+    fn own_source_rows_sum_to_the_bits_of_full_buffers() {
+        let (graphs, size, width) = (40, 60, 3);
+        let n = graphs * size;
+        let mut state = 7u64;
+        let mut draw = move || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (state >> 33) as usize
+        };
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        for g in 0..graphs {
+            for i in 0..size {
+                for _ in 0..7 {
+                    src.push((g * size + draw() % size) as i64);
+                    dst.push((g * size + i) as i64);
+                }
+            }
+        }
+        let edges = EdgeIndex::new(n, &src, &dst);
+        let chunks = edge_chunks(&edges);
+        assert!(chunks.len() > 1, "{} chunk(s)", chunks.len());
+        let term = |r: usize, k: usize| match (r + k) % 5 {
+            0 => -0.0,
+            1 => 0.1 * r as f32,
+            2 => -0.1 * r as f32,
+            _ => ((r * 31 + k * 7) % 97) as f32 / 13.0 - 3.0,
+        };
+        let (mut full, mut own) = (Vec::new(), Vec::new());
+        for chunk in &chunks {
+            let mut f = vec![0f32; n * width];
+            let mut o = NodeRows::for_sources(&edges, chunk, width);
+            for r in chunk.rows.clone() {
+                let j = edges.src[r] as usize;
+                for k in 0..width {
+                    f[j * width + k] += term(r, k);
+                    o.row(j, width)[k] += term(r, k);
+                }
+            }
+            assert!(o.rows.len() < n * width, "a chunk holds only its sources");
+            full.push(f);
+            own.push(o);
+        }
+        let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+        let expected = full.into_iter().reduce(add_into).unwrap();
+        assert_eq!(bits(sum_node_rows(n, width, &own)), bits(expected));
+        assert_eq!(sum_node_rows(5, 2, &[]), vec![0.0; 10], "no chunks: zeros");
+    }
 }

@@ -34,7 +34,7 @@ use burn::backend::flex::FlexTensor;
 use burn::tensor::Tensor;
 
 use super::dispatch::{AdTensor, contiguous, dispatch2, flex_tensor, record, values};
-use super::parallel::{add_into, edge_chunks, par_rows};
+use super::parallel::{NodeRows, add_into, edge_chunks, par_rows, sum_node_rows};
 use crate::batch::{EdgeIndex, GraphBatch};
 
 /// `Σ_{j → i} w_ji x_j` per node: `x` `[num_nodes, C]`, `w` `[num_edges, 1]` in the batch's
@@ -80,7 +80,7 @@ fn backward(edges: &EdgeIndex, c: usize, x: &[f32], w: &[f32], dy: &[f32]) -> (V
     let chunks = edge_chunks(edges);
     // One row of `dw` per edge; each chunk also sums its own part of `dx`.
     let (dw, dx) = par_rows(1, chunks.iter().map(|ch| ch.rows.len()), |p, dw_rows| {
-        let mut dx = vec![0f32; n * c];
+        let mut dx = NodeRows::for_sources(edges, &chunks[p], c);
         for i in chunks[p].nodes.clone() {
             let g = &dy[i * c..(i + 1) * c];
             let run = edges.offsets[i]..edges.offsets[i + 1];
@@ -92,7 +92,7 @@ fn backward(edges: &EdgeIndex, c: usize, x: &[f32], w: &[f32], dy: &[f32]) -> (V
                     .zip(&x[j * c..(j + 1) * c])
                     .map(|(g, x)| g * x)
                     .sum();
-                dx[j * c..(j + 1) * c]
+                dx.row(j, c)
                     .iter_mut()
                     .zip(g)
                     .for_each(|(d, g)| *d += we * g);
@@ -100,11 +100,7 @@ fn backward(edges: &EdgeIndex, c: usize, x: &[f32], w: &[f32], dy: &[f32]) -> (V
         }
         dx
     });
-    let dx = dx
-        .into_iter()
-        .reduce(add_into)
-        .unwrap_or_else(|| vec![0f32; n * c]);
-    (dx, dw)
+    (sum_node_rows(n, c, &dx), dw)
 }
 
 /// GAT's attention weights `[num_edges, 1]`: `softmax` over each node's incoming edges of

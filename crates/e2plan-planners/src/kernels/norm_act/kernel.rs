@@ -13,7 +13,8 @@ use super::{Activation, NormInput, NormParams};
 use crate::batch::{EdgeIndex, GraphBatch};
 use crate::kernels::dispatch::flex_tensor;
 use crate::kernels::parallel::{
-    Chunk, add_into, edge_chunks, own_edge_chunks, own_row_chunks, par_rows, row_chunks,
+    Chunk, NodeRows, add_into, edge_chunks, own_edge_chunks, own_row_chunks, par_rows, row_chunks,
+    sum_node_rows,
 };
 
 /// What a kernel call computes, independent of the tensors.
@@ -430,24 +431,19 @@ fn backward_with<A: Pointwise>(
         Some(edges) => {
             let n = edges.num_nodes();
             let (gu, gv) = par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
-                // One buffer per chunk, summed in chunk order below.
-                let mut gv = vec![0f32; n * c];
+                // The chunk's own rows of `v`'s gradient, summed in chunk order below.
+                let mut gv = NodeRows::for_sources(edges, &chunks[p], c);
                 let (mut buf, mut xhat) = (vec![0f32; c], vec![0f32; c]);
                 for (i, o) in chunks[p].nodes.clone().zip(out) {
                     for r in edges.offsets[i]..edges.offsets[i + 1] {
                         dx(r, &mut buf, &mut xhat);
-                        let j = edges.src[r] as usize;
                         row::add_to(o, &buf);
-                        row::add_to(&mut gv[j * c..(j + 1) * c], &buf);
+                        row::add_to(gv.row(edges.src[r] as usize, c), &buf);
                     }
                 }
                 gv
             });
-            let gv = gv
-                .into_iter()
-                .reduce(add_into)
-                .unwrap_or_else(|| vec![0f32; n * c]);
-            (gu, Some(gv))
+            (gu, Some(sum_node_rows(n, c, &gv)))
         }
     };
     Grads {
