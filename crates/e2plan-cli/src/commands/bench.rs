@@ -134,8 +134,10 @@ impl Floor {
 struct Paired {
     /// The median floor, in seconds.
     floor: f64,
-    /// The median, smallest and largest of the pairs' ratios.
-    ratio: [f64; 3],
+    /// The median of the pairs' ratios.
+    ratio: f64,
+    /// The smallest and largest of the pairs' ratios.
+    range: [f64; 2],
 }
 
 impl Paired {
@@ -149,17 +151,17 @@ impl Paired {
             floors.push(f);
             ratios.push(seconds / f);
         }
-        let [low, high] =
-            [f64::min, f64::max].map(|pick| ratios.iter().copied().fold(ratios[0], pick));
+        let range = [f64::min, f64::max].map(|pick| ratios.iter().copied().fold(ratios[0], pick));
         Self {
             floor: median(floors),
-            ratio: [median(ratios), low, high],
+            ratio: median(ratios),
+            range,
         }
     }
 
     /// `2041.9 ms (1.83× its floor)`, with the pairs' range when there are several.
     fn text(&self) -> String {
-        let [ratio, low, high] = self.ratio;
+        let (ratio, [low, high]) = (self.ratio, self.range);
         let range = if high > low {
             format!("; pairs {low:.2}–{high:.2}×")
         } else {
@@ -423,8 +425,9 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let head = cfg.head();
             let mut parts = Vec::new();
             let mut step_products = Vec::new();
-            let step = (!large).then(|| {
-                let mut trainer = Trainer::new(planner.clone(), args.preset.optimizer(), head);
+            let mut trainer =
+                (!large).then(|| Trainer::new(planner.clone(), args.preset.optimizer(), head));
+            let step = trainer.as_mut().map(|trainer| {
                 step_products = record_products(|| trainer.step_timed(&train_batch)).1;
                 median_seconds(args.reps, || parts.push(trainer.step_timed(&train_batch).1))
             });
@@ -440,14 +443,16 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let peak = peak_resident_bytes();
             // The floors: the products alone, each timed right after the work it is the floor
             // of, `reps` pairs after one floor pass to warm up.
-            let step_floor = Floor::new(&step_products).map(|floor| {
-                floor.seconds();
-                let mut trainer = Trainer::new(planner.clone(), args.preset.optimizer(), head);
-                trainer.step_timed(&train_batch);
-                Paired::measure(args.reps, &floor, || {
-                    trainer.step_timed(&train_batch);
-                })
-            });
+            let step_floor =
+                trainer
+                    .as_mut()
+                    .zip(Floor::new(&step_products))
+                    .map(|(trainer, floor)| {
+                        floor.seconds();
+                        Paired::measure(args.reps, &floor, || {
+                            trainer.step_timed(&train_batch);
+                        })
+                    });
             let one_floor = Floor::new(&one_products).map(|floor| {
                 floor.seconds();
                 Paired::measure(args.reps, &floor, || sync(inference.forward(&one).actions))
@@ -462,11 +467,11 @@ pub fn run(args: &BenchArgs) -> CliResult {
                         "train_step_s": step, "infer_one_graph_s": infer_one,
                         "infer_batch_s": infer_batch,
                         "train_step_floor_s": step_floor.as_ref().map(|p| p.floor),
-                        "train_step_floor_ratio": step_floor.as_ref().map(|p| p.ratio[0]),
-                        "train_step_floor_ratio_range": step_floor.as_ref().map(|p| [p.ratio[1], p.ratio[2]]),
+                        "train_step_floor_ratio": step_floor.as_ref().map(|p| p.ratio),
+                        "train_step_floor_ratio_range": step_floor.as_ref().map(|p| p.range),
                         "infer_one_graph_floor_s": one_floor.as_ref().map(|p| p.floor),
-                        "infer_one_graph_floor_ratio": one_floor.as_ref().map(|p| p.ratio[0]),
-                        "infer_one_graph_floor_ratio_range": one_floor.as_ref().map(|p| [p.ratio[1], p.ratio[2]]),
+                        "infer_one_graph_floor_ratio": one_floor.as_ref().map(|p| p.ratio),
+                        "infer_one_graph_floor_ratio_range": one_floor.as_ref().map(|p| p.range),
                         "peak_resident_bytes": peak, "peak_is_own": own_peak,
                     })
                 );

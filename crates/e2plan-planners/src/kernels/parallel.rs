@@ -80,13 +80,14 @@ fn edge_pieces(e: &EdgeIndex, min: usize) -> Vec<Chunk> {
     out
 }
 
-/// Per-node sums that a chunk of edges scatters to the edges' sources: the rows
-/// `first..first + rows.len() / width` of a `[nodes, width]` buffer, the only ones the chunk
-/// touches (its destinations are whole graphs' nodes, whose sources are the same graphs'
-/// nodes), so that a chunk neither zeroes nor hands on the rest.
+/// Per-node sums that a chunk of edges scatters to the edges' sources: `width` values for
+/// each node of `first..first + rows.len() / width`, the only nodes the chunk touches (its
+/// destinations are whole graphs' nodes, whose sources are the same graphs' nodes), so that
+/// a chunk neither zeroes nor hands on the rest of a `[nodes, width]` buffer.
 pub(crate) struct NodeRows {
-    pub(crate) first: usize,
-    pub(crate) rows: Vec<f32>,
+    first: usize,
+    width: usize,
+    rows: Vec<f32>,
 }
 
 impl NodeRows {
@@ -99,14 +100,21 @@ impl NodeRows {
         let first = lo.min(hi);
         Self {
             first,
+            width,
             rows: vec![0.0; (hi - first) * width],
         }
     }
 
     /// Node `j`'s row (`j` among the sources the rows were made for).
-    pub(crate) fn row(&mut self, j: usize, width: usize) -> &mut [f32] {
-        let r = j - self.first;
-        &mut self.rows[r * width..(r + 1) * width]
+    pub(crate) fn row(&mut self, j: usize) -> &mut [f32] {
+        let r = (j - self.first) * self.width;
+        &mut self.rows[r..r + self.width]
+    }
+
+    /// Node `i`'s row, if the chunk touched it.
+    fn get(&self, i: usize) -> Option<&[f32]> {
+        let r = i.checked_sub(self.first)? * self.width;
+        self.rows.get(r..r + self.width)
     }
 }
 
@@ -118,13 +126,8 @@ pub(crate) fn sum_node_rows(nodes: usize, width: usize, parts: &[NodeRows]) -> V
     let pieces = own_row_chunks(nodes);
     let (sum, _) = par_rows(width, pieces.iter().map(|p| p.rows.len()), |p, out| {
         for (i, o) in pieces[p].rows.clone().zip(out) {
-            for part in parts {
-                let held = part.rows.len() / width.max(1);
-                if (part.first..part.first + held).contains(&i) {
-                    let r = i - part.first;
-                    let row = &part.rows[r * width..(r + 1) * width];
-                    o.iter_mut().zip(row).for_each(|(o, x)| *o += x);
-                }
+            for row in parts.iter().filter_map(|part| part.get(i)) {
+                o.iter_mut().zip(row).for_each(|(o, x)| *o += x);
             }
         }
     });
@@ -244,7 +247,7 @@ mod tests {
                 let j = edges.src[r] as usize;
                 for k in 0..width {
                     f[j * width + k] += term(r, k);
-                    o.row(j, width)[k] += term(r, k);
+                    o.row(j)[k] += term(r, k);
                 }
             }
             assert!(o.rows.len() < n * width, "a chunk holds only its sources");

@@ -92,10 +92,7 @@ fn backward(edges: &EdgeIndex, c: usize, x: &[f32], w: &[f32], dy: &[f32]) -> (V
                     .zip(&x[j * c..(j + 1) * c])
                     .map(|(g, x)| g * x)
                     .sum();
-                dx.row(j, c)
-                    .iter_mut()
-                    .zip(g)
-                    .for_each(|(d, g)| *d += we * g);
+                dx.row(j).iter_mut().zip(g).for_each(|(d, g)| *d += we * g);
             }
         }
         dx

@@ -438,7 +438,7 @@ fn backward_with<A: Pointwise>(
                     for r in edges.offsets[i]..edges.offsets[i + 1] {
                         dx(r, &mut buf, &mut xhat);
                         row::add_to(o, &buf);
-                        row::add_to(gv.row(edges.src[r] as usize, c), &buf);
+                        row::add_to(gv.row(edges.src[r] as usize), &buf);
                     }
                 }
                 gv
