@@ -798,34 +798,27 @@ fn check_equivariance_passes_for_sym_mp_vin_and_fails_for_plain_mp_vin() {
     );
 }
 
+/// `bench --models mp-vin --preset cpu --large 0 --json --nodes …` with `nodes_and_more`
+/// (the sizes first): its output and its JSON lines.
+fn bench_json(nodes_and_more: &[&str], dir: &std::path::Path) -> (String, Vec<serde_json::Value>) {
+    let mut args = vec![
+        "bench", "--models", "mp-vin", "--preset", "cpu", "--large", "0", "--json", "--nodes",
+    ];
+    args.extend_from_slice(nodes_and_more);
+    let out = ok(&args, dir);
+    let lines = out
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    (out, lines)
+}
+
 /// `bench --breakdown --matmul --json` splits the training step into its parts (a functional
 /// check: no timing is compared with a threshold).
 #[test]
 fn bench_splits_the_training_step_and_rates_the_hidden_layer_products() {
     let dir = tempfile::tempdir().unwrap();
-    let out = ok(
-        &[
-            "bench",
-            "--models",
-            "mp-vin",
-            "--preset",
-            "cpu",
-            "--nodes",
-            "8",
-            "--large",
-            "0",
-            "--reps",
-            "1",
-            "--breakdown",
-            "--matmul",
-            "--json",
-        ],
-        dir.path(),
-    );
-    let lines: Vec<serde_json::Value> = out
-        .lines()
-        .map(|l| serde_json::from_str(l).expect("a JSON line"))
-        .collect();
+    let (out, lines) = bench_json(&["8", "--reps", "1", "--breakdown", "--matmul"], dir.path());
     let matmuls: Vec<&serde_json::Value> =
         lines.iter().filter(|v| v.get("matmul").is_some()).collect();
     assert_eq!(matmuls.len(), 3, "{out}");
@@ -854,6 +847,33 @@ fn bench_splits_the_training_step_and_rates_the_hidden_layer_products() {
     // With one timed step the parts are sub-intervals of the step's own interval.
     let whole = step["train_step_s"].as_f64().unwrap();
     assert!(total > 0.0 && total <= whole, "{parts} vs {whole}");
+}
+
+/// `bench --inference-only` times one graph per size, with its floor, and no training step
+/// or batch; it refuses the options that need a training step.
+#[test]
+fn bench_times_one_graph_alone_with_inference_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, lines) = bench_json(&["8,12", "--reps", "2", "--inference-only"], dir.path());
+    let nodes: Vec<u64> = lines.iter().map(|v| v["nodes"].as_u64().unwrap()).collect();
+    assert_eq!(nodes, [8, 12], "{out}");
+    for v in &lines {
+        assert_eq!(v["graphs"], 1, "{v}");
+        assert!(
+            v["train_step_s"].is_null() && v["infer_batch_s"].is_null(),
+            "{v}"
+        );
+        assert!(v["infer_one_graph_s"].as_f64().unwrap() > 0.0, "{v}");
+        assert!(
+            v["infer_one_graph_floor_ratio"].as_f64().unwrap() > 0.0,
+            "{v}"
+        );
+    }
+    fails(
+        &["bench", "--inference-only", "--breakdown", "--nodes", "8"],
+        dir.path(),
+        &["--inference-only", "--breakdown"],
+    );
 }
 
 /// `bench` measures each model and size's own peak resident size: the allocator's free pages

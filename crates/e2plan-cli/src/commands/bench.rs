@@ -68,6 +68,10 @@ pub struct BenchArgs {
     /// (`e2plan train --recompute-edges`).
     #[arg(long)]
     pub recompute_edges: bool,
+    /// Time one-graph inference alone at every `--nodes` size (with its floor, as `--large`
+    /// does): no training step and no batch, so `--reps` can be large enough to profile it.
+    #[arg(long, conflicts_with_all = ["breakdown", "reference", "visual"])]
+    pub inference_only: bool,
     /// Print JSON lines instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -370,9 +374,14 @@ pub fn run(args: &BenchArgs) -> CliResult {
     }
     if !args.json {
         say!(
-            "e2plan bench: preset {}, device {}, Graph World batches of 32 graphs, median of {} runs, {} threads",
+            "e2plan bench: preset {}, device {}, {}, median of {} runs, {} threads",
             args.preset,
             args.device,
+            if args.inference_only {
+                "one Graph World graph per size, inference only"
+            } else {
+                "Graph World batches of 32 graphs"
+            },
             args.reps,
             threads
         );
@@ -393,7 +402,9 @@ pub fn run(args: &BenchArgs) -> CliResult {
     }
     for &model in &args.models {
         for &nodes in &sizes {
-            let large = args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes);
+            // One graph, inference only: the large graph, or every size with --inference-only.
+            let large = args.inference_only
+                || (args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes));
             let own_peak = reset_peak();
             let cfg = config(args, model, bench_world(nodes).extent)?;
             let count = if large { 1 } else { 32 };

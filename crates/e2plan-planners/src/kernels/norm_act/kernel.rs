@@ -8,7 +8,7 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::pointwise::{EluFn, Pointwise, ReluFn};
-use super::rows::{self as row, Constants};
+use super::rows::{self as row, Constants, Set, Sum};
 use super::{Activation, NormInput, NormParams};
 use crate::batch::{EdgeIndex, GraphBatch};
 use crate::kernels::dispatch::flex_tensor;
@@ -160,6 +160,40 @@ impl Rows<'_> {
             Rows::Edges { u, v, edges } => {
                 let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
                 row::add(out, &u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
+            }
+        }
+    }
+
+    /// `out = act(row r · scale + shift)`, or `out += …` with `sum` (`buf`: room for one
+    /// row): as [`Rows::fill`] then the activation, with an edge's row formed and activated
+    /// in one pass instead of stored first — the same operations, so the same bits.
+    #[inline]
+    fn apply<A: Pointwise>(
+        &self,
+        r: usize,
+        out: &mut [f32],
+        buf: &mut [f32],
+        (scale, shift): (&[f32], &[f32]),
+        sum: bool,
+    ) {
+        let c = out.len();
+        match *self {
+            Rows::Edges { u, v, edges } => {
+                let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
+                let (a, b) = (&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
+                if sum {
+                    row::add_activate::<A, Sum>(out, a, b, scale, shift);
+                } else {
+                    row::add_activate::<A, Set>(out, a, b, scale, shift);
+                }
+            }
+            Rows::Dense { .. } if sum => {
+                self.fill(r, buf);
+                row::add_activated::<A>(out, buf, scale, shift);
+            }
+            Rows::Dense { .. } => {
+                self.fill(r, out);
+                row::activate::<A>(out, scale, shift);
             }
         }
     }
@@ -318,16 +352,21 @@ fn apply_with<A: Pointwise>(
     let (out, _) = match &spec.sum {
         None => par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
             for (r, o) in chunks[p].rows.clone().zip(out) {
-                rows.fill(r, o);
-                row::activate::<A>(o, scale, shift);
+                rows.apply::<A>(r, o, &mut [], (scale, shift), false);
             }
         }),
         Some(edges) => par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
-            let mut buf = vec![0f32; c];
+            let mut buf = vec![
+                0f32;
+                if matches!(rows, Rows::Dense { .. }) {
+                    c
+                } else {
+                    0
+                }
+            ];
             for (i, o) in chunks[p].nodes.clone().zip(out) {
                 for r in edges.offsets[i]..edges.offsets[i + 1] {
-                    rows.fill(r, &mut buf);
-                    row::add_activated::<A>(o, &buf, scale, shift);
+                    rows.apply::<A>(r, o, &mut buf, (scale, shift), true);
                 }
             }
         }),

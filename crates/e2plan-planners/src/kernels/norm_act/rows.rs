@@ -78,6 +78,52 @@ pub(super) fn add_activated<A: Pointwise>(
         .for_each(|(o, (&x, (&s, &t)))| *o += A::apply(x * s + t));
 }
 
+/// How a fused loop puts its value into the output.
+pub(super) trait Store {
+    fn store(out: &mut f32, x: f32);
+}
+
+/// `out = x`.
+pub(super) struct Set;
+
+/// `out += x`.
+pub(super) struct Sum;
+
+impl Store for Set {
+    #[inline(always)]
+    fn store(out: &mut f32, x: f32) {
+        *out = x;
+    }
+}
+
+impl Store for Sum {
+    #[inline(always)]
+    fn store(out: &mut f32, x: f32) {
+        *out += x;
+    }
+}
+
+/// `out = act((a + b) · scale + shift)` with [`Set`] — [`add`] then [`activate`] in one pass —
+/// or `out += …` with [`Sum`] — [`add`] into a row then [`add_activated`] — the row never
+/// stored: the same operations in the same order, so the same bits.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl",
+    "x86_64+avx2+avx+fma"
+))]
+pub(super) fn add_activate<A: Pointwise, S: Store>(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    scale: &[f32],
+    shift: &[f32],
+) {
+    let c = out.len();
+    let (a, b, scale, shift) = (&a[..c], &b[..c], &scale[..c], &shift[..c]);
+    for i in 0..c {
+        S::store(&mut out[i], A::apply((a[i] + b[i]) * scale[i] + shift[i]));
+    }
+}
+
 /// The normalisation's per-channel constants of the backward.
 #[derive(Clone, Copy)]
 pub(super) struct Constants<'a> {
@@ -194,6 +240,18 @@ mod tests {
         add_activated::<EluFn>(&mut o, &x, &scale, &shift);
         let want: Vec<f32> = (0..c).map(|i| y[i] + want[i]).collect();
         assert_eq!(bits(&o), bits(&want));
+
+        // The fused loops against the two passes they replace.
+        let (mut two, mut one) = (vec![0f32; c], vec![0f32; c]);
+        add(&mut two, &x, &y);
+        activate::<EluFn>(&mut two, &scale, &shift);
+        add_activate::<EluFn, Set>(&mut one, &x, &y, &scale, &shift);
+        assert_eq!(bits(&one), bits(&two));
+        let (mut two, mut one, mut row) = (g.clone(), g.clone(), vec![0f32; c]);
+        add(&mut row, &x, &y);
+        add_activated::<EluFn>(&mut two, &row, &scale, &shift);
+        add_activate::<EluFn, Sum>(&mut one, &x, &y, &scale, &shift);
+        assert_eq!(bits(&one), bits(&two));
 
         let k = Constants {
             mean: &mean,
