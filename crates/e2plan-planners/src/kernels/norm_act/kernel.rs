@@ -165,8 +165,9 @@ impl Rows<'_> {
     }
 
     /// `out = act(row r · scale + shift)`, or `out += …` with `sum` (`buf`: room for one
-    /// row): as [`Rows::fill`] then the activation, with an edge's row formed and activated
-    /// in one pass instead of stored first — the same operations, so the same bits.
+    /// row): as [`Rows::fill`] then the activation, with a row that is a sum (an edge's
+    /// `u[dst] + v[src]`, a dense row plus its bias) formed and activated in one pass instead
+    /// of stored first — the same operations, so the same bits.
     #[inline]
     fn apply<A: Pointwise>(
         &self,
@@ -177,21 +178,21 @@ impl Rows<'_> {
         sum: bool,
     ) {
         let c = out.len();
-        match *self {
+        let terms = match *self {
             Rows::Edges { u, v, edges } => {
                 let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
-                let (a, b) = (&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
-                if sum {
-                    row::add_activate::<A, Sum>(out, a, b, scale, shift);
-                } else {
-                    row::add_activate::<A, Set>(out, a, b, scale, shift);
-                }
+                Some((&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]))
             }
-            Rows::Dense { .. } if sum => {
+            Rows::Dense { x, bias } => bias.map(|b| (&x[r * c..(r + 1) * c], b)),
+        };
+        match terms {
+            Some((a, b)) if sum => row::add_activate::<A, Sum>(out, a, b, scale, shift),
+            Some((a, b)) => row::add_activate::<A, Set>(out, a, b, scale, shift),
+            None if sum => {
                 self.fill(r, buf);
                 row::add_activated::<A>(out, buf, scale, shift);
             }
-            Rows::Dense { .. } => {
+            None => {
                 self.fill(r, out);
                 row::activate::<A>(out, scale, shift);
             }
@@ -356,14 +357,8 @@ fn apply_with<A: Pointwise>(
             }
         }),
         Some(edges) => par_rows(c, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
-            let mut buf = vec![
-                0f32;
-                if matches!(rows, Rows::Dense { .. }) {
-                    c
-                } else {
-                    0
-                }
-            ];
+            let plain = matches!(rows, Rows::Dense { bias: None, .. });
+            let mut buf = vec![0f32; if plain { c } else { 0 }];
             for (i, o) in chunks[p].nodes.clone().zip(out) {
                 for r in edges.offsets[i]..edges.offsets[i + 1] {
                     rows.apply::<A>(r, o, &mut buf, (scale, shift), true);
