@@ -403,25 +403,25 @@ pub fn run(args: &BenchArgs) -> CliResult {
     for &model in &args.models {
         for &nodes in &sizes {
             // One graph, inference only: the large graph, or every size with --inference-only.
-            let large = args.inference_only
+            let one_graph = args.inference_only
                 || (args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes));
             let own_peak = reset_peak();
             let cfg = config(args, model, bench_world(nodes).extent)?;
-            let count = if large { 1 } else { 32 };
+            let count = if one_graph { 1 } else { 32 };
             let samples = graphs(nodes, count)?;
             let inputs = cfg.prepare(&samples, 0)?;
             let refs: Vec<&Sample> = inputs.iter().collect();
             let edges_total: u64 = samples.iter().map(|s| s.graph().num_edges() as u64).sum();
             let nodes_total: u64 = samples.iter().map(|s| s.graph().num_nodes() as u64).sum();
             ensure_fits(
-                if large {
+                if one_graph {
                     cfg.inference_bytes(1, nodes_total, edges_total)
                 } else {
                     cfg.step_bytes(count as u64, nodes_total, edges_total)
                 },
                 format!(
                     "{} {model} on {count} graph(s) of {nodes} nodes at the {} preset",
-                    if large {
+                    if one_graph {
                         "inference of"
                     } else {
                         "a training step of"
@@ -437,7 +437,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let mut parts = Vec::new();
             let mut step_products = Vec::new();
             let mut trainer =
-                (!large).then(|| Trainer::new(planner.clone(), args.preset.optimizer(), head));
+                (!one_graph).then(|| Trainer::new(planner.clone(), args.preset.optimizer(), head));
             let step = trainer.as_mut().map(|trainer| {
                 step_products = record_products(|| trainer.step_timed(&train_batch)).1;
                 median_seconds(args.reps, || parts.push(trainer.step_timed(&train_batch).1))
@@ -446,7 +446,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let one = GraphBatch::new(&refs[..1], &device);
             let one_products = record_products(|| sync(inference.forward(&one).actions)).1;
             let infer_one = median_seconds(args.reps, || sync(inference.forward(&one).actions));
-            let infer_batch = (!large).then(|| {
+            let infer_batch = (!one_graph).then(|| {
                 let batch = GraphBatch::new(&refs, &device);
                 median_seconds(args.reps, || sync(inference.forward(&batch).actions))
             });
@@ -490,7 +490,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
                 say!(
                     "{:<8} {:>6} {:>10} {:>10} {:>14} {:>14} {:>14}",
                     model,
-                    if large {
+                    if one_graph {
                         format!("{nodes}×1")
                     } else {
                         nodes.to_string()
@@ -536,7 +536,7 @@ pub fn run(args: &BenchArgs) -> CliResult {
                     );
                 }
             }
-            if args.reference && matches!(model, Model::MpVin | Model::SymMpVin) && !large {
+            if args.reference && matches!(model, Model::MpVin | Model::SymMpVin) && !one_graph {
                 let backward = |reference: bool| {
                     median_seconds(args.reps, || {
                         let out = if reference {
