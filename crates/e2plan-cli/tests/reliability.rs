@@ -101,6 +101,37 @@ fn a_resumed_run_trains_exactly_as_an_uninterrupted_one() {
     );
 }
 
+/// The program's main thread is one of the pool's workers (`RAYON_NUM_THREADS` in all), and
+/// the kernels cut their work by size, never by thread count: one, two and three compute
+/// threads train the same weights and the same metrics, byte for byte.
+#[test]
+fn any_number_of_compute_threads_trains_the_same_bits() {
+    let f = Fixture::new();
+    tiny_training_data(&f);
+    for threads in ["1", "2", "3"] {
+        let out = format!("threads-{threads}");
+        ok_with_env(
+            &train_args(&out, "2"),
+            f.path(),
+            &[("RAYON_NUM_THREADS", threads)],
+        );
+    }
+    let one = f.file("threads-1");
+    for threads in ["2", "3"] {
+        let run = f.file(&format!("threads-{threads}"));
+        assert_eq!(
+            std::fs::read(last_model(&run)).unwrap(),
+            std::fs::read(last_model(&one)).unwrap(),
+            "{threads} threads: the weights of one thread"
+        );
+        assert_eq!(
+            metrics_without_times(&run),
+            metrics_without_times(&one),
+            "{threads} threads"
+        );
+    }
+}
+
 /// Every file change of a training run is a rename of a finished temporary file. The run is
 /// stopped (aborted, as a kill would) at each of them in turn, then resumed — or started
 /// again, when it was stopped before its `config.json` existed — and must end exactly as

@@ -14,6 +14,11 @@ use e2plan_planners::{Backend, Model, ModelChoice, PolicyHead, Preset, Run, RunC
 use e2plan_worlds::{GraphWorldConfig, SplitSizes, generate};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    // This thread as one of rayon's workers: the kernels' many small splits then run here
+    // instead of each being handed to another thread (same results, faster).
+    let _ = rayon::ThreadPoolBuilder::new()
+        .use_current_thread()
+        .build_global();
     let out = PathBuf::from(std::env::args().nth(1).unwrap_or("runs/tiny".into()));
     // Small graphs, so that a few epochs are seconds on a laptop CPU.
     let world = GraphWorldConfig {

@@ -43,6 +43,17 @@
 //! assert_eq!(answer.values.len(), 24);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
+//!
+//! The kernels and the matrix products split their work with rayon's global pool, in chunks
+//! cut by size (so the bits do not depend on the threads). Called from a thread outside the
+//! pool, every split is handed to a worker and waited for, which one graph's many small
+//! passes pay for: make the calling thread one of the pool's workers at the start of the
+//! program, as the `e2plan` program does (at the cpu preset MP-VIN's training steps ran
+//! 1.1–1.9× faster so on a 2-core machine; docs/performance.md):
+//!
+//! ```
+//! let _ = rayon::ThreadPoolBuilder::new().use_current_thread().build_global();
+//! ```
 #![warn(missing_docs)]
 
 /// The pinned deep-learning framework (burn 0.22.1), re-exported for the CLI and for
