@@ -86,6 +86,16 @@ pub fn record_products<R>(f: impl FnOnce() -> R) -> (R, Vec<Product>) {
     (result, products.unwrap_or_default())
 }
 
+/// Adds `product` to this thread's list while [`record_products`] listens: for kernels that
+/// run their products with [`product_into`] on other threads.
+pub(crate) fn record_product(product: Product) {
+    RECORDED.with(|r| {
+        if let Some(list) = r.borrow_mut().as_mut() {
+            list.push(product);
+        }
+    });
+}
+
 /// `x · w` for `x: [m, k]`, `w: [k, n]`.
 pub fn matmul(x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
     let [m, k] = x.dims();
@@ -118,14 +128,10 @@ pub(crate) fn product(
     rhs: &[f32],
     rhs_read: Read,
 ) -> Vec<f32> {
-    RECORDED.with(|r| {
-        if let Some(list) = r.borrow_mut().as_mut() {
-            list.push(Product {
-                dims: [m, k, n],
-                lhs_transposed: matches!(lhs_read, Read::Transposed),
-                rhs_transposed: matches!(rhs_read, Read::Transposed),
-            });
-        }
+    record_product(Product {
+        dims: [m, k, n],
+        lhs_transposed: matches!(lhs_read, Read::Transposed),
+        rhs_transposed: matches!(rhs_read, Read::Transposed),
     });
     let mut out = Vec::<f32>::with_capacity(m * n);
     // burn-flex's rule: parallel (rayon, every thread) from 192³ multiply-adds on.

@@ -330,6 +330,80 @@ fn recomputing_the_edge_rows_and_product_changes_no_bit() {
     }
 }
 
+/// In evaluation on burn-flex `edge_mlp_summed` forms, multiplies and sums the edges tile by
+/// tile: the same output to the bit as its two kernels and the product run over all edges
+/// (at the planners' widths too, where a difference in gemm's order of summation would
+/// show), on a batch whose chunks each hold several tiles, the last one partial; and the
+/// products it records are the tiles, which cover every edge once.
+#[test]
+fn tiling_the_edges_in_evaluation_changes_no_bit() {
+    use super::matmul::record_products;
+    use super::norm_act::{EdgeRows, edge_mlp_summed, norm_act_matmul};
+    let device = Device::flex();
+    let _serial = serial();
+    device.seed(29);
+    let cfg = GraphWorldConfig {
+        nodes: 128,
+        obstacle_rule: ObstacleRule::Symmetric,
+        ..Default::default()
+    };
+    let data: Vec<Sample> = (0..3)
+        .map(|i| generate::graph_world_sample(&cfg, 7, SplitName::Train, i).unwrap())
+        .collect();
+    let batch = GraphBatch::new(&data.iter().collect::<Vec<_>>(), &device);
+    let (n, edges) = (batch.num_nodes(), batch.edges.num_edges());
+    assert!(
+        edges > 8 * 2 * 256,
+        "several tiles per chunk: {edges} edges"
+    );
+    let random = |shape: [usize; 2], mean| {
+        Tensor::<2>::random(shape, Distribution::Normal(mean, 1.5), &device)
+    };
+    for (c, m) in [(6, 5), (64, 64), (256, 256)] {
+        for act in [Activation::Relu, Activation::Elu] {
+            for with_bias in [false, true] {
+                let what = format!("{c}x{m} {act:?} bias={with_bias}");
+                let (u, v) = (random([n, c], 0.5), random([n, c], -0.3));
+                let w = random([c, m], 0.0) / (c as f32).sqrt();
+                let bias = with_bias.then(|| random([1, m], 1.0).reshape([m]));
+                let params = |k: usize| {
+                    let (gamma, beta) = (random([1, k], 1.0), random([1, k], 0.0));
+                    norm_params(&gamma, &beta, 1, &Some(running_stats(k, &device)))
+                };
+                let (first, second) = (params(c), params(m));
+                let rows = || EdgeRows {
+                    u: u.clone(),
+                    v: v.clone(),
+                    batch: &batch,
+                };
+                let ((tiled, stats), products) = record_products(|| {
+                    edge_mlp_summed(rows(), &first, w.clone(), bias.clone(), &second, act)
+                });
+                assert!(
+                    stats.iter().all(Option::is_none),
+                    "{what}: running statistics"
+                );
+                let input = NormInput::Edges {
+                    u: u.clone(),
+                    v: v.clone(),
+                    batch: &batch,
+                };
+                let (x, _) = norm_act_matmul(input, &first, act, w.clone());
+                let dense = NormInput::Dense {
+                    x,
+                    bias: bias.clone(),
+                };
+                let (whole, _) = norm_act(dense, &second, act, Some(&batch));
+                assert_eq!(values(tiled), values(whole), "{what}: output");
+                assert!(products.len() > 8, "{what}: tiles");
+                assert!(products.iter().all(|p| p.dims[1..] == [c, m]), "{what}");
+                let rows: usize = products.iter().map(|p| p.dims[0]).sum();
+                assert_eq!(rows, edges, "{what}: every edge once");
+            }
+        }
+    }
+}
+
 /// Edge rows from narrow projections recomputed in the backward (`projected_summed`) against
 /// the products, the bias and the kernel kept apart: the same output, batch statistics and
 /// gradients to the bit, except the bias's (summed over the rows in f64 here, by burn in f32).

@@ -267,8 +267,9 @@ impl Mlp {
     ) -> Tensor<2> {
         let relu = Activation::Relu;
         let bias = self.l2.bias.as_ref().map(|b| b.val());
-        if summed && self.recompute_edges {
-            let device = u.device();
+        // Training with `recompute_edges`, or evaluation (where the kernel tiles the edges).
+        let device = u.device();
+        if summed && (self.recompute_edges || !device.is_autodiff()) {
             let (first, second) = (
                 self.n1.kernel_params(step, &device),
                 self.n2.kernel_params(step, &device),

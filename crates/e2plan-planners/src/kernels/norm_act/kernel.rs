@@ -1,6 +1,7 @@
 //! The kernel itself on host buffers: the normalisation statistics, the forward pass and the
 //! hand-written backward, each over the fixed chunks of [`crate::kernels::parallel`].
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use burn::backend::flex::FlexTensor;
@@ -12,6 +13,7 @@ use super::rows::{self as row, Constants, Set, Sum};
 use super::{Activation, NormInput, NormParams};
 use crate::batch::{EdgeIndex, GraphBatch};
 use crate::kernels::dispatch::flex_tensor;
+use crate::kernels::matmul::{self, Product, Read};
 use crate::kernels::parallel::{
     Chunk, NodeRows, add_into, edge_chunks, own_edge_chunks, own_row_chunks, par_rows, row_chunks,
     sum_node_rows,
@@ -56,10 +58,6 @@ pub(super) fn flex_inputs<T>(
     sum_into: Option<&GraphBatch>,
     primitive: impl Fn(Tensor<2>) -> T,
 ) -> (T, Option<T>, Spec) {
-    let host_vec = |t: &Tensor<1>| {
-        let data = t.clone().into_data().convert::<f32>();
-        data.try_to_vec::<f32>().expect("f32 parameters")
-    };
     let (a, b, rows, channels, gather, bias) = match input {
         NormInput::Dense { x, bias } => {
             let [rows, channels] = x.dims();
@@ -81,31 +79,52 @@ pub(super) fn flex_inputs<T>(
             )
         }
     };
-    let spec = Spec {
-        rows,
-        channels,
-        field_dim: params.field_dim,
-        epsilon: params.epsilon,
-        act,
-        gather,
-        sum: sum_into.map(|b| Arc::clone(&b.edges)),
-        bias,
-        gamma: host_vec(&params.gamma),
-        beta: host_vec(&params.beta),
-        running: params
-            .running
-            .as_ref()
-            .map(|(m, v)| (host_vec(m), host_vec(v))),
-    };
-    assert_eq!(spec.channels % spec.field_dim, 0, "whole fields");
-    if let Some(e) = &spec.sum {
-        assert_eq!(
-            e.num_edges(),
-            spec.rows,
-            "summed rows are the batch's edges"
-        );
-    }
+    let sum = sum_into.map(|b| Arc::clone(&b.edges));
+    let spec = Spec::new(params, act, [rows, channels], (gather, sum), bias);
     (a, b, spec)
+}
+
+impl Spec {
+    /// The spec of `[rows, channels]` rows normalised with `params` — gathered from node
+    /// tensors along `gather`, summed into the nodes along `sum` — with the parameters on
+    /// the host.
+    pub(super) fn new(
+        params: &NormParams,
+        act: Activation,
+        [rows, channels]: [usize; 2],
+        (gather, sum): (Option<Arc<EdgeIndex>>, Option<Arc<EdgeIndex>>),
+        bias: bool,
+    ) -> Spec {
+        let host_vec = |t: &Tensor<1>| {
+            let data = t.clone().into_data().convert::<f32>();
+            data.try_to_vec::<f32>().expect("f32 parameters")
+        };
+        let spec = Spec {
+            rows,
+            channels,
+            field_dim: params.field_dim,
+            epsilon: params.epsilon,
+            act,
+            gather,
+            sum,
+            bias,
+            gamma: host_vec(&params.gamma),
+            beta: host_vec(&params.beta),
+            running: params
+                .running
+                .as_ref()
+                .map(|(m, v)| (host_vec(m), host_vec(v))),
+        };
+        assert_eq!(spec.channels % spec.field_dim, 0, "whole fields");
+        if let Some(e) = &spec.sum {
+            assert_eq!(
+                e.num_edges(),
+                spec.rows,
+                "summed rows are the batch's edges"
+            );
+        }
+        spec
+    }
 }
 
 /// The normalisation actually applied, per channel: `z = x · scale + shift`.
@@ -162,6 +181,31 @@ impl Rows<'_> {
                 row::add(out, &u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]);
             }
         }
+    }
+
+    /// Asks the CPU to start loading the node rows that edge row `r` gathers (a no-op for
+    /// dense rows and off x86-64): on a large graph the sources' rows are far apart in
+    /// memory, and gathering them one by one waits on memory for each.
+    #[inline]
+    fn prefetch(&self, r: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if let Rows::Edges { u, v, edges } = *self
+            && r < edges.num_edges()
+        {
+            use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+            let c = u.len() / edges.num_nodes().max(1);
+            let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
+            for row in [&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]] {
+                // One request per 64-byte line of the row.
+                for line in row.chunks(16) {
+                    // SAFETY: a prefetch reads nothing architecturally; the address is in
+                    // the slice.
+                    unsafe { _mm_prefetch::<_MM_HINT_T0>(line.as_ptr().cast()) };
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = r;
     }
 
     /// `out = act(row r · scale + shift)`, or `out += …` with `sum` (`buf`: room for one
@@ -277,12 +321,14 @@ fn normalisation(spec: &Spec, rows: Rows<'_>, chunks: &[Chunk]) -> Norm {
             let count = (spec.rows * d) as f64;
             let buffer = || vec![0f32; c];
             let sums = channel_sums(chunks, c, buffer, |r, buf, acc| {
+                rows.prefetch(r + PREFETCH_EDGES);
                 rows.fill(r, buf);
                 row::sum_to(acc, buf);
             });
             let mean_f = field_means(&sums, d, count);
             let mean_c = per_channel(&mean_f);
             let sq = channel_sums(chunks, c, buffer, |r, buf, acc| {
+                rows.prefetch(r + PREFETCH_EDGES);
                 rows.fill(r, buf);
                 row::sum_squares_to(acc, buf, &mean_c);
             });
@@ -353,6 +399,7 @@ fn apply_with<A: Pointwise>(
     let (out, _) = match &spec.sum {
         None => par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
             for (r, o) in chunks[p].rows.clone().zip(out) {
+                rows.prefetch(r + PREFETCH_EDGES);
                 rows.apply::<A>(r, o, &mut [], (scale, shift), false);
             }
         }),
@@ -361,12 +408,113 @@ fn apply_with<A: Pointwise>(
             let mut buf = vec![0f32; if plain { c } else { 0 }];
             for (i, o) in chunks[p].nodes.clone().zip(out) {
                 for r in edges.offsets[i]..edges.offsets[i + 1] {
+                    rows.prefetch(r + PREFETCH_EDGES);
                     rows.apply::<A>(r, o, &mut buf, (scale, shift), true);
                 }
             }
         }),
     };
     out
+}
+
+/// Edges per tile of [`edge_mlp_summed_running`]: a tile's two row blocks stay in a core's L2
+/// cache (2 × 256 KB at the paper's 256 channels).
+const TILE_EDGES: usize = 256;
+
+/// How many edges ahead [`Rows::prefetch`] asks for the rows to gather.
+const PREFETCH_EDGES: usize = 8;
+
+/// `Σ_{j→i} act(norm₂(act(norm₁(u_i + v_j)) · w + bias))` per node, both normalisations with
+/// their running statistics (evaluation): `first` the spec of the edges' kernel, `second` of
+/// the dense kernel over the product's rows summed into the nodes, `w: [C₁, C₂]` row-major.
+/// The same operations in the same order as [`forward`] of `first`, the product and
+/// [`forward`] of `second`, so the same bits (gemm sums each output over the whole `C₁` in
+/// one block at these widths; tested against the three passes) — but tile by tile: each
+/// chunk of whole nodes forms [`TILE_EDGES`] edges' rows, multiplies them and sums them into
+/// its nodes while they are in cache, instead of writing and reading back two
+/// `[edges, channels]` blocks (on a 100 000-node graph, 317 MB each at 64 channels).
+pub(super) fn edge_mlp_summed_running(
+    first: &Spec,
+    second: &Spec,
+    (u, v): (&[f32], &[f32]),
+    w: &[f32],
+    bias: Option<&[f32]>,
+) -> FlexTensor {
+    match first.act {
+        Activation::Relu => edge_mlp_summed_running_with::<ReluFn>(first, second, (u, v), w, bias),
+        Activation::Elu => edge_mlp_summed_running_with::<EluFn>(first, second, (u, v), w, bias),
+    }
+}
+
+fn edge_mlp_summed_running_with<A: Pointwise>(
+    first: &Spec,
+    second: &Spec,
+    (u, v): (&[f32], &[f32]),
+    w: &[f32],
+    bias: Option<&[f32]>,
+) -> FlexTensor {
+    let edges = first
+        .gather
+        .as_deref()
+        .expect("the first kernel's rows are edges");
+    assert!(
+        first.running.is_some() && second.running.is_some(),
+        "running statistics"
+    );
+    assert_eq!(first.act, second.act, "one activation");
+    let (c, n) = (first.channels, second.channels);
+    assert_eq!(w.len(), c * n, "w: [{c}, {n}]");
+    let rows = rows_of(first, u, Some(v));
+    // With running statistics the normalisations read no rows.
+    let norm1 = normalisation(first, rows, &[]);
+    let norm2 = normalisation(second, Rows::Dense { x: &[], bias }, &[]);
+    let tiles = |rows: Range<usize>| {
+        rows.clone()
+            .step_by(TILE_EDGES)
+            .map(move |t| t..(t + TILE_EDGES).min(rows.end))
+    };
+    let chunks = own_edge_chunks(edges);
+    for t in chunks.iter().flat_map(|ch| tiles(ch.rows.clone())) {
+        matmul::record_product(Product {
+            dims: [t.len(), c, n],
+            lhs_transposed: false,
+            rhs_transposed: false,
+        });
+    }
+    let (out, _) = par_rows(n, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
+        let chunk = &chunks[p];
+        let mut nodes: Vec<&mut [f32]> = out.collect();
+        let mut h = vec![0f32; TILE_EDGES * c];
+        let mut z = Vec::<f32>::with_capacity(TILE_EDGES * n);
+        let mut buf = vec![0f32; if bias.is_none() { n } else { 0 }];
+        for tile in tiles(chunk.rows.clone()) {
+            let h = &mut h[..tile.len() * c];
+            for (r, row) in tile.clone().zip(h.chunks_exact_mut(c)) {
+                rows.prefetch(r + PREFETCH_EDGES);
+                rows.apply::<A>(r, row, &mut [], (&norm1.scale, &norm1.shift), false);
+            }
+            z.clear();
+            let dst = &mut z.spare_capacity_mut()[..tile.len() * n];
+            matmul::product_into(
+                [tile.len(), c, n],
+                h,
+                Read::Plain,
+                w,
+                Read::Plain,
+                dst,
+                false,
+            );
+            // SAFETY: `product_into` wrote all `tile.len() · n` elements.
+            unsafe { z.set_len(tile.len() * n) };
+            let products = Rows::Dense { x: &z, bias };
+            for r in tile.clone() {
+                let node = &mut nodes[edges.dst[r] as usize - chunk.nodes.start];
+                let scale_shift = (&norm2.scale[..], &norm2.shift[..]);
+                products.apply::<A>(r - tile.start, node, &mut buf, scale_shift, true);
+            }
+        }
+    });
+    flex_tensor(out, [edges.num_nodes(), n])
 }
 
 /// The gradients of the kernel's inputs: of `a` (x or u), of `b` (bias or v), γ and β.
@@ -414,6 +562,7 @@ fn backward_with<A: Pointwise>(
     };
     let scale = &norm.scale[..];
     let local = |r: usize, dz: &mut [f32], xhat: &mut [f32]| {
+        rows.prefetch(r + PREFETCH_EDGES);
         rows.fill(r, dz);
         row::local_gradient::<A>(dz, xhat, grad_row(r), constants);
     };

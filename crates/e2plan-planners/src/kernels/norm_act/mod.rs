@@ -34,6 +34,8 @@ mod kernel;
 mod pointwise;
 mod rows;
 
+use std::sync::Arc;
+
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::Tensor;
 use burn::tensor::activation::{elu, relu};
@@ -199,6 +201,29 @@ pub fn edge_mlp_summed(
         .all(on_autodiff_flex);
     if tracked {
         return autodiff::edge_mlp_summed(EdgeRows { u, v, batch }, first, w, bias, second, act);
+    }
+    let flex = |t: &Tensor<2>| t.clone().try_into_primitive::<Flex>().ok().map(contiguous);
+    let plain = (flex(&u), flex(&v), flex(&w));
+    let bias_flex = bias.as_ref().map(|b| flex(&b.clone().unsqueeze_dim(0)));
+    if let ((Some(u), Some(v), Some(w)), Some(_), Some(_)) =
+        (plain, &first.running, &second.running)
+        && bias_flex.as_ref().is_none_or(Option::is_some)
+    {
+        // Evaluation on burn-flex: the edges in cache-sized tiles, nothing per edge stored.
+        let (c, n) = (u.layout().shape()[1], w.layout().shape()[1]);
+        let e = Arc::clone(&batch.edges);
+        let rows = e.num_edges();
+        let spec1 = kernel::Spec::new(first, act, [rows, c], (Some(Arc::clone(&e)), None), false);
+        let spec2 = kernel::Spec::new(second, act, [rows, n], (None, Some(e)), bias.is_some());
+        let bias_host = bias_flex.flatten();
+        let out = kernel::edge_mlp_summed_running(
+            &spec1,
+            &spec2,
+            (values(&u), values(&v)),
+            values(&w),
+            bias_host.as_ref().map(values),
+        );
+        return (Tensor::from_primitive::<Flex>(out), [None, None]);
     }
     let (x, s1) = norm_act_matmul(input(), first, act, w);
     let (y, s2) = norm_act(dense(x), second, act, Some(batch));
