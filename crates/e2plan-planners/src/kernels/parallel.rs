@@ -18,7 +18,7 @@ pub(crate) struct Chunk {
 /// At most this many chunks, of at least [`MIN_CHUNK_ROWS`] rows: a function of the sizes
 /// only (not of the thread count), so that every sum is taken in the same order on every
 /// machine and run — training is bit-for-bit reproducible.
-const MAX_CHUNKS: usize = 8;
+pub(crate) const MAX_CHUNKS: usize = 8;
 const MIN_CHUNK_ROWS: usize = 1024;
 
 /// The chunks of work whose results do not depend on where the rows are cut (every row or

@@ -412,8 +412,9 @@ impl PlannerConfig {
     /// About how many bytes one forward pass in evaluation mode takes on `graphs` graphs with
     /// `nodes` nodes and `edges` message edges in all: nothing is kept for a backward, so
     /// about two layer applications' activations of [`PlannerConfig::step_bytes`] are alive
-    /// at once (for Sym-MP-VIN with sum or mean aggregation only per-node ones: its fused
-    /// kernel never forms per-edge rows; a visual planner's encoder holds its views once,
+    /// at once (with sum or mean aggregation only per-node ones and, for MP-VIN, a bounded
+    /// number of edge rows: Sym-MP-VIN's fused kernel never forms per-edge rows, MP-VIN's
+    /// evaluation forms them in tiles; a visual planner's encoder holds its views once,
     /// without gradients). An estimate, for refusing a graph too large to plan on before it
     /// is tried (measured on one 100 000-node graph: `docs/performance.md`).
     pub fn inference_bytes(&self, graphs: u64, nodes: u64, edges: u64) -> u64 {
@@ -432,12 +433,18 @@ impl PlannerConfig {
                 let views = step.saturating_sub(v.planner.step_bytes(graphs, nodes, edges)) / 2;
                 planner.saturating_add(views)
             }
-            // Two applications' per-edge rows (the first kernel's output and the product's)
-            // and per-node ones at a time, whether or not training recomputes them.
+            // Two applications' per-node rows at a time and, with max aggregation, their
+            // per-edge rows (the first kernel's output and the product's); with sum or mean,
+            // evaluation on burn-flex forms ψ's edges in tiles, a bounded number of rows at
+            // once (on a GPU backend the per-edge rows are in the GPU's memory).
             Self::MpVin(c) => {
                 let hidden = c.mp_h.max(c.mp_q) as u64;
                 let width = (c.l_h.max(c.l_q) as u64).max(hidden);
-                let per_edge = edges.saturating_mul(hidden).saturating_mul(3);
+                let per_edge = if c.aggregation == Aggregation::Max {
+                    edges.saturating_mul(hidden).saturating_mul(3)
+                } else {
+                    (crate::kernels::norm_act::TILED_ROWS as u64).saturating_mul(hidden)
+                };
                 let per_node = nodes.saturating_mul(width).saturating_mul(8);
                 let weights = hidden.saturating_mul(hidden).saturating_mul(2);
                 per_edge
@@ -921,6 +928,24 @@ pub(crate) mod tests {
             let twice = config.inference_bytes(1, 2 * nodes, 2 * edges);
             let ratio = twice as f64 / once as f64;
             assert!((1.9..2.1).contains(&ratio), "{model:?}: ×{ratio}");
+        }
+    }
+
+    /// Plain MP-VIN's evaluation estimate stays at or above the peaks `e2plan bench` measured
+    /// on one 100 000-node graph (`docs/performance.md`, Evaluation: ψ's edges in tiles:
+    /// 0.26 GB at the cpu preset, 0.68 GB at the paper's, the whole process) and within 4× of
+    /// them, so that `plan` refuses no graph that fits by far.
+    #[test]
+    fn the_inference_estimate_bounds_the_measured_peaks() {
+        use crate::{Model, ModelChoice, PolicyHead, Preset};
+        let choice = ModelChoice::new(Model::MpVin, PolicyHead::Continuous);
+        for (preset, peak_gb) in [(Preset::Cpu, 0.26), (Preset::Paper, 0.68)] {
+            let config = preset.planner(&choice).unwrap();
+            let estimate = config.inference_bytes(1, 100_000, 1_238_382) as f64 / 1e9;
+            assert!(
+                (peak_gb..4.0 * peak_gb).contains(&estimate),
+                "{preset:?}: {estimate} GB against {peak_gb} GB"
+            );
         }
     }
 

@@ -421,6 +421,10 @@ fn apply_with<A: Pointwise>(
 /// cache (2 × 256 KB at the paper's 256 channels).
 const TILE_EDGES: usize = 256;
 
+/// The most edge rows of the hidden width [`edge_mlp_summed_running`] holds at once: two
+/// blocks of a tile per chunk.
+pub(crate) const TILED_ROWS: usize = crate::kernels::parallel::MAX_CHUNKS * 2 * TILE_EDGES;
+
 /// How many edges ahead [`Rows::prefetch`] asks for the rows to gather.
 const PREFETCH_EDGES: usize = 8;
 

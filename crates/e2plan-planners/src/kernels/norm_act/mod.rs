@@ -31,6 +31,8 @@
 
 mod autodiff;
 mod kernel;
+
+pub(crate) use kernel::TILED_ROWS;
 mod pointwise;
 mod rows;
 
