@@ -433,14 +433,16 @@ impl PlannerConfig {
                 let views = step.saturating_sub(v.planner.step_bytes(graphs, nodes, edges)) / 2;
                 planner.saturating_add(views)
             }
-            // Two applications' per-node rows at a time and, with max aggregation, their
-            // per-edge rows (the first kernel's output and the product's); with sum or mean,
-            // evaluation on burn-flex forms ψ's edges in tiles, a bounded number of rows at
-            // once (on a GPU backend the per-edge rows are in the GPU's memory).
+            // Two applications' per-node rows at a time and, with max aggregation or a hidden
+            // layer too wide to tile, their per-edge rows (the first kernel's output and the
+            // product's); otherwise evaluation on burn-flex forms ψ's edges in tiles, a
+            // bounded number of rows at once (on a GPU backend the per-edge rows are in the
+            // GPU's memory).
             Self::MpVin(c) => {
                 let hidden = c.mp_h.max(c.mp_q) as u64;
                 let width = (c.l_h.max(c.l_q) as u64).max(hidden);
-                let per_edge = if c.aggregation == Aggregation::Max {
+                let tiled = crate::kernels::norm_act::tiles_pay(hidden as usize, hidden as usize);
+                let per_edge = if c.aggregation == Aggregation::Max || !tiled {
                     edges.saturating_mul(hidden).saturating_mul(3)
                 } else {
                     (crate::kernels::norm_act::TILED_ROWS as u64).saturating_mul(hidden)

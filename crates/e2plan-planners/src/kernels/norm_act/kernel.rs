@@ -419,11 +419,11 @@ fn apply_with<A: Pointwise>(
 
 /// Edges per tile of [`edge_mlp_summed_running`]: a tile's two row blocks stay in a core's L2
 /// cache (2 × 256 KB at the paper's 256 channels).
-const TILE_EDGES: usize = 256;
+const TILE_ROWS: usize = 256;
 
 /// The most edge rows of the hidden width [`edge_mlp_summed_running`] holds at once: two
 /// blocks of a tile per chunk.
-pub(crate) const TILED_ROWS: usize = crate::kernels::parallel::MAX_CHUNKS * 2 * TILE_EDGES;
+pub(crate) const TILED_ROWS: usize = crate::kernels::parallel::MAX_CHUNKS * 2 * TILE_ROWS;
 
 /// How many edges ahead [`Rows::prefetch`] asks for the rows to gather.
 const PREFETCH_EDGES: usize = 8;
@@ -434,7 +434,7 @@ const PREFETCH_EDGES: usize = 8;
 /// The same operations in the same order as [`forward`] of `first`, the product and
 /// [`forward`] of `second`, so the same bits (gemm sums each output over the whole `C₁` in
 /// one block at these widths; tested against the three passes) — but tile by tile: each
-/// chunk of whole nodes forms [`TILE_EDGES`] edges' rows, multiplies them and sums them into
+/// chunk of whole nodes forms [`TILE_ROWS`] edges' rows, multiplies them and sums them into
 /// its nodes while they are in cache, instead of writing and reading back two
 /// `[edges, channels]` blocks (on a 100 000-node graph, 317 MB each at 64 channels).
 pub(super) fn edge_mlp_summed_running(
@@ -472,24 +472,13 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
     // With running statistics the normalisations read no rows.
     let norm1 = normalisation(first, rows, &[]);
     let norm2 = normalisation(second, Rows::Dense { x: &[], bias }, &[]);
-    let tiles = |rows: Range<usize>| {
-        rows.clone()
-            .step_by(TILE_EDGES)
-            .map(move |t| t..(t + TILE_EDGES).min(rows.end))
-    };
     let chunks = own_edge_chunks(edges);
-    for t in chunks.iter().flat_map(|ch| tiles(ch.rows.clone())) {
-        matmul::record_product(Product {
-            dims: [t.len(), c, n],
-            lhs_transposed: false,
-            rhs_transposed: false,
-        });
-    }
+    record_tiles(&chunks, c, n);
     let (out, _) = par_rows(n, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
         let chunk = &chunks[p];
         let mut nodes: Vec<&mut [f32]> = out.collect();
-        let mut h = vec![0f32; TILE_EDGES * c];
-        let mut z = Vec::<f32>::with_capacity(TILE_EDGES * n);
+        let mut h = vec![0f32; TILE_ROWS * c];
+        let mut z = Vec::<f32>::with_capacity(TILE_ROWS * n);
         let mut buf = vec![0f32; if bias.is_none() { n } else { 0 }];
         for tile in tiles(chunk.rows.clone()) {
             let h = &mut h[..tile.len() * c];
@@ -519,6 +508,35 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
         }
     });
     flex_tensor(out, [edges.num_nodes(), n])
+}
+
+/// Whether [`edge_mlp_summed_running`] tiles a hidden layer `[c, n]`: gemm packs the weight
+/// again for every tile, which costs little while the weight stays in a core's L2 cache
+/// (≤ 256 KB: MP-VIN's `256 × 256` at the paper preset). Wider weights keep the three passes
+/// (measured once with the tiles applied to every product of evaluation: Sym-MP-VIN's dense
+/// weights, up to `1 040 × 1 040`, then planned a 100 000-node graph in 7.3–8.1 s against
+/// 6.6–7.9 s untiled).
+pub(crate) fn tiles_pay(c: usize, n: usize) -> bool {
+    c.saturating_mul(n) <= TILE_ROWS * TILE_ROWS
+}
+
+/// `rows` in tiles of [`TILE_ROWS`], the last one partial.
+fn tiles(rows: Range<usize>) -> impl Iterator<Item = Range<usize>> {
+    let end = rows.end;
+    rows.step_by(TILE_ROWS)
+        .map(move |t| t..(t + TILE_ROWS).min(end))
+}
+
+/// Records, for `e2plan bench`'s floor, the products of the tiles of `chunks` (`[tile, c] ·
+/// [c, n]`), as they will run on the pool's threads.
+fn record_tiles(chunks: &[Chunk], c: usize, n: usize) {
+    for t in chunks.iter().flat_map(|ch| tiles(ch.rows.clone())) {
+        matmul::record_product(Product {
+            dims: [t.len(), c, n],
+            lhs_transposed: false,
+            rhs_transposed: false,
+        });
+    }
 }
 
 /// The gradients of the kernel's inputs: of `a` (x or u), of `b` (bias or v), γ and β.

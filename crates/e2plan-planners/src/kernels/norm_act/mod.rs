@@ -32,7 +32,7 @@
 mod autodiff;
 mod kernel;
 
-pub(crate) use kernel::TILED_ROWS;
+pub(crate) use kernel::{TILED_ROWS, tiles_pay};
 mod pointwise;
 mod rows;
 
@@ -210,6 +210,7 @@ pub fn edge_mlp_summed(
     if let ((Some(u), Some(v), Some(w)), Some(_), Some(_)) =
         (plain, &first.running, &second.running)
         && bias_flex.as_ref().is_none_or(Option::is_some)
+        && kernel::tiles_pay(w.layout().shape()[0], w.layout().shape()[1])
     {
         // Evaluation on burn-flex: the edges in cache-sized tiles, nothing per edge stored.
         let (c, n) = (u.layout().shape()[1], w.layout().shape()[1]);
