@@ -104,19 +104,6 @@ impl<E: std::fmt::Display> From<E> for CliError {
 /// The result of a command.
 pub type CliResult<T = ()> = Result<T, CliError>;
 
-/// Makes this thread worker 0 of rayon's global pool (`RAYON_NUM_THREADS` threads in all, this
-/// one included). The kernels and gemm split their work with rayon; called from a thread
-/// outside the pool, every split is handed to a worker and waited for, which one graph's
-/// many small passes pay for in context switches. From inside the pool a split runs on the
-/// calling thread and the other workers steal from it. The chunks, and so the bits, do not
-/// depend on which thread runs them.
-fn use_main_thread_in_pool() {
-    // It fails only if the global pool already exists, and then the work runs on that one.
-    let _ = rayon::ThreadPoolBuilder::new()
-        .use_current_thread()
-        .build_global();
-}
-
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
@@ -154,7 +141,8 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    use_main_thread_in_pool();
+    // The kernels' splits run on this thread rather than being handed over (same bits).
+    e2plan_planners::use_this_thread_in_pool();
     let result = match &cli.command {
         Command::Generate(world) => generate::run(world),
         Command::Import(Import::Gppn(args)) => import::run(args),

@@ -13,11 +13,9 @@ use e2plan_planners::{Run, plan};
 use e2plan_worlds::GraphJson;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    // This thread as one of rayon's workers: the kernels' many small splits then run here
-    // instead of each being handed to another thread (same results, faster).
-    let _ = rayon::ThreadPoolBuilder::new()
-        .use_current_thread()
-        .build_global();
+    // The kernels' many small splits then run on this thread instead of each being handed
+    // to another (same results, faster).
+    e2plan_planners::use_this_thread_in_pool();
     let mut args = std::env::args().skip(1).map(PathBuf::from);
     let (Some(run_dir), Some(graph_file)) = (args.next(), args.next()) else {
         return Err("usage: plan_json RUN_DIR GRAPH.json".into());

@@ -14,11 +14,9 @@ use e2plan_planners::{Backend, Model, ModelChoice, PolicyHead, Preset, Run, RunC
 use e2plan_worlds::{GraphWorldConfig, SplitSizes, generate};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    // This thread as one of rayon's workers: the kernels' many small splits then run here
-    // instead of each being handed to another thread (same results, faster).
-    let _ = rayon::ThreadPoolBuilder::new()
-        .use_current_thread()
-        .build_global();
+    // The kernels' many small splits then run on this thread instead of each being handed
+    // to another (same results, faster).
+    e2plan_planners::use_this_thread_in_pool();
     let out = PathBuf::from(std::env::args().nth(1).unwrap_or("runs/tiny".into()));
     // Small graphs, so that a few epochs are seconds on a laptop CPU.
     let world = GraphWorldConfig {

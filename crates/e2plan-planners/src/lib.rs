@@ -47,14 +47,27 @@
 //! The kernels and the matrix products split their work with rayon's global pool, in chunks
 //! cut by size (so the bits do not depend on the threads). Called from a thread outside the
 //! pool, every split is handed to a worker and waited for, which one graph's many small
-//! passes pay for: make the calling thread one of the pool's workers at the start of the
-//! program, as the `e2plan` program does (at the cpu preset MP-VIN's training steps ran
-//! 1.1–1.9× faster so on a 2-core machine; docs/performance.md):
-//!
-//! ```
-//! let _ = rayon::ThreadPoolBuilder::new().use_current_thread().build_global();
-//! ```
+//! passes pay for: call [`use_this_thread_in_pool`] at the start of the program, as the
+//! `e2plan` program does (at the cpu preset MP-VIN's training steps ran 1.1–1.9× faster so on
+//! a 2-core machine; docs/performance.md).
 #![warn(missing_docs)]
+
+/// Makes the calling thread worker 0 of rayon's global pool (`RAYON_NUM_THREADS` threads in
+/// all, this one included), so that the kernels' and gemm's splits run on it and the other
+/// workers steal from it, instead of each split being handed to a worker and waited for. Call
+/// it once, first thing in `main`, before anything uses rayon; if the global pool already
+/// exists it does nothing (the work then runs on that pool, with the handoffs). The chunks,
+/// and so the results, do not depend on which thread runs them.
+///
+/// ```
+/// e2plan_planners::use_this_thread_in_pool();
+/// ```
+pub fn use_this_thread_in_pool() {
+    // It fails only if the global pool already exists.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .use_current_thread()
+        .build_global();
+}
 
 /// The pinned deep-learning framework (burn 0.22.1), re-exported for the CLI and for
 /// programs that embed a planner.

@@ -183,17 +183,18 @@ impl Rows<'_> {
         }
     }
 
-    /// Asks the CPU to start loading the node rows that edge row `r` gathers (a no-op for
-    /// dense rows and off x86-64): on a large graph the sources' rows are far apart in
-    /// memory, and gathering them one by one waits on memory for each.
+    /// Asks the CPU to start loading the `c`-wide node rows that the edge row
+    /// [`PREFETCH_EDGES`] after `r` gathers (a no-op for dense rows, past the last edge and
+    /// off x86-64): on a large graph the sources' rows are far apart in memory, and gathering
+    /// them one by one waits on memory for each.
     #[inline]
-    fn prefetch(&self, r: usize) {
+    fn prefetch_ahead(&self, r: usize, c: usize) {
+        let r = r + PREFETCH_EDGES;
         #[cfg(target_arch = "x86_64")]
         if let Rows::Edges { u, v, edges } = *self
             && r < edges.num_edges()
         {
             use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
-            let c = u.len() / edges.num_nodes().max(1);
             let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
             for row in [&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]] {
                 // One request per 64-byte line of the row.
@@ -205,7 +206,7 @@ impl Rows<'_> {
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        let _ = r;
+        let _ = (r, c);
     }
 
     /// `out = act(row r · scale + shift)`, or `out += …` with `sum` (`buf`: room for one
@@ -321,14 +322,14 @@ fn normalisation(spec: &Spec, rows: Rows<'_>, chunks: &[Chunk]) -> Norm {
             let count = (spec.rows * d) as f64;
             let buffer = || vec![0f32; c];
             let sums = channel_sums(chunks, c, buffer, |r, buf, acc| {
-                rows.prefetch(r + PREFETCH_EDGES);
+                rows.prefetch_ahead(r, c);
                 rows.fill(r, buf);
                 row::sum_to(acc, buf);
             });
             let mean_f = field_means(&sums, d, count);
             let mean_c = per_channel(&mean_f);
             let sq = channel_sums(chunks, c, buffer, |r, buf, acc| {
-                rows.prefetch(r + PREFETCH_EDGES);
+                rows.prefetch_ahead(r, c);
                 rows.fill(r, buf);
                 row::sum_squares_to(acc, buf, &mean_c);
             });
@@ -399,7 +400,7 @@ fn apply_with<A: Pointwise>(
     let (out, _) = match &spec.sum {
         None => par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
             for (r, o) in chunks[p].rows.clone().zip(out) {
-                rows.prefetch(r + PREFETCH_EDGES);
+                rows.prefetch_ahead(r, c);
                 rows.apply::<A>(r, o, &mut [], (scale, shift), false);
             }
         }),
@@ -408,7 +409,7 @@ fn apply_with<A: Pointwise>(
             let mut buf = vec![0f32; if plain { c } else { 0 }];
             for (i, o) in chunks[p].nodes.clone().zip(out) {
                 for r in edges.offsets[i]..edges.offsets[i + 1] {
-                    rows.prefetch(r + PREFETCH_EDGES);
+                    rows.prefetch_ahead(r, c);
                     rows.apply::<A>(r, o, &mut buf, (scale, shift), true);
                 }
             }
@@ -425,7 +426,7 @@ const TILE_ROWS: usize = 256;
 /// blocks of a tile per chunk.
 pub(crate) const TILED_ROWS: usize = crate::kernels::parallel::MAX_CHUNKS * 2 * TILE_ROWS;
 
-/// How many edges ahead [`Rows::prefetch`] asks for the rows to gather.
+/// How many edges ahead [`Rows::prefetch_ahead`] asks for the rows to gather.
 const PREFETCH_EDGES: usize = 8;
 
 /// `Σ_{j→i} act(norm₂(act(norm₁(u_i + v_j)) · w + bias))` per node, both normalisations with
@@ -472,6 +473,8 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
     // With running statistics the normalisations read no rows.
     let norm1 = normalisation(first, rows, &[]);
     let norm2 = normalisation(second, Rows::Dense { x: &[], bias }, &[]);
+    let first_norm = (&norm1.scale[..], &norm1.shift[..]);
+    let second_norm = (&norm2.scale[..], &norm2.shift[..]);
     let chunks = own_edge_chunks(edges);
     record_tiles(&chunks, c, n);
     let (out, _) = par_rows(n, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
@@ -483,8 +486,8 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
         for tile in tiles(chunk.rows.clone()) {
             let h = &mut h[..tile.len() * c];
             for (r, row) in tile.clone().zip(h.chunks_exact_mut(c)) {
-                rows.prefetch(r + PREFETCH_EDGES);
-                rows.apply::<A>(r, row, &mut [], (&norm1.scale, &norm1.shift), false);
+                rows.prefetch_ahead(r, c);
+                rows.apply::<A>(r, row, &mut [], first_norm, false);
             }
             z.clear();
             let dst = &mut z.spare_capacity_mut()[..tile.len() * n];
@@ -502,8 +505,7 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
             let products = Rows::Dense { x: &z, bias };
             for r in tile.clone() {
                 let node = &mut nodes[edges.dst[r] as usize - chunk.nodes.start];
-                let scale_shift = (&norm2.scale[..], &norm2.shift[..]);
-                products.apply::<A>(r - tile.start, node, &mut buf, scale_shift, true);
+                products.apply::<A>(r - tile.start, node, &mut buf, second_norm, true);
             }
         }
     });
@@ -584,7 +586,7 @@ fn backward_with<A: Pointwise>(
     };
     let scale = &norm.scale[..];
     let local = |r: usize, dz: &mut [f32], xhat: &mut [f32]| {
-        rows.prefetch(r + PREFETCH_EDGES);
+        rows.prefetch_ahead(r, c);
         rows.fill(r, dz);
         row::local_gradient::<A>(dz, xhat, grad_row(r), constants);
     };

@@ -204,33 +204,52 @@ pub fn edge_mlp_summed(
     if tracked {
         return autodiff::edge_mlp_summed(EdgeRows { u, v, batch }, first, w, bias, second, act);
     }
-    let flex = |t: &Tensor<2>| t.clone().try_into_primitive::<Flex>().ok().map(contiguous);
-    let plain = (flex(&u), flex(&v), flex(&w));
-    let bias_flex = bias.as_ref().map(|b| flex(&b.clone().unsqueeze_dim(0)));
-    if let ((Some(u), Some(v), Some(w)), Some(_), Some(_)) =
-        (plain, &first.running, &second.running)
-        && bias_flex.as_ref().is_none_or(Option::is_some)
-        && kernel::tiles_pay(w.layout().shape()[0], w.layout().shape()[1])
-    {
-        // Evaluation on burn-flex: the edges in cache-sized tiles, nothing per edge stored.
-        let (c, n) = (u.layout().shape()[1], w.layout().shape()[1]);
-        let e = Arc::clone(&batch.edges);
-        let rows = e.num_edges();
-        let spec1 = kernel::Spec::new(first, act, [rows, c], (Some(Arc::clone(&e)), None), false);
-        let spec2 = kernel::Spec::new(second, act, [rows, n], (None, Some(e)), bias.is_some());
-        let bias_host = bias_flex.flatten();
-        let out = kernel::edge_mlp_summed_running(
-            &spec1,
-            &spec2,
-            (values(&u), values(&v)),
-            values(&w),
-            bias_host.as_ref().map(values),
-        );
-        return (Tensor::from_primitive::<Flex>(out), [None, None]);
+    if let Some(y) = edge_mlp_tiled((&u, &v, batch), first, &w, bias.as_ref(), second, act) {
+        return (y, [None, None]);
     }
     let (x, s1) = norm_act_matmul(input(), first, act, w);
     let (y, s2) = norm_act(dense(x), second, act, Some(batch));
     (y, [s1, s2])
+}
+
+/// [`edge_mlp_summed`] in evaluation on burn-flex (both normalisations on their running
+/// statistics, every tensor a plain flex one, a hidden layer narrow enough to tile): the
+/// edges in cache-sized tiles, nothing per edge stored (`kernel::edge_mlp_summed_running`).
+/// `None` where that does not apply.
+fn edge_mlp_tiled(
+    (u, v, batch): (&Tensor<2>, &Tensor<2>, &GraphBatch),
+    first: &NormParams,
+    w: &Tensor<2>,
+    bias: Option<&Tensor<1>>,
+    second: &NormParams,
+    act: Activation,
+) -> Option<Tensor<2>> {
+    first.running.as_ref()?;
+    second.running.as_ref()?;
+    let flex = |t: &Tensor<2>| t.clone().try_into_primitive::<Flex>().ok().map(contiguous);
+    let (u, v, w) = (flex(u)?, flex(v)?, flex(w)?);
+    let bias = match bias {
+        Some(b) => Some(flex(&b.clone().unsqueeze_dim(0))?),
+        None => None,
+    };
+    let [c, n] = [w.layout().shape()[0], w.layout().shape()[1]];
+    // (Mismatched widths take the untiled path, whose product names them.)
+    if u.layout().shape()[1] != c || !kernel::tiles_pay(c, n) {
+        return None;
+    }
+    let e = Arc::clone(&batch.edges);
+    let rows = e.num_edges();
+    let gathered = (Some(Arc::clone(&e)), None);
+    let first = kernel::Spec::new(first, act, [rows, c], gathered, false);
+    let second = kernel::Spec::new(second, act, [rows, n], (None, Some(e)), bias.is_some());
+    let out = kernel::edge_mlp_summed_running(
+        &first,
+        &second,
+        (values(&u), values(&v)),
+        values(&w),
+        bias.as_ref().map(values),
+    );
+    Some(Tensor::from_primitive::<Flex>(out))
 }
 
 /// Edge rows whose node tensors are narrow projections: `u = xu · w + bias`, `v = xv · w`.
