@@ -11,6 +11,7 @@ use e2plan_planners::{
 };
 use e2plan_symmetry::Group;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
+use rayon::prelude::*;
 
 use crate::files::ensure_fits;
 use crate::{CliError, CliResult};
@@ -116,11 +117,14 @@ impl Floor {
         (!distinct.is_empty()).then_some(Self(distinct))
     }
 
-    /// One timing of the floor: each distinct product run once on fixed operands after a
-    /// warm-up run on them (operands allocated outside the timing, one shape at a time),
-    /// times how often it ran, summed.
+    /// One timing of the floor: each distinct product that ran split over the pool run once
+    /// on fixed operands after a warm-up run on them (operands allocated outside the
+    /// timing, one shape at a time), times how often it ran; plus the products that ran one
+    /// per thread beside each other (evaluation's tiles, [`Product::spread`]) all run again
+    /// that way, spread over the pool, each thread reusing one output buffer.
     fn seconds(&self) -> f64 {
-        self.0
+        let (spread, whole): (Vec<_>, Vec<_>) = self.0.iter().partition(|(p, _)| p.spread);
+        let whole: f64 = whole
             .iter()
             .map(|(p, count)| {
                 let (lhs, rhs) = p.operands();
@@ -129,7 +133,22 @@ impl Floor {
                 std::hint::black_box(p.run(&lhs, &rhs));
                 t.elapsed().as_secs_f64() * *count as f64
             })
-            .sum()
+            .sum();
+        if spread.is_empty() {
+            return whole;
+        }
+        let operands: Vec<_> = spread.iter().map(|(p, _)| p.operands()).collect();
+        let jobs: Vec<usize> = (spread.iter().enumerate())
+            .flat_map(|(i, &(_, count))| std::iter::repeat_n(i, count))
+            .collect();
+        let run = |out: &mut Vec<f32>, &i: &usize| {
+            let (lhs, rhs) = &operands[i];
+            std::hint::black_box(spread[i].0.run_into(lhs, rhs, out));
+        };
+        (0..spread.len()).for_each(|i| run(&mut Vec::new(), &i));
+        let t = Instant::now();
+        jobs.par_iter().for_each_init(Vec::new, run);
+        whole + t.elapsed().as_secs_f64()
     }
 }
 

@@ -46,6 +46,10 @@ pub struct Product {
     pub lhs_transposed: bool,
     /// Whether the right operand is read transposed from its stored transpose.
     pub rhs_transposed: bool,
+    /// Whether it ran on one thread while the pool's other threads ran others of its kind
+    /// (evaluation's tiles), rather than as one product split over every thread (from 192³
+    /// multiply-adds on): a floor runs such products spread over the pool the same way.
+    pub spread: bool,
 }
 
 impl Product {
@@ -68,11 +72,38 @@ impl Product {
     /// # Panics
     /// If the operands do not have the product's sizes.
     pub fn run(&self, lhs: &[f32], rhs: &[f32]) -> f32 {
+        self.run_into(lhs, rhs, &mut Vec::new())
+    }
+
+    /// [`Product::run`] into `out` (resized to the output), so that a caller running many
+    /// products reuses one buffer, as the kernels do.
+    ///
+    /// # Panics
+    /// If the operands do not have the product's sizes.
+    pub fn run_into(&self, lhs: &[f32], rhs: &[f32], out: &mut Vec<f32>) -> f32 {
         let read = |t: bool| if t { Read::Transposed } else { Read::Plain };
-        let lhs_read = read(self.lhs_transposed);
-        let out = product(self.dims, lhs, lhs_read, rhs, read(self.rhs_transposed));
+        let [m, k, n] = self.dims;
+        out.clear();
+        out.reserve(m * n);
+        product_into(
+            self.dims,
+            lhs,
+            read(self.lhs_transposed),
+            rhs,
+            read(self.rhs_transposed),
+            &mut out.spare_capacity_mut()[..m * n],
+            !self.spread && splits([m, k, n]),
+        );
+        // SAFETY: `product_into` wrote all m·n elements.
+        unsafe { out.set_len(m * n) };
         out.first().copied().unwrap_or(0.0)
     }
+}
+
+/// burn-flex's rule for a product on its own: split over every thread (rayon) from 192³
+/// multiply-adds on.
+fn splits([m, k, n]: [usize; 3]) -> bool {
+    m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192
 }
 
 /// Runs `f` and returns, with its result, every product this module's kernel computed on
@@ -132,10 +163,10 @@ pub(crate) fn product(
         dims: [m, k, n],
         lhs_transposed: matches!(lhs_read, Read::Transposed),
         rhs_transposed: matches!(rhs_read, Read::Transposed),
+        spread: false,
     });
     let mut out = Vec::<f32>::with_capacity(m * n);
-    // burn-flex's rule: parallel (rayon, every thread) from 192³ multiply-adds on.
-    let parallel = m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192;
+    let parallel = splits([m, k, n]);
     product_into(
         [m, k, n],
         lhs,
@@ -371,6 +402,7 @@ mod tests {
             dims,
             lhs_transposed: transposed[0],
             rhs_transposed: transposed[1],
+            spread: false,
         };
         let forward = plain([false, false], [m, k, n]);
         let dx = plain([false, true], [m, n, k]);
@@ -391,5 +423,18 @@ mod tests {
         assert_eq!(forward.multiply_adds(), 105);
         let (lhs, rhs) = dw.operands();
         assert_eq!(dw.run(&lhs, &rhs), 0.5 * 0.25 * m as f32);
+        // Into a reused buffer, split over the threads or not, the same values.
+        let big = plain([false, false], [200, 200, 200]);
+        let (lhs, rhs) = big.operands();
+        let mut out = vec![7.0; 3];
+        big.run_into(&lhs, &rhs, &mut out);
+        let mut spread_out = Vec::new();
+        Product {
+            spread: true,
+            ..big
+        }
+        .run_into(&lhs, &rhs, &mut spread_out);
+        assert_eq!(out, vec![0.5 * 0.25 * 200.0; 200 * 200]);
+        assert_eq!(spread_out, out);
     }
 }

@@ -396,7 +396,10 @@ fn tiling_the_edges_in_evaluation_changes_no_bit() {
                 let (whole, _) = norm_act(dense, &second, act, Some(&batch));
                 assert_eq!(values(tiled), values(whole), "{what}: output");
                 assert!(products.len() > 8, "{what}: tiles");
-                assert!(products.iter().all(|p| p.dims[1..] == [c, m]), "{what}");
+                assert!(
+                    products.iter().all(|p| p.dims[1..] == [c, m] && p.spread),
+                    "{what}: tiles recorded as run one per thread"
+                );
                 let rows: usize = products.iter().map(|p| p.dims[0]).sum();
                 assert_eq!(rows, edges, "{what}: every edge once");
             }

@@ -183,26 +183,26 @@ impl Rows<'_> {
         }
     }
 
-    /// Asks the CPU to start loading the `c`-wide node rows that the edge row
+    /// Asks the CPU to start loading the `c`-wide source row (`v[src]`) that the edge row
     /// [`PREFETCH_EDGES`] after `r` gathers (a no-op for dense rows, past the last edge and
     /// off x86-64): on a large graph the sources' rows are far apart in memory, and gathering
-    /// them one by one waits on memory for each.
+    /// them one by one waits on memory for each. The destination's row `u[dst]` is not asked
+    /// for: edges come in the order of their destinations, so those rows are read in order
+    /// (the hardware's own prefetcher follows them) and one node's edges share one.
     #[inline]
     fn prefetch_ahead(&self, r: usize, c: usize) {
         let r = r + PREFETCH_EDGES;
         #[cfg(target_arch = "x86_64")]
-        if let Rows::Edges { u, v, edges } = *self
+        if let Rows::Edges { v, edges, .. } = *self
             && r < edges.num_edges()
         {
             use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
-            let (i, j) = (edges.dst[r] as usize, edges.src[r] as usize);
-            for row in [&u[i * c..(i + 1) * c], &v[j * c..(j + 1) * c]] {
-                // One request per 64-byte line of the row.
-                for line in row.chunks(16) {
-                    // SAFETY: a prefetch reads nothing architecturally; the address is in
-                    // the slice.
-                    unsafe { _mm_prefetch::<_MM_HINT_T0>(line.as_ptr().cast()) };
-                }
+            let j = edges.src[r] as usize;
+            // One request per 64-byte line of the row.
+            for line in v[j * c..(j + 1) * c].chunks(16) {
+                // SAFETY: a prefetch reads nothing architecturally; the address is in
+                // the slice.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(line.as_ptr().cast()) };
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -537,6 +537,7 @@ fn record_tiles(chunks: &[Chunk], c: usize, n: usize) {
             dims: [t.len(), c, n],
             lhs_transposed: false,
             rhs_transposed: false,
+            spread: true,
         });
     }
 }
