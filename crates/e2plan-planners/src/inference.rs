@@ -5,6 +5,7 @@
 use burn::module::Module;
 use burn::tensor::Device;
 use e2plan_worlds::discretise::cell_of;
+use e2plan_worlds::graph::locality_order;
 use e2plan_worlds::metric::{Budget, EvalReport, evaluate_within};
 use e2plan_worlds::{ActionField, Sample};
 use serde::{Deserialize, Serialize};
@@ -74,12 +75,70 @@ pub struct Plan {
     pub values: Vec<f32>,
 }
 
+/// The fewest nodes of a graph that [`plan`] runs in [`locality_order`]: below it the
+/// nodes' rows stay in cache whatever their order.
+pub const LOCALITY_ORDER_FROM: usize = 20_000;
+
 /// Runs `model` (built from `config`) on one sample of any size: its action field and one
 /// value per node of the sample's own graph.
+///
+/// A graph planner given a graph of at least [`LOCALITY_ORDER_FROM`] nodes (and no camera
+/// views) runs on it renumbered in [`locality_order`], so that each node's neighbours' rows
+/// are near each other in memory, and the answer is given back in the graph's own
+/// numbering. The planners are permutation-equivariant, so the answer is the same up to the
+/// float32 round-off of summing each node's messages in another order.
 ///
 /// # Errors
 /// As [`PlannerConfig::prepare`] (a grid planner given a graph that is not its grid).
 pub fn plan(
+    config: &PlannerConfig,
+    model: &Planner,
+    sample: &Sample,
+    device: &Device,
+) -> Result<Plan> {
+    let large = sample.graph().num_nodes() >= LOCALITY_ORDER_FROM && config.grid().is_none();
+    match large.then(|| locality_order(sample.graph().positions())) {
+        Some(order) => plan_in_order(config, model, sample, &order, device),
+        None => plan_as_numbered(config, model, sample, device),
+    }
+}
+
+/// [`plan`] on `sample` renumbered by `order` (new node `k` is node `order[k]`), the answer
+/// given back in the sample's own numbering; as numbered where the sample cannot be
+/// renumbered (it carries camera views).
+fn plan_in_order(
+    config: &PlannerConfig,
+    model: &Planner,
+    sample: &Sample,
+    order: &[u32],
+    device: &Device,
+) -> Result<Plan> {
+    let Some(renumbered) = sample.relabelled(order) else {
+        return plan_as_numbered(config, model, sample, device);
+    };
+    let Plan { actions, values } = plan_as_numbered(config, model, &renumbered, device)?;
+    let actions = match actions {
+        ActionField::Discrete(a) => ActionField::Discrete(numbered_back(a, order)),
+        ActionField::Continuous(a) => ActionField::Continuous(numbered_back(a, order)),
+    };
+    Ok(Plan {
+        actions,
+        values: numbered_back(values, order),
+    })
+}
+
+/// Per-node values of a graph renumbered by `order` (new node `k` is node `order[k]`), in
+/// the graph's own numbering.
+fn numbered_back<T: Clone>(renumbered: Vec<T>, order: &[u32]) -> Vec<T> {
+    let mut own = renumbered.clone();
+    for (k, v) in renumbered.into_iter().enumerate() {
+        own[order[k] as usize] = v;
+    }
+    own
+}
+
+/// [`plan`] on the sample as it is numbered.
+fn plan_as_numbered(
     config: &PlannerConfig,
     model: &Planner,
     sample: &Sample,
@@ -288,4 +347,59 @@ pub fn map_scores(
         },
         rendered_accuracy: ratio(rendered_right, rendered),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Model, ModelChoice, Preset};
+    use e2plan_worlds::generate::graph_world_sample;
+    use e2plan_worlds::{GraphWorldConfig, SplitName};
+
+    /// A graph planned renumbered (in locality order, and reversed) answers as the graph
+    /// planned as numbered, node by node in the graph's own numbering, up to round-off.
+    #[test]
+    fn planning_in_another_node_order_gives_the_same_answer_per_node() {
+        let device = Device::flex();
+        let world = GraphWorldConfig {
+            nodes: 90,
+            ..GraphWorldConfig::default()
+        };
+        let sample = graph_world_sample(&world, 4, SplitName::Test, 0).unwrap();
+        let n = sample.graph().num_nodes();
+        for model in [Model::MpVin, Model::GcnVin, Model::SymMpVin] {
+            let mut choice = ModelChoice::new(model, PolicyHead::Continuous);
+            if model == Model::SymMpVin {
+                choice.group = Some(e2plan_symmetry::Group::cyclic(4).unwrap());
+            }
+            let config = Preset::Cpu.planner(&choice).unwrap();
+            let planner = config.init(&device).unwrap();
+            let numbered = plan_as_numbered(&config, &planner, &sample, &device).unwrap();
+            let reversed: Vec<u32> = (0..n as u32).rev().collect();
+            for order in [locality_order(sample.graph().positions()), reversed] {
+                let renumbered = plan_in_order(&config, &planner, &sample, &order, &device);
+                let renumbered = renumbered.unwrap();
+                let scale = numbered.values.iter().fold(1f32, |m, v| m.max(v.abs()));
+                for (i, (a, b)) in renumbered.values.iter().zip(&numbered.values).enumerate() {
+                    assert!(
+                        (a - b).abs() <= 1e-4 * scale,
+                        "{model:?}: node {i}: {a} vs {b}"
+                    );
+                }
+                let (ActionField::Continuous(a), ActionField::Continuous(b)) =
+                    (&renumbered.actions, &numbered.actions)
+                else {
+                    panic!("continuous actions");
+                };
+                for (i, (a, b)) in a.iter().zip(b).enumerate() {
+                    let (a, b) = (a.unwrap(), b.unwrap());
+                    let d = (a[0] - b[0]).abs().max((a[1] - b[1]).abs());
+                    assert!(
+                        d <= 1e-4 * (1.0 + b[0].abs() + b[1].abs()),
+                        "{model:?}: node {i}"
+                    );
+                }
+            }
+        }
+    }
 }

@@ -184,6 +184,82 @@ impl Graph {
     pub fn num_obstacles(&self) -> usize {
         self.obstacles.iter().filter(|&&o| o).count()
     }
+
+    /// The same graph with its nodes renumbered: new node `k` is old node `order[k]`
+    /// (positions, obstacle flags, the goal and both ends of every edge follow; the edges are
+    /// sorted again).
+    ///
+    /// # Panics
+    /// If `order` is not a permutation of the nodes.
+    pub fn relabelled(&self, order: &[u32]) -> Graph {
+        let new_of = inverse_permutation(order, self.num_nodes());
+        let mut edges: Vec<[u32; 2]> = (self.edges.iter())
+            .map(|e| [new_of[e[0] as usize], new_of[e[1] as usize]])
+            .collect();
+        edges.sort_unstable();
+        let pick = |k: &u32| *k as usize;
+        Graph::new(
+            order.iter().map(|k| self.positions[pick(k)]).collect(),
+            edges,
+            new_of[self.goal()],
+            order.iter().map(|k| self.obstacles[pick(k)]).collect(),
+        )
+        .expect("a renumbered valid graph is valid")
+    }
+}
+
+/// The inverse of the permutation `order` of `0..n`: `inverse[order[k]] = k`.
+///
+/// # Panics
+/// If `order` is not a permutation of `0..n`.
+pub fn inverse_permutation(order: &[u32], n: usize) -> Vec<u32> {
+    assert_eq!(order.len(), n, "expected a permutation of {n} nodes");
+    let mut inverse = vec![u32::MAX; n];
+    for (k, &old) in order.iter().enumerate() {
+        let slot = &mut inverse[old as usize];
+        assert_eq!(*slot, u32::MAX, "node {old} appears twice in the order");
+        *slot = k as u32;
+    }
+    inverse
+}
+
+/// An order of the nodes in which near positions get near numbers: the nodes sorted by the
+/// Morton (Z-order) code of their positions, each coordinate quantised to 16 bits over the
+/// bounding box (ties kept in index order). On a large graph a planner that gathers each
+/// node's neighbours' rows then finds them close in memory, mostly in cache, instead of
+/// anywhere in a table of tens of MB.
+pub fn locality_order(positions: &[[f32; 2]]) -> Vec<u32> {
+    let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+    for p in positions {
+        for a in 0..2 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    // Interleaves the bits of x (even bits) and y (odd bits).
+    let spread = |v: u32| {
+        let mut v = u64::from(v & 0xffff);
+        v = (v | (v << 8)) & 0x00ff_00ff;
+        v = (v | (v << 4)) & 0x0f0f_0f0f;
+        v = (v | (v << 2)) & 0x3333_3333;
+        (v | (v << 1)) & 0x5555_5555
+    };
+    let code = |p: &[f32; 2]| {
+        let q = |a: usize| {
+            let span = f64::from(hi[a]) - f64::from(lo[a]);
+            let t = if span > 0.0 {
+                (f64::from(p[a]) - f64::from(lo[a])) / span
+            } else {
+                0.0
+            };
+            (t * 65_535.0).round() as u32
+        };
+        spread(q(0)) | (spread(q(1)) << 1)
+    };
+    let codes: Vec<u64> = positions.iter().map(code).collect();
+    let mut order: Vec<u32> = (0..positions.len() as u32).collect();
+    order.sort_by_key(|&k| codes[k as usize]);
+    order
 }
 
 /// Turns a list of obstacle node indices into per-node flags.
@@ -232,6 +308,85 @@ mod tests {
         assert_eq!(g.successors(2).collect::<Vec<_>>(), [0, 2]);
         assert_eq!(g.displacement(0, 1), [0.0, 1.0]);
         assert!((g.edge_length(1, 2) - 2f64.sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn relabelling_moves_every_field_with_its_node() {
+        let g = Graph::new(
+            vec![[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]],
+            vec![[0, 1], [1, 0], [1, 2], [2, 2]],
+            1,
+            vec![false, false, true],
+        )
+        .unwrap();
+        let order = [2, 0, 1]; // new 0 = old 2, new 1 = old 0, new 2 = old 1
+        let r = g.relabelled(&order);
+        assert_eq!(r.positions(), [[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]]);
+        assert_eq!(r.obstacles(), [true, false, false]);
+        assert_eq!(r.goal(), 2);
+        assert_eq!(r.edges(), [[0, 0], [1, 2], [2, 0], [2, 1]]);
+        assert_eq!(r.relabelled(&inverse_permutation(&order, 3)), g);
+    }
+
+    #[test]
+    #[should_panic(expected = "appears twice")]
+    fn relabelling_needs_a_permutation() {
+        triangle().relabelled(&[0, 0, 1]);
+    }
+
+    /// The order is a permutation, the same for the same positions, puts each quadrant's
+    /// points together, and keeps a kNN graph's edges far shorter in index than random
+    /// numbering does.
+    #[test]
+    fn the_locality_order_numbers_near_points_near() {
+        let quadrants = [
+            [0.9, 0.9],
+            [0.1, 0.1],
+            [0.9, 0.1],
+            [0.1, 0.9],
+            [0.2, 0.2],
+            [0.8, 0.8],
+        ];
+        let order = locality_order(&quadrants);
+        assert_eq!(order, [1, 4, 2, 3, 5, 0]);
+        assert_eq!(
+            locality_order(&[[3.0, 3.0], [3.0, 3.0]]),
+            [0, 1],
+            "ties keep the index order"
+        );
+        assert_eq!(locality_order(&[]), Vec::<u32>::new());
+        // A 64 × 64 lattice numbered in a scrambled order, each point joined to its right
+        // and upper neighbours.
+        let side = 64u32;
+        let scramble = |i: u32| i.wrapping_mul(2_654_435_761) % (side * side); // odd: a bijection
+        let mut positions = vec![[0.0f32; 2]; (side * side) as usize];
+        for x in 0..side {
+            for y in 0..side {
+                positions[scramble(x * side + y) as usize] = [x as f32, y as f32];
+            }
+        }
+        let order = locality_order(&positions);
+        let new_of = inverse_permutation(&order, positions.len());
+        let span = |label: &dyn Fn(u32) -> u32| {
+            let mut total = 0u64;
+            for x in 0..side - 1 {
+                for y in 0..side - 1 {
+                    let a = label(scramble(x * side + y));
+                    for b in [
+                        label(scramble((x + 1) * side + y)),
+                        label(scramble(x * side + y + 1)),
+                    ] {
+                        total += u64::from(a.abs_diff(b));
+                    }
+                }
+            }
+            total as f64 / (2 * (side - 1) * (side - 1)) as f64
+        };
+        let (scrambled, local) = (span(&|i| i), span(&|i| new_of[i as usize]));
+        assert!(
+            local * 20.0 < scrambled,
+            "mean index span {local} against {scrambled}"
+        );
     }
 
     #[test]

@@ -200,6 +200,28 @@ impl Sample {
         }
     }
 
+    /// The same sample with its nodes renumbered ([`Graph::relabelled`]): new node `k` is
+    /// old node `order[k]`; values and expert moves follow. `None` for a sample that carries
+    /// camera views (their rows are the old nodes').
+    ///
+    /// # Panics
+    /// If `order` is not a permutation of the nodes.
+    pub fn relabelled(&self, order: &[u32]) -> Option<Self> {
+        if self.views.is_some() || self.cell_views.is_some() {
+            return None;
+        }
+        let new_of = crate::graph::inverse_permutation(order, self.graph.num_nodes());
+        Some(Self {
+            graph: self.graph.relabelled(order),
+            values: order.iter().map(|&k| self.values[k as usize]).collect(),
+            next: (order.iter())
+                .map(|&k| self.next[k as usize].map(|j| new_of[j as usize]))
+                .collect(),
+            views: None,
+            cell_views: None,
+        })
+    }
+
     /// The graph.
     pub fn graph(&self) -> &Graph {
         &self.graph

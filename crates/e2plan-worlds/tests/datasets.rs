@@ -572,3 +572,37 @@ fn graphs_of_different_sizes_share_one_file() {
     assert_eq!(sizes, [30, 30, 77, 77, 77]);
     assert_eq!(back, d);
 }
+
+/// A sample renumbered in locality order keeps every node's position, value and expert move
+/// (the move's target renumbered with it), and its goal.
+#[test]
+fn a_relabelled_sample_keeps_each_nodes_labels() {
+    let world = e2plan_worlds::GraphWorldConfig {
+        nodes: 60,
+        ..Default::default()
+    };
+    let sample =
+        e2plan_worlds::generate::graph_world_sample(&world, 1, e2plan_worlds::SplitName::Train, 0)
+            .unwrap();
+    let g = sample.graph();
+    let order = e2plan_worlds::graph::locality_order(g.positions());
+    assert_ne!(order, (0..60).collect::<Vec<u32>>(), "a real renumbering");
+    let r = sample.relabelled(&order).unwrap();
+    let rg = r.graph();
+    assert_eq!(
+        rg.positions()[..],
+        order
+            .iter()
+            .map(|&k| g.positions()[k as usize])
+            .collect::<Vec<_>>()[..]
+    );
+    assert_eq!(rg.positions()[rg.goal()], g.positions()[g.goal()]);
+    assert_eq!(rg.num_edges(), g.num_edges());
+    for (k, &old) in order.iter().enumerate() {
+        let old = old as usize;
+        assert_eq!(r.values()[k], sample.values()[old]);
+        assert_eq!(r.label(k), sample.label(old), "node {k} (was {old})");
+        let moved = r.next()[k].map(|j| rg.positions()[j as usize]);
+        assert_eq!(moved, sample.next()[old].map(|j| g.positions()[j as usize]));
+    }
+}
