@@ -75,8 +75,10 @@ pub struct Plan {
     pub values: Vec<f32>,
 }
 
-/// The fewest nodes of a graph that [`plan`] runs in [`locality_order`]: below it the
-/// nodes' rows stay in cache whatever their order.
+/// The fewest nodes of a graph that [`plan`] runs in [`locality_order`]. A choice, not a
+/// measured break-even: far above every dataset's graphs (a few hundred nodes), which are
+/// planned as numbered, to the same bits as before; at 20 000 nodes one table of node rows
+/// is 5 MB at the cpu preset's widths and 20 MB at the paper's, past a core's L2 cache.
 pub const LOCALITY_ORDER_FROM: usize = 20_000;
 
 /// Runs `model` (built from `config`) on one sample of any size: its action field and one
