@@ -5,7 +5,7 @@
 use burn::module::Module;
 use burn::tensor::Device;
 use e2plan_worlds::discretise::cell_of;
-use e2plan_worlds::graph::locality_order;
+use e2plan_worlds::graph::{inverse_permutation, locality_order};
 use e2plan_worlds::metric::{Budget, EvalReport, evaluate_within};
 use e2plan_worlds::{ActionField, Sample};
 use serde::{Deserialize, Serialize};
@@ -98,45 +98,53 @@ pub fn plan(
     sample: &Sample,
     device: &Device,
 ) -> Result<Plan> {
-    let large = sample.graph().num_nodes() >= LOCALITY_ORDER_FROM && config.grid().is_none();
-    match large.then(|| locality_order(sample.graph().positions())) {
-        Some(order) => plan_in_order(config, model, sample, &order, device),
+    match locality_renumbering(config, sample) {
+        Some((order, renumbered)) => plan_renumbered(config, model, &renumbered, &order, device),
         None => plan_as_numbered(config, model, sample, device),
     }
 }
 
-/// [`plan`] on `sample` renumbered by `order` (new node `k` is node `order[k]`), the answer
-/// given back in the sample's own numbering; as numbered where the sample cannot be
-/// renumbered (it carries camera views).
-fn plan_in_order(
+/// [`plan`] on `renumbered`, a sample renumbered by `order` (new node `k` is node
+/// `order[k]`), the answer given back in the sample's own numbering.
+fn plan_renumbered(
     config: &PlannerConfig,
     model: &Planner,
-    sample: &Sample,
+    renumbered: &Sample,
     order: &[u32],
     device: &Device,
 ) -> Result<Plan> {
-    let Some(renumbered) = sample.relabelled(order) else {
-        return plan_as_numbered(config, model, sample, device);
-    };
-    let Plan { actions, values } = plan_as_numbered(config, model, &renumbered, device)?;
+    let Plan { actions, values } = plan_as_numbered(config, model, renumbered, device)?;
+    let new_of = inverse_permutation(order, order.len());
     let actions = match actions {
-        ActionField::Discrete(a) => ActionField::Discrete(numbered_back(a, order)),
-        ActionField::Continuous(a) => ActionField::Continuous(numbered_back(a, order)),
+        ActionField::Discrete(a) => ActionField::Discrete(numbered_back(&a, &new_of)),
+        ActionField::Continuous(a) => ActionField::Continuous(numbered_back(&a, &new_of)),
     };
     Ok(Plan {
         actions,
-        values: numbered_back(values, order),
+        values: numbered_back(&values, &new_of),
     })
 }
 
-/// Per-node values of a graph renumbered by `order` (new node `k` is node `order[k]`), in
-/// the graph's own numbering.
-fn numbered_back<T: Clone>(renumbered: Vec<T>, order: &[u32]) -> Vec<T> {
-    let mut own = renumbered.clone();
-    for (k, v) in renumbered.into_iter().enumerate() {
-        own[order[k] as usize] = v;
+/// Where [`plan`] runs `sample` renumbered — a graph planner, a graph of at least
+/// [`LOCALITY_ORDER_FROM`] nodes, no camera views — the [`locality_order`] (new node `k` is
+/// node `order[k]`) and the renumbered sample; `None` where it plans the sample as numbered.
+pub fn locality_renumbering(config: &PlannerConfig, sample: &Sample) -> Option<(Vec<u32>, Sample)> {
+    let plain = sample.views().is_none() && sample.cell_views().is_none();
+    if sample.graph().num_nodes() < LOCALITY_ORDER_FROM || config.grid().is_some() || !plain {
+        return None;
     }
-    own
+    let order = locality_order(sample.graph().positions());
+    let renumbered = sample.relabelled(&order)?;
+    Some((order, renumbered))
+}
+
+/// Per-node values of a renumbered graph in the graph's own numbering (`new_of[i]`: node
+/// `i`'s number in the renumbered graph).
+fn numbered_back<T: Clone>(renumbered: &[T], new_of: &[u32]) -> Vec<T> {
+    new_of
+        .iter()
+        .map(|&k| renumbered[k as usize].clone())
+        .collect()
 }
 
 /// [`plan`] on the sample as it is numbered.
@@ -379,7 +387,8 @@ mod tests {
             let numbered = plan_as_numbered(&config, &planner, &sample, &device).unwrap();
             let reversed: Vec<u32> = (0..n as u32).rev().collect();
             for order in [locality_order(sample.graph().positions()), reversed] {
-                let renumbered = plan_in_order(&config, &planner, &sample, &order, &device);
+                let relabelled = sample.relabelled(&order).unwrap();
+                let renumbered = plan_renumbered(&config, &planner, &relabelled, &order, &device);
                 let renumbered = renumbered.unwrap();
                 let scale = numbered.values.iter().fold(1f32, |m, v| m.max(v.abs()));
                 for (i, (a, b)) in renumbered.values.iter().zip(&numbered.values).enumerate() {

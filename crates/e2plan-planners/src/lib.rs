@@ -91,8 +91,8 @@ pub use check::{
 };
 pub use error::{Error, Result};
 pub use inference::{
-    LOCALITY_ORDER_FROM, MapReport, Plan, Walls, action_fields, choose_actions, map_scores, plan,
-    predict, score, score_actions, score_with,
+    LOCALITY_ORDER_FROM, MapReport, Plan, Walls, action_fields, choose_actions,
+    locality_renumbering, map_scores, plan, predict, score, score_actions, score_with,
 };
 /// The products the planners' kernels compute, recorded for `e2plan bench`'s floor.
 pub use kernels::matmul::{Product, record_products};

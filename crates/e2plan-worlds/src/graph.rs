@@ -192,7 +192,11 @@ impl Graph {
     /// # Panics
     /// If `order` is not a permutation of the nodes.
     pub fn relabelled(&self, order: &[u32]) -> Graph {
-        let new_of = inverse_permutation(order, self.num_nodes());
+        self.relabelled_by(order, &inverse_permutation(order, self.num_nodes()))
+    }
+
+    /// [`Graph::relabelled`] with the inverse of `order` at hand (`new_of[order[k]] = k`).
+    pub(crate) fn relabelled_by(&self, order: &[u32], new_of: &[u32]) -> Graph {
         let mut edges: Vec<[u32; 2]> = (self.edges.iter())
             .map(|e| [new_of[e[0] as usize], new_of[e[1] as usize]])
             .collect();

@@ -212,7 +212,7 @@ impl Sample {
         }
         let new_of = crate::graph::inverse_permutation(order, self.graph.num_nodes());
         Some(Self {
-            graph: self.graph.relabelled(order),
+            graph: self.graph.relabelled_by(order, &new_of),
             values: order.iter().map(|&k| self.values[k as usize]).collect(),
             next: (order.iter())
                 .map(|&k| self.next[k as usize].map(|j| new_of[j as usize]))

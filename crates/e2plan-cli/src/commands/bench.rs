@@ -6,11 +6,10 @@ use std::time::Instant;
 
 use clap::Args;
 use e2plan_planners::{
-    Backend, GraphBatch, LOCALITY_ORDER_FROM, Model, ModelChoice, PlannerConfig, PolicyHead,
-    PolicyKind, Preset, Product, StepTimes, Trainer, imitation_loss, record_products,
+    Backend, GraphBatch, Model, ModelChoice, PlannerConfig, PolicyHead, PolicyKind, Preset,
+    Product, StepTimes, Trainer, imitation_loss, locality_renumbering, record_products,
 };
 use e2plan_symmetry::Group;
-use e2plan_worlds::graph::locality_order;
 use e2plan_worlds::{GraphWorldConfig, Sample, SplitName, generate};
 use rayon::prelude::*;
 
@@ -426,18 +425,12 @@ pub fn run(args: &BenchArgs) -> CliResult {
             let one_graph = args.inference_only
                 || (args.large > 0 && nodes == args.large && !args.nodes.contains(&nodes));
             let own_peak = reset_peak();
-            let cfg = config(args, model, bench_world(nodes).extent)?;
             let count = if one_graph { 1 } else { 32 };
-            let mut samples = graphs(nodes, count)?;
-            if nodes >= LOCALITY_ORDER_FROM && !model.on_grid() {
-                // Timed as `plan` runs such a graph: renumbered in locality order.
-                for s in &mut samples {
-                    let order = locality_order(s.graph().positions());
-                    *s = s
-                        .relabelled(&order)
-                        .expect("generated graphs carry no views");
-                }
-            }
+            let cfg = config(args, model, bench_world(nodes).extent)?;
+            // Timed as `plan` runs each graph: a large one renumbered in locality order.
+            let samples: Vec<Sample> = (graphs(nodes, count)?.into_iter())
+                .map(|s| locality_renumbering(&cfg, &s).map_or(s, |(_, renumbered)| renumbered))
+                .collect();
             let inputs = cfg.prepare(&samples, 0)?;
             let refs: Vec<&Sample> = inputs.iter().collect();
             let edges_total: u64 = samples.iter().map(|s| s.graph().num_edges() as u64).sum();
