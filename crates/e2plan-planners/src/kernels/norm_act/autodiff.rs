@@ -102,20 +102,20 @@ impl Backward<Flex, 5> for NormActMatmulBackward {
         let (rows, c) = (s.spec.rows, s.spec.channels);
         let n = values(w).len() / c;
         let [pa, pb, pg, pbeta, pw] = ops.parents.map(|p| p.map(|n| n.id));
-        if let Some(id) = pw {
-            // dw [c, n] = hᵀ · dy, h recomputed bit for bit.
-            let h = kernel::recompute(&s.spec, a, b, &s.norm);
+        // dw [c, n] = hᵀ · dy, h (the product's input) formed again bit for bit.
+        let dw = |h: &[f32]| {
             let dw = product(
                 [c, rows, n],
-                &h,
+                h,
                 Read::Transposed,
                 values(&grad),
                 Read::Plain,
             );
-            grads.register::<Flex>(id, flex_tensor(dw, [c, n]));
-        }
+            flex_tensor(dw, [c, n])
+        };
         if [pa, pb, pg, pbeta].iter().any(Option::is_some) {
-            // dh [rows, c] = dy · wᵀ, then the kernel's own backward.
+            // dh [rows, c] = dy · wᵀ, then the kernel's own backward, which forms h in its
+            // first pass over the rows when dw is wanted.
             let dh = product(
                 [rows, n, c],
                 values(&grad),
@@ -123,8 +123,16 @@ impl Backward<Flex, 5> for NormActMatmulBackward {
                 values(w),
                 Read::Transposed,
             );
-            let g = kernel::backward(&s.spec, a, b, &s.norm, &dh);
+            let g = match pw {
+                Some(id) => {
+                    let mut register = |h: &[f32]| grads.register::<Flex>(id, dw(h));
+                    kernel::backward_with_output(&s.spec, a, b, &s.norm, &dh, &mut register)
+                }
+                None => kernel::backward(&s.spec, a, b, &s.norm, &dh),
+            };
             s.register(g, [pa, pb, pg, pbeta], grads);
+        } else if let Some(id) = pw {
+            grads.register::<Flex>(id, dw(&kernel::recompute(&s.spec, a, b, &s.norm)));
         }
     }
 }

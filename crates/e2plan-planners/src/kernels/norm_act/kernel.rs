@@ -550,6 +550,7 @@ pub(super) struct Grads {
     pub(super) beta: Vec<f32>,
 }
 
+/// The kernel's backward from the upstream gradient `grad` of its output.
 pub(super) fn backward(
     spec: &Spec,
     a: &[f32],
@@ -558,8 +559,30 @@ pub(super) fn backward(
     grad: &[f32],
 ) -> Grads {
     match spec.act {
-        Activation::Relu => backward_with::<ReluFn>(spec, a, b, norm, grad),
-        Activation::Elu => backward_with::<EluFn>(spec, a, b, norm, grad),
+        Activation::Relu => backward_with::<ReluFn>(spec, a, b, norm, grad, None),
+        Activation::Elu => backward_with::<EluFn>(spec, a, b, norm, grad, None),
+    }
+}
+
+/// Where [`backward_with_output`] hands the output rows `[rows, C]`.
+pub(super) type OutputRows<'a> = &'a mut dyn FnMut(&[f32]);
+
+/// [`backward`], handing `output` the forward's output rows `[rows, C]` (not summed) as
+/// [`recompute`] gives them, to the bit, formed in the backward's first pass over the rows
+/// instead of in a pass of their own; they are dropped when `output` returns, before the
+/// input's gradient is formed.
+pub(super) fn backward_with_output(
+    spec: &Spec,
+    a: &[f32],
+    b: Option<&[f32]>,
+    norm: &Norm,
+    grad: &[f32],
+    output: OutputRows<'_>,
+) -> Grads {
+    assert!(spec.sum.is_none(), "the output rows of an unsummed kernel");
+    match spec.act {
+        Activation::Relu => backward_with::<ReluFn>(spec, a, b, norm, grad, Some(output)),
+        Activation::Elu => backward_with::<EluFn>(spec, a, b, norm, grad, Some(output)),
     }
 }
 
@@ -569,6 +592,7 @@ fn backward_with<A: Pointwise>(
     b: Option<&[f32]>,
     norm: &Norm,
     grad: &[f32],
+    output: Option<OutputRows<'_>>,
 ) -> Grads {
     let rows = rows_of(spec, a, b);
     let chunks = chunks(spec);
@@ -591,12 +615,37 @@ fn backward_with<A: Pointwise>(
         rows.fill(r, dz);
         row::local_gradient::<A>(dz, xhat, grad_row(r), constants);
     };
-    let buffers = || (vec![0f32; c], vec![0f32; c]);
-    let sums = channel_sums(&chunks, 2 * c, buffers, |r, (dz, xhat), acc| {
-        local(r, dz, xhat);
-        let (s1, s2) = acc.split_at_mut(c);
-        row::sum_moments_to(s1, s2, dz, xhat);
-    });
+    let sums = match output {
+        None => {
+            let buffers = || (vec![0f32; c], vec![0f32; c]);
+            channel_sums(&chunks, 2 * c, buffers, |r, (dz, xhat), acc| {
+                local(r, dz, xhat);
+                let (s1, s2) = acc.split_at_mut(c);
+                row::sum_moments_to(s1, s2, dz, xhat);
+            })
+        }
+        Some(output) => {
+            // The same sums in the same chunks and order as `channel_sums`, each row's
+            // output written beside them (the chunks cover the rows in order, so `out`
+            // holds the rows in order).
+            let (out, sums) = par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+                let mut total = vec![0f64; 2 * c];
+                let (mut dz, mut xhat) = (vec![0f32; c], vec![0f32; c]);
+                for (r, h) in chunks[p].rows.clone().zip(out) {
+                    rows.prefetch_ahead(r, c);
+                    rows.fill(r, &mut dz);
+                    row::local_gradient_output::<A>(&mut dz, &mut xhat, h, grad_row(r), constants);
+                    let (s1, s2) = total.split_at_mut(c);
+                    row::sum_moments_to(s1, s2, &dz, &xhat);
+                }
+                total
+            });
+            output(&out);
+            sums.into_iter()
+                .reduce(add_into)
+                .unwrap_or_else(|| vec![0f64; 2 * c])
+        }
+    };
     let d_beta = field_means(&sums[..c], d, 1.0);
     let d_gamma = field_means(&sums[c..], d, 1.0);
     let count = (spec.rows * d) as f32;

@@ -156,6 +156,32 @@ pub(super) fn local_gradient<A: Pointwise>(
     }
 }
 
+/// [`local_gradient`], and the output `h = act(x · scale + shift)` into `h` (the same
+/// operations as the forward's, so its bits).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl",
+    "x86_64+avx2+avx+fma"
+))]
+pub(super) fn local_gradient_output<A: Pointwise>(
+    dz: &mut [f32],
+    xhat: &mut [f32],
+    h: &mut [f32],
+    g: &[f32],
+    k: Constants<'_>,
+) {
+    let c = dz.len();
+    let (xhat, h, g) = (&mut xhat[..c], &mut h[..c], &g[..c]);
+    let (mean, inv_std, scale, shift) =
+        (&k.mean[..c], &k.inv_std[..c], &k.scale[..c], &k.shift[..c]);
+    for i in 0..c {
+        let x = dz[i];
+        let z = x * scale[i] + shift[i];
+        xhat[i] = (x - mean[i]) * inv_std[i];
+        h[i] = A::apply(z);
+        dz[i] = g[i] * A::derivative(z);
+    }
+}
+
 /// `s1 += dz`, `s2 += dz · x̂`, the products in f32, the sums in f64.
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl",
@@ -267,6 +293,17 @@ mod tests {
             .collect();
         assert_eq!(bits(&xhat), bits(&want_xhat));
         assert_eq!(bits(&dz), bits(&want_dz));
+        let (mut dz_too, mut xhat_too, mut h) = (x.clone(), vec![0f32; c], vec![0f32; c]);
+        local_gradient_output::<EluFn>(&mut dz_too, &mut xhat_too, &mut h, &g, k);
+        assert_eq!(bits(&xhat_too), bits(&want_xhat));
+        assert_eq!(bits(&dz_too), bits(&want_dz));
+        let mut activated = x.clone();
+        activate::<EluFn>(&mut activated, &scale, &shift);
+        assert_eq!(
+            bits(&h),
+            bits(&activated),
+            "the output as the forward forms it"
+        );
 
         let (mut s1, mut s2) = (vec![0.25f64; c], vec![-0.25f64; c]);
         sum_moments_to(&mut s1, &mut s2, &dz, &xhat);
