@@ -33,7 +33,7 @@ use burn::tensor::ops::ConvOptions;
 use rayon::prelude::*;
 
 use super::dispatch::{contiguous, dispatch2, flex_tensor, record, values};
-use super::matmul::{Read, product_into};
+use super::matmul::{Read, as_uninit, product_into};
 use super::parallel::add_into;
 
 /// How a batch of images is stored.
@@ -300,13 +300,6 @@ fn backward(
         .reduce(add_into)
         .unwrap_or_else(|| vec![0.0; taps * c_out]);
     (dx, dw)
-}
-
-/// Initialised values as storage to overwrite (what [`product_into`] writes to).
-fn as_uninit(values: &mut [f32]) -> &mut [MaybeUninit<f32>] {
-    // SAFETY: f32 and MaybeUninit<f32> have the same layout and every f32 is a valid
-    // MaybeUninit<f32>; only initialised f32s are written through the result.
-    unsafe { &mut *(values as *mut [f32] as *mut [MaybeUninit<f32>]) }
 }
 
 #[derive(Debug)]

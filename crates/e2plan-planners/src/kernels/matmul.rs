@@ -181,6 +181,13 @@ pub(crate) fn product(
     out
 }
 
+/// Initialised values as storage to overwrite (what [`product_into`] writes to).
+pub(crate) fn as_uninit(values: &mut [f32]) -> &mut [MaybeUninit<f32>] {
+    // SAFETY: f32 and MaybeUninit<f32> have the same layout and every f32 is a valid
+    // MaybeUninit<f32>; only initialised f32s are written through the result.
+    unsafe { &mut *(values as *mut [f32] as *mut [MaybeUninit<f32>]) }
+}
+
 /// [`product`] into `dst` (`m · n` elements, each written, none read), on every thread when
 /// `parallel`, else on the calling one; not recorded by [`record_products`].
 pub(crate) fn product_into(

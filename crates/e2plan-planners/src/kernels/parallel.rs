@@ -147,6 +147,20 @@ pub(crate) struct ZeroedRows<'a> {
     width: usize,
 }
 
+impl<'a> ZeroedRows<'a> {
+    /// The next `rows` rows (fewer at the end) as one zeroed block.
+    pub(crate) fn block(&mut self, rows: usize) -> &'a mut [f32] {
+        let len = rows.saturating_mul(self.width).min(self.rest.len());
+        let (block, rest) = std::mem::take(&mut self.rest).split_at_mut(len);
+        self.rest = rest;
+        for x in block.iter_mut() {
+            x.write(0.0);
+        }
+        // SAFETY: every element of `block` was initialised just above.
+        unsafe { &mut *(block as *mut [MaybeUninit<f32>] as *mut [f32]) }
+    }
+}
+
 impl<'a> Iterator for ZeroedRows<'a> {
     type Item = &'a mut [f32];
 
@@ -154,13 +168,7 @@ impl<'a> Iterator for ZeroedRows<'a> {
         if self.rest.is_empty() || self.width == 0 {
             return None;
         }
-        let (row, rest) = std::mem::take(&mut self.rest).split_at_mut(self.width);
-        self.rest = rest;
-        for x in row.iter_mut() {
-            x.write(0.0);
-        }
-        // SAFETY: every element of `row` was initialised just above.
-        Some(unsafe { &mut *(row as *mut [MaybeUninit<f32>] as *mut [f32]) })
+        Some(self.block(1))
     }
 }
 

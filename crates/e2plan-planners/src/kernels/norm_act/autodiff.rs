@@ -138,9 +138,9 @@ impl Backward<Flex, 5> for NormActMatmulBackward {
 }
 
 /// The kernel's tracked inputs, its output, and the state its backward needs.
-struct Forward {
+struct Forward<T = FlexTensor> {
     parents: [AdTensor; 4],
-    out: FlexTensor,
+    out: T,
     stats: Option<(Tensor<1>, Tensor<1>)>,
     state: State,
 }
@@ -170,19 +170,15 @@ pub(super) fn norm_act_matmul(
     act: Activation,
     w: Tensor<2>,
 ) -> (Tensor<2>, Option<(Tensor<1>, Tensor<1>)>) {
-    let f = forward(input, params, act, None);
     let w = ad(w);
     let w_host = contiguous(w.primitive().clone());
+    // The kernel's rows go straight into the product, tile by tile: none is kept.
+    let f = forward_by(input, params, act, None, |spec, a, b| {
+        kernel::forward_product(spec, a, b, values(&w_host))
+    });
     let (rows, c) = (f.state.spec.rows, f.state.spec.channels);
     let n = values(&w_host).len() / c;
-    let y = product(
-        [rows, c, n],
-        values(&f.out),
-        Read::Plain,
-        values(&w_host),
-        Read::Plain,
-    );
-    drop(f.out); // the one per-row tensor not kept
+    let y = f.out;
     let state = ProductState {
         norm_act: f.state,
         w: w_host,
@@ -451,6 +447,17 @@ fn forward(
     act: Activation,
     sum_into: Option<&GraphBatch>,
 ) -> Forward {
+    forward_by(input, params, act, sum_into, kernel::forward)
+}
+
+/// [`forward`] with `run` as the kernel call (the kernel alone, or the kernel and a product).
+fn forward_by<T>(
+    input: NormInput<'_>,
+    params: &NormParams,
+    act: Activation,
+    sum_into: Option<&GraphBatch>,
+    run: impl FnOnce(&kernel::Spec, &[f32], Option<&[f32]>) -> (T, kernel::Norm),
+) -> Forward<T> {
     let device = params.gamma.device();
     let (a, b, spec) = kernel::flex_inputs(input, params, act, sum_into, ad);
     let channels = spec.channels;
@@ -461,7 +468,7 @@ fn forward(
     let a_host = contiguous(a.primitive().clone());
     let b_host = (spec.bias || spec.gather.is_some()).then(|| contiguous(b.primitive().clone()));
     let (a_shape, b_shape) = (dims(a.primitive()), dims(b.primitive()));
-    let (out, norm) = kernel::forward(&spec, values(&a_host), b_host.as_ref().map(values));
+    let (out, norm) = run(&spec, values(&a_host), b_host.as_ref().map(values));
     let stats = norm.batch_stats(&device);
     let state = State {
         spec: Arc::new(spec),

@@ -1,6 +1,7 @@
 //! The kernel itself on host buffers: the normalisation statistics, the forward pass and the
 //! hand-written backward, each over the fixed chunks of [`crate::kernels::parallel`].
 
+use std::mem::MaybeUninit;
 use std::ops::Range;
 use std::sync::Arc;
 
@@ -388,6 +389,53 @@ pub(super) fn recompute(spec: &Spec, a: &[f32], b: Option<&[f32]>, norm: &Norm) 
     }
 }
 
+/// The forward kernel's rows (not summed) times `w: [C, n]` row-major: the product `[rows,
+/// n]` and the normalisation used, the same bits as [`forward`] followed by one product.
+/// Where the tiles pay ([`tiles_pay`]) and gemm computes each output the same way in a tile
+/// ([`same_sums_in_tiles`]), each chunk forms [`TILE_ROWS`] rows and multiplies them while they are in its
+/// core's cache, instead of writing the `[rows, C]` block and reading it back.
+pub(super) fn forward_product(
+    spec: &Spec,
+    a: &[f32],
+    b: Option<&[f32]>,
+    w: &[f32],
+) -> (Vec<f32>, Norm) {
+    match spec.act {
+        Activation::Relu => forward_product_with::<ReluFn>(spec, a, b, w),
+        Activation::Elu => forward_product_with::<EluFn>(spec, a, b, w),
+    }
+}
+
+fn forward_product_with<A: Pointwise>(
+    spec: &Spec,
+    a: &[f32],
+    b: Option<&[f32]>,
+    w: &[f32],
+) -> (Vec<f32>, Norm) {
+    assert!(spec.sum.is_none(), "the rows of an unsummed kernel");
+    let c = spec.channels;
+    let n = w.len() / c;
+    assert_eq!(w.len(), c * n, "w: [{c}, {n}]");
+    let rows = rows_of(spec, a, b);
+    let norm = normalisation(spec, rows, &chunks(spec));
+    let chunks = output_chunks(spec);
+    if !(tiles_pay(c, n) && same_sums_in_tiles(c, n)) {
+        let h = apply_with::<A>(spec, rows, &chunks, &norm);
+        let dims = [spec.rows, c, n];
+        return (matmul::product(dims, &h, Read::Plain, w, Read::Plain), norm);
+    }
+    record_tiles(&chunks, c, n);
+    let (scale, shift) = (&norm.scale[..], &norm.shift[..]);
+    let (y, _) = par_rows(n, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+        let mut h = vec![0f32; MAX_TILE_ROWS * c];
+        for tile in tiles(chunks[p].rows.clone()) {
+            let dst = matmul::as_uninit(out.block(tile.len()));
+            tile_product::<A>(rows, tile, &mut h, (scale, shift), w, dst);
+        }
+    });
+    (y, norm)
+}
+
 /// `act(x · scale + shift)` of every row, or summed into the nodes.
 fn apply_with<A: Pointwise>(
     spec: &Spec,
@@ -424,7 +472,7 @@ const TILE_ROWS: usize = 256;
 
 /// The most edge rows of the hidden width [`edge_mlp_summed_running`] holds at once: two
 /// blocks of a tile per chunk.
-pub(crate) const TILED_ROWS: usize = crate::kernels::parallel::MAX_CHUNKS * 2 * TILE_ROWS;
+pub(crate) const TILED_ROWS: usize = crate::kernels::parallel::MAX_CHUNKS * 2 * MAX_TILE_ROWS;
 
 /// How many edges ahead [`Rows::prefetch_ahead`] asks for the rows to gather.
 const PREFETCH_EDGES: usize = 8;
@@ -480,26 +528,13 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
     let (out, _) = par_rows(n, chunks.iter().map(|ch| ch.nodes.len()), |p, out| {
         let chunk = &chunks[p];
         let mut nodes: Vec<&mut [f32]> = out.collect();
-        let mut h = vec![0f32; TILE_ROWS * c];
-        let mut z = Vec::<f32>::with_capacity(TILE_ROWS * n);
+        let mut h = vec![0f32; MAX_TILE_ROWS * c];
+        let mut z = Vec::<f32>::with_capacity(MAX_TILE_ROWS * n);
         let mut buf = vec![0f32; if bias.is_none() { n } else { 0 }];
         for tile in tiles(chunk.rows.clone()) {
-            let h = &mut h[..tile.len() * c];
-            for (r, row) in tile.clone().zip(h.chunks_exact_mut(c)) {
-                rows.prefetch_ahead(r, c);
-                rows.apply::<A>(r, row, &mut [], first_norm, false);
-            }
             z.clear();
             let dst = &mut z.spare_capacity_mut()[..tile.len() * n];
-            matmul::product_into(
-                [tile.len(), c, n],
-                h,
-                Read::Plain,
-                w,
-                Read::Plain,
-                dst,
-                false,
-            );
+            tile_product::<A>(rows, tile.clone(), &mut h, first_norm, w, dst);
             // SAFETY: `product_into` wrote all `tile.len() · n` elements.
             unsafe { z.set_len(tile.len() * n) };
             let products = Rows::Dense { x: &z, bias };
@@ -512,7 +547,28 @@ fn edge_mlp_summed_running_with<A: Pointwise>(
     flex_tensor(out, [edges.num_nodes(), n])
 }
 
-/// Whether [`edge_mlp_summed_running`] tiles a hidden layer `[c, n]`: gemm packs the weight
+/// One tile of rows through the kernel into `h` (at least the tile's rows long), then times
+/// `w: [C, n]` into `dst` (`[tile, n]`, every element written), on the calling thread.
+fn tile_product<A: Pointwise>(
+    rows: Rows<'_>,
+    tile: Range<usize>,
+    h: &mut [f32],
+    norm: (&[f32], &[f32]),
+    w: &[f32],
+    dst: &mut [MaybeUninit<f32>],
+) {
+    let c = norm.0.len();
+    let h = &mut h[..tile.len() * c];
+    for (r, row) in tile.clone().zip(h.chunks_exact_mut(c)) {
+        rows.prefetch_ahead(r, c);
+        rows.apply::<A>(r, row, &mut [], norm, false);
+    }
+    let dims = [tile.len(), c, w.len() / c];
+    matmul::product_into(dims, h, Read::Plain, w, Read::Plain, dst, false);
+}
+
+/// Whether [`edge_mlp_summed_running`] and [`forward_product`] tile a product by `[c, n]`:
+/// gemm packs the weight
 /// again for every tile, which costs little while the weight stays in a core's L2 cache
 /// (≤ 256 KB: MP-VIN's `256 × 256` at the paper preset). Wider weights keep the three passes
 /// (measured once with the tiles applied to every product of evaluation: Sym-MP-VIN's dense
@@ -522,11 +578,35 @@ pub(crate) fn tiles_pay(c: usize, n: usize) -> bool {
     c.saturating_mul(n) <= TILE_ROWS * TILE_ROWS
 }
 
-/// `rows` in tiles of [`TILE_ROWS`], the last one partial.
+/// `rows` in tiles of [`TILE_ROWS`], the last one partial, or one row longer where a single
+/// row would be left over: gemm multiplies a lone row by another method (a matrix-vector
+/// product, its sums in another order), so a tile of one row would not give the bits of the
+/// same row in a larger product.
 fn tiles(rows: Range<usize>) -> impl Iterator<Item = Range<usize>> {
     let end = rows.end;
-    rows.step_by(TILE_ROWS)
-        .map(move |t| t..(t + TILE_ROWS).min(end))
+    let stop = if rows.len() > TILE_ROWS && rows.len() % TILE_ROWS == 1 {
+        end - 1
+    } else {
+        end
+    };
+    (rows.start..stop).step_by(TILE_ROWS).map(move |t| {
+        t..if t + TILE_ROWS >= stop {
+            end
+        } else {
+            t + TILE_ROWS
+        }
+    })
+}
+
+/// The largest tile [`tiles`] makes.
+const MAX_TILE_ROWS: usize = TILE_ROWS + 1;
+
+/// Whether gemm computes every output of a product `[m, k] · [k, n]` (both read plainly) by
+/// the same method, its sum in one block in the same order, whatever `m` is beyond one row:
+/// it blocks the sum only beyond 512 terms, and it takes a matrix-vector product for one
+/// column — but another method for one column of at most 256 rows.
+fn same_sums_in_tiles(k: usize, n: usize) -> bool {
+    k <= 512 && n > 1
 }
 
 /// Records, for `e2plan bench`'s floor, the products of the tiles of `chunks` (`[tile, c] ·
@@ -757,6 +837,82 @@ mod tests {
                 out.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
             };
             assert_eq!(bits(&fine), bits(&whole), "summed: {summed}");
+        }
+    }
+
+    /// The tiles cover the rows in order, none longer than [`MAX_TILE_ROWS`], and none of one
+    /// row unless the rows are one.
+    #[test]
+    fn tiles_cover_the_rows_and_leave_no_row_alone() {
+        for len in [0, 1, 2, 255, 256, 257, 258, 512, 513, 514, 1000, 1025] {
+            let rows = 7..7 + len;
+            let tiles: Vec<_> = tiles(rows.clone()).collect();
+            let covered: Vec<usize> = tiles.iter().flat_map(|t| t.clone()).collect();
+            assert_eq!(covered, rows.clone().collect::<Vec<_>>(), "{len} rows");
+            for t in &tiles {
+                assert!(
+                    t.len() <= MAX_TILE_ROWS,
+                    "{len} rows: a tile of {}",
+                    t.len()
+                );
+                assert!(t.len() > 1 || len == 1, "{len} rows: a tile of one row");
+            }
+        }
+    }
+
+    /// The kernel's rows multiplied tile by tile give the bits of the whole `[rows, C]` block
+    /// multiplied at once, whatever the chunks' lengths leave in their last tiles (here 0, 1
+    /// and 2 rows beyond whole tiles), at a narrow width and at the paper's 256 channels; a
+    /// width whose sums gemm blocks, and a single output column, take the two passes.
+    #[test]
+    fn the_product_in_tiles_gives_the_bits_of_one_product() {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (c, n, rows) in [
+            (24, 40, 1),
+            (24, 40, 300),
+            (24, 40, 8 * 256),
+            (24, 40, 8 * 257),
+            (24, 40, 8 * 258),
+            (24, 40, 8 * 513),
+            (24, 2, 8 * 256),
+            (24, 1, 8 * 256),
+            (24, 1, 8 * 257),
+            (256, 256, 8 * 257),
+            (600, 8, 700),
+        ] {
+            let x: Vec<f32> = (0..rows * c)
+                .map(|i| (i as f32 * 0.37).sin() * 2.0)
+                .collect();
+            let bias: Vec<f32> = (0..c).map(|i| (i as f32 * 0.9).cos()).collect();
+            let w: Vec<f32> = (0..c * n).map(|i| (i as f32 * 0.13).sin() * 0.1).collect();
+            for act in [Activation::Relu, Activation::Elu] {
+                let spec = Spec {
+                    rows,
+                    channels: c,
+                    field_dim: 1,
+                    epsilon: 1e-5,
+                    act,
+                    gather: None,
+                    sum: None,
+                    bias: true,
+                    gamma: vec![1.5; c],
+                    beta: vec![0.1; c],
+                    running: None,
+                };
+                let (h, norm) = forward(&spec, &x, Some(&bias));
+                let want = matmul::product(
+                    [rows, c, n],
+                    crate::kernels::dispatch::values(&h),
+                    Read::Plain,
+                    &w,
+                    Read::Plain,
+                );
+                let (got, tiled_norm) = forward_product(&spec, &x, Some(&bias), &w);
+                let what = format!("{act:?}, [{rows}, {c}] · [{c}, {n}]");
+                assert_eq!(bits(&got), bits(&want), "{what}");
+                assert_eq!(bits(&tiled_norm.scale), bits(&norm.scale), "{what}");
+                assert_eq!(bits(&tiled_norm.shift), bits(&norm.shift), "{what}");
+            }
         }
     }
 }

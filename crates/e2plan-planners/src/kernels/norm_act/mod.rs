@@ -26,7 +26,8 @@
 //! Memory: a training step keeps what each backward reads until the backward runs. Where the
 //! kernel's output only feeds a product, [`norm_act_matmul`] keeps the kernel's inputs (which
 //! it keeps anyway) instead of that output and recomputes it in the backward — the same
-//! chunks in the same order, so the same bits; [`edge_mlp_summed`] does the same for plain
+//! chunks in the same order, so the same bits — and its forward multiplies the output in
+//! cache-sized tiles as it is formed; [`edge_mlp_summed`] does the same for plain
 //! MP-VIN's whole per-edge work, the product included, so that nothing per edge is kept.
 
 mod autodiff;
@@ -139,9 +140,11 @@ pub fn norm_act(
 
 /// `act(norm(input)) · w` (`w: [channels, n]`; rows not summed): [`norm_act`] followed by
 /// [`crate::kernels::matmul::matmul`], the same values to the bit, except that when training
-/// on burn-flex the backward recomputes `act(norm(input))` from what [`norm_act`] keeps
-/// anyway instead of keeping it — per edge of message passing, one `[edges, channels]`
-/// tensor less held from the forward pass to the backward, for one extra pass of the kernel.
+/// on burn-flex `act(norm(input))` is never stored whole: the forward multiplies its rows
+/// tile by tile as they are formed, and the backward forms them again from what
+/// [`norm_act`] keeps anyway, in the first pass of the kernel's own backward — per edge of
+/// message passing, one `[edges, channels]` tensor less held from the forward pass to the
+/// backward.
 pub fn norm_act_matmul(
     input: NormInput<'_>,
     params: &NormParams,
