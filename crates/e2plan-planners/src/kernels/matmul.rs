@@ -21,6 +21,8 @@
 
 use std::mem::MaybeUninit;
 
+use rayon::prelude::*;
+
 use burn::backend::Flex;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::grads::Gradients;
@@ -82,18 +84,16 @@ impl Product {
     /// If the operands do not have the product's sizes.
     pub fn run_into(&self, lhs: &[f32], rhs: &[f32], out: &mut Vec<f32>) -> f32 {
         let read = |t: bool| if t { Read::Transposed } else { Read::Plain };
-        let [m, k, n] = self.dims;
+        let [m, _, n] = self.dims;
         out.clear();
         out.reserve(m * n);
-        product_into(
-            self.dims,
-            lhs,
-            read(self.lhs_transposed),
-            rhs,
-            read(self.rhs_transposed),
-            &mut out.spare_capacity_mut()[..m * n],
-            !self.spread && splits([m, k, n]),
-        );
+        let (lhs_read, rhs_read) = (read(self.lhs_transposed), read(self.rhs_transposed));
+        let dst = &mut out.spare_capacity_mut()[..m * n];
+        if self.spread {
+            product_into(self.dims, lhs, lhs_read, rhs, rhs_read, dst, false);
+        } else {
+            product_on_the_pool(self.dims, lhs, lhs_read, rhs, rhs_read, dst);
+        }
         // SAFETY: `product_into` wrote all m·n elements.
         unsafe { out.set_len(m * n) };
         out.first().copied().unwrap_or(0.0)
@@ -166,19 +166,54 @@ pub(crate) fn product(
         spread: false,
     });
     let mut out = Vec::<f32>::with_capacity(m * n);
-    let parallel = splits([m, k, n]);
-    product_into(
-        [m, k, n],
-        lhs,
-        lhs_read,
-        rhs,
-        rhs_read,
-        &mut out.spare_capacity_mut()[..m * n],
-        parallel,
-    );
-    // SAFETY: `product_into` wrote all m·n elements.
+    let dst = &mut out.spare_capacity_mut()[..m * n];
+    product_on_the_pool([m, k, n], lhs, lhs_read, rhs, rhs_read, dst);
+    // SAFETY: `product_on_the_pool` wrote all m·n elements.
     unsafe { out.set_len(m * n) };
     out
+}
+
+/// Rows of the output per block when a thin product is split by rows ([`splits_rows`]).
+const SPLIT_ROWS: usize = 1024;
+
+/// Whether a product below [`splits`]'s size is split over the threads all the same, in at
+/// most 8 blocks of at least [`SPLIT_ROWS`] rows of its output, each on one thread: a thin
+/// product of many rows (a narrow layer over every node of a batch: few multiply-adds per
+/// output, so memory-bound, and on one thread it keeps the others idle), its left operand
+/// read as stored (so a block's rows are contiguous), with at least one term per sum. Each
+/// output is computed in a block
+/// as in the whole product: gemm sums at most 512 terms in one block, in order, and takes
+/// its other methods only for one row, one column (more than one is required here) or at
+/// most 64 rows.
+fn splits_rows([m, k, n]: [usize; 3], lhs_read: Read) -> bool {
+    matches!(lhs_read, Read::Plain) && (1..=512).contains(&k) && n > 1 && m >= 2 * SPLIT_ROWS
+}
+
+/// [`product_into`] on the pool as the planners run it: split over every thread by gemm
+/// from 192³ multiply-adds on ([`splits`]), by blocks of rows where [`splits_rows`], else on
+/// the calling thread.
+fn product_on_the_pool(
+    [m, k, n]: [usize; 3],
+    lhs: &[f32],
+    lhs_read: Read,
+    rhs: &[f32],
+    rhs_read: Read,
+    dst: &mut [MaybeUninit<f32>],
+) {
+    if splits([m, k, n]) || !splits_rows([m, k, n], lhs_read) {
+        let parallel = splits([m, k, n]);
+        return product_into([m, k, n], lhs, lhs_read, rhs, rhs_read, dst, parallel);
+    }
+    assert_eq!(lhs.len(), m * k, "left operand");
+    assert_eq!(dst.len(), m * n, "destination");
+    let blocks = (m / SPLIT_ROWS).min(8);
+    let rows = m.div_ceil(blocks);
+    dst.par_chunks_mut(rows * n)
+        .zip(lhs.par_chunks(rows * k))
+        .for_each(|(dst, lhs)| {
+            let dims = [lhs.len() / k, k, n];
+            product_into(dims, lhs, Read::Plain, rhs, rhs_read, dst, false);
+        });
 }
 
 /// Initialised values as storage to overwrite (what [`product_into`] writes to).
@@ -326,6 +361,53 @@ mod tests {
         assert!(
             worst <= 1e-5 * scale,
             "{what}: differs from burn's matmul by {worst}"
+        );
+    }
+
+    /// A thin product split by rows over the pool gives the bits of the same product on one
+    /// thread: the planners' thin shapes (a 2-wide input layer, a 2-wide output read as
+    /// stored and transposed), row counts that leave uneven blocks, and the limits of the
+    /// rule (at most 512 terms per sum, more than one column).
+    #[test]
+    fn thin_products_split_by_rows_give_the_bits_of_one_thread() {
+        let cases = [
+            ([4096, 2, 256], Read::Plain),
+            ([4096, 256, 2], Read::Plain),
+            ([4096, 256, 2], Read::Transposed),
+            ([2049, 2, 256], Read::Plain),
+            ([9001, 3, 40], Read::Plain),
+            ([3071, 512, 3], Read::Transposed),
+        ];
+        for ([m, k, n], rhs_read) in cases {
+            assert!(
+                splits_rows([m, k, n], Read::Plain),
+                "[{m}, {k}, {n}] splits"
+            );
+            assert!(
+                !splits([m, k, n]),
+                "[{m}, {k}, {n}] is below gemm's own split"
+            );
+            let lhs: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let rhs: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let mut one = Vec::with_capacity(m * n);
+            let dst = &mut one.spare_capacity_mut()[..m * n];
+            product_into([m, k, n], &lhs, Read::Plain, &rhs, rhs_read, dst, false);
+            // SAFETY: `product_into` wrote all m·n elements.
+            unsafe { one.set_len(m * n) };
+            let split = product([m, k, n], &lhs, Read::Plain, &rhs, rhs_read);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&split), bits(&one), "[{m}, {k}, {n}]");
+        }
+        assert!(
+            !splits_rows([4096, 513, 2], Read::Plain),
+            "sums gemm blocks"
+        );
+        assert!(!splits_rows([4096, 2, 1], Read::Plain), "one column");
+        assert!(!splits_rows([4096, 0, 8], Read::Plain), "no terms");
+        assert!(!splits_rows([2047, 2, 256], Read::Plain), "one block");
+        assert!(
+            !splits_rows([4096, 2, 256], Read::Transposed),
+            "rows not contiguous"
         );
     }
 
