@@ -181,10 +181,9 @@ const SPLIT_ROWS: usize = 1024;
 /// product of many rows (a narrow layer over every node of a batch: few multiply-adds per
 /// output, so memory-bound, and on one thread it keeps the others idle), its left operand
 /// read as stored (so a block's rows are contiguous), with at least one term per sum. Each
-/// output is computed in a block
-/// as in the whole product: gemm sums at most 512 terms in one block, in order, and takes
-/// its other methods only for one row, one column (more than one is required here) or at
-/// most 64 rows.
+/// output is computed in a block as in the whole product: gemm sums at most 512 terms in
+/// one block, in order, and takes its other methods only for one row, one column (more than
+/// one is required here) or at most 64 rows.
 fn splits_rows([m, k, n]: [usize; 3], lhs_read: Read) -> bool {
     matches!(lhs_read, Read::Plain) && (1..=512).contains(&k) && n > 1 && m >= 2 * SPLIT_ROWS
 }
