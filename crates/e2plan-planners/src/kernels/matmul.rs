@@ -199,8 +199,8 @@ fn product_on_the_pool(
     rhs_read: Read,
     dst: &mut [MaybeUninit<f32>],
 ) {
-    if splits([m, k, n]) || !splits_rows([m, k, n], lhs_read) {
-        let parallel = splits([m, k, n]);
+    let parallel = splits([m, k, n]);
+    if parallel || !splits_rows([m, k, n], lhs_read) {
         return product_into([m, k, n], lhs, lhs_read, rhs, rhs_read, dst, parallel);
     }
     assert_eq!(lhs.len(), m * k, "left operand");

@@ -392,8 +392,8 @@ pub(super) fn recompute(spec: &Spec, a: &[f32], b: Option<&[f32]>, norm: &Norm) 
 /// The forward kernel's rows (not summed) times `w: [C, n]` row-major: the product `[rows,
 /// n]` and the normalisation used, the same bits as [`forward`] followed by one product.
 /// Where the tiles pay ([`tiles_pay`]) and gemm computes each output the same way in a tile
-/// ([`same_sums_in_tiles`]), each chunk forms [`TILE_ROWS`] rows and multiplies them while they are in its
-/// core's cache, instead of writing the `[rows, C]` block and reading it back.
+/// ([`same_sums_in_tiles`]), each chunk forms [`TILE_ROWS`] rows and multiplies them while
+/// they are in its core's cache, instead of writing the `[rows, C]` block and reading it back.
 pub(super) fn forward_product(
     spec: &Spec,
     a: &[f32],
