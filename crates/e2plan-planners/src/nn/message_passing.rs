@@ -519,14 +519,22 @@ impl<M: EdgeMlp> MessagePassing<M> {
         // ψ's first layer is linear in [positions, f_i, f_j], and so is its position input
         // (p_j − p_i, or p_i and p_j): everything folds into one projection per destination
         // node (f_i, p_i, bias) and one per source node (f_j, p_j), gathered and added per edge.
+        // In the relative form u takes −q by a subtraction (the same bits as adding −q, one
+        // pass over the rows fewer).
         let p = batch.positions.clone();
-        let (p_dst, p_src) = if self.absolute {
-            (rows_matmul(p.clone(), &w, 0..2), rows_matmul(p, &w, 2..4))
+        let (mut u, p_src) = if self.absolute {
+            let u = rows_matmul(features.clone(), &w, pos..pos + d);
+            (
+                u + rows_matmul(p.clone(), &w, 0..2),
+                rows_matmul(p, &w, 2..4),
+            )
         } else {
             let q = rows_matmul(p, &w, 0..pos);
-            (q.clone().neg(), q)
+            (
+                rows_matmul(features.clone(), &w, pos..pos + d) - q.clone(),
+                q,
+            )
         };
-        let mut u = rows_matmul(features.clone(), &w, pos..pos + d) + p_dst;
         if let Some(b) = b1 {
             u = u + b.unsqueeze_dim(0);
         }
@@ -595,7 +603,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
             let (w_last, b_last) = weights.psi.1.clone();
             let mut m = matmul(summed, w_last);
             if let Some(bias) = b_last {
-                m = m + batch.degree.clone().matmul(bias.unsqueeze_dim(0));
+                m = m + matmul(batch.degree.clone(), bias.unsqueeze_dim(0));
             }
             if mean {
                 m = m / batch.degree.clone();
@@ -616,7 +624,7 @@ impl<M: EdgeMlp> MessagePassing<M> {
                 + if mean {
                     b
                 } else {
-                    batch.degree.clone().matmul(b)
+                    matmul(batch.degree.clone(), b)
                 };
         }
         if let Some(b) = b1 {

@@ -302,6 +302,28 @@ fn channel_sums<S>(
         .unwrap_or_else(|| vec![0f64; width])
 }
 
+/// [`channel_sums`] that also writes one row of `c` values per row, `add(row, scratch, out,
+/// acc)`: the same sums in the same chunks and order, and the rows in order (the chunks cover
+/// them in order).
+fn channel_sums_and_rows<S>(
+    chunks: &[Chunk],
+    c: usize,
+    width: usize,
+    scratch: impl Fn() -> S + Sync,
+    add: impl Fn(usize, &mut S, &mut [f32], &mut [f64]) + Sync,
+) -> (Vec<f32>, Vec<f64>) {
+    let (rows, sums) = par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
+        let mut total = vec![0f64; width];
+        let mut s = scratch();
+        for (r, o) in chunks[p].rows.clone().zip(out) {
+            add(r, &mut s, o, &mut total);
+        }
+        total
+    });
+    let sums = (sums.into_iter().reduce(add_into)).unwrap_or_else(|| vec![0f64; width]);
+    (rows, sums)
+}
+
 /// Per-channel sums → per-field means over `count` values each.
 fn field_means(sums: &[f64], field_dim: usize, count: f64) -> Vec<f64> {
     sums.chunks(field_dim)
@@ -705,25 +727,18 @@ fn backward_with<A: Pointwise>(
             })
         }
         Some(output) => {
-            // The same sums in the same chunks and order as `channel_sums`, each row's
-            // output written beside them (the chunks cover the rows in order, so `out`
-            // holds the rows in order).
-            let (out, sums) = par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
-                let mut total = vec![0f64; 2 * c];
-                let (mut dz, mut xhat) = (vec![0f32; c], vec![0f32; c]);
-                for (r, h) in chunks[p].rows.clone().zip(out) {
+            // The same sums, each row's output written beside them.
+            let buffers = || (vec![0f32; c], vec![0f32; c]);
+            let (out, sums) =
+                channel_sums_and_rows(&chunks, c, 2 * c, buffers, |r, (dz, xhat), h, acc| {
                     rows.prefetch_ahead(r, c);
-                    rows.fill(r, &mut dz);
-                    row::local_gradient_output::<A>(&mut dz, &mut xhat, h, grad_row(r), constants);
-                    let (s1, s2) = total.split_at_mut(c);
-                    row::sum_moments_to(s1, s2, &dz, &xhat);
-                }
-                total
-            });
+                    rows.fill(r, dz);
+                    row::local_gradient_output::<A>(dz, xhat, h, grad_row(r), constants);
+                    let (s1, s2) = acc.split_at_mut(c);
+                    row::sum_moments_to(s1, s2, dz, xhat);
+                });
             output(&out);
-            sums.into_iter()
-                .reduce(add_into)
-                .unwrap_or_else(|| vec![0f64; 2 * c])
+            sums
         }
     };
     let d_beta = field_means(&sums[..c], d, 1.0);
@@ -750,19 +765,12 @@ fn backward_with<A: Pointwise>(
     let to_f32 = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect::<Vec<_>>();
     let (ga, gb) = match &spec.gather {
         None => {
-            let (gx, bias_sums) = par_rows(c, chunks.iter().map(|ch| ch.rows.len()), |p, out| {
-                let mut xhat = vec![0f32; c];
-                let mut acc = vec![0f64; c];
-                for (r, o) in chunks[p].rows.clone().zip(out) {
-                    dx(r, o, &mut xhat);
-                    row::sum_to(&mut acc, o);
-                }
-                acc
-            });
-            let bias_sums = bias_sums
-                .into_iter()
-                .reduce(add_into)
-                .unwrap_or_else(|| vec![0f64; c]);
+            let buffer = || vec![0f32; c];
+            let (gx, bias_sums) =
+                channel_sums_and_rows(&chunks, c, c, buffer, |r, xhat, o, acc| {
+                    dx(r, o, xhat);
+                    row::sum_to(acc, o);
+                });
             (gx, spec.bias.then(|| to_f32(bias_sums)))
         }
         Some(edges) => {

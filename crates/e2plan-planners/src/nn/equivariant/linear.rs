@@ -205,11 +205,7 @@ impl EquivariantLinear {
                 c.reshape([n_o * n_i, *len]).matmul(b)
             }
         };
-        // [n_o·n_i, d_o·d_i] = W[(o, a), (i, c)] → [(i, c), (o, a)]
-        entries
-            .reshape([n_o, n_i, d_o, d_i])
-            .permute([1, 3, 0, 2])
-            .reshape([n_i * d_i, n_o * d_o])
+        weight_layout(entries, [n_o, n_i, d_o, d_i])
     }
 
     /// The bias `[d_out]`: one learned scalar per invariant direction of each output field.
@@ -242,5 +238,65 @@ impl EquivariantLinear {
 impl AffineLayer for EquivariantLinear {
     fn affine(&self) -> Affine {
         (self.weight(), self.bias())
+    }
+}
+
+/// A block's entries `[n_o·n_i, d_o·d_i]`, `W[(o, i), (a, c)]`, as the weight's
+/// `[n_i·d_i, n_o·d_o]`, `W[(i, c), (o, a)]`: by two transposes, `(o | i, a, c) → (i, a, c | o)`
+/// then for each `i` `(a | c, o) → (c, o | a)`, which burn-flex copies by cache tiles, where
+/// the one four-axis permutation is copied element by element (a visible serial share of a
+/// Sym-MP-VIN training step). Values are only moved, so the bits are those of the
+/// permutation, and so are its gradient's.
+fn weight_layout(entries: Tensor<2>, [n_o, n_i, d_o, d_i]: [usize; 4]) -> Tensor<2> {
+    entries
+        .reshape([n_o, n_i * d_o * d_i])
+        .transpose()
+        .reshape([n_i, d_o, d_i * n_o])
+        .swap_dims(1, 2)
+        .reshape([n_i * d_i, n_o * d_o])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The two transposes place every entry where the four-axis permutation does, and the
+    /// gradient comes back to the same entries: shapes with one-wide axes included.
+    #[test]
+    fn weight_layout_is_the_permutation() {
+        let device = Device::flex().autodiff();
+        for dims @ [n_o, n_i, d_o, d_i] in
+            [[3, 4, 2, 5], [1, 3, 4, 2], [2, 1, 1, 3], [5, 2, 16, 16]]
+        {
+            let len = n_o * n_i * d_o * d_i;
+            let values: Vec<f32> = (0..len).map(|i| i as f32).collect();
+            let entries = || {
+                Tensor::<2>::from_data(
+                    TensorData::new(values.clone(), [n_o * n_i, d_o * d_i]),
+                    &device,
+                )
+                .require_grad()
+            };
+            let permuted = |e: Tensor<2>| {
+                e.reshape([n_o, n_i, d_o, d_i])
+                    .permute([1, 3, 0, 2])
+                    .reshape([n_i * d_i, n_o * d_o])
+            };
+            let (a, b) = (entries(), entries());
+            let (wa, wb) = (weight_layout(a.clone(), dims), permuted(b.clone()));
+            assert_eq!(wa.to_data(), wb.to_data(), "{dims:?}");
+            let weights: Vec<f32> = (0..len).map(|i| (i as f32 * 0.7).sin()).collect();
+            let dy =
+                Tensor::<2>::from_data(TensorData::new(weights, [n_i * d_i, n_o * d_o]), &device);
+            let (ga, gb) = (
+                (wa * dy.clone()).sum().backward(),
+                (wb * dy).sum().backward(),
+            );
+            assert_eq!(
+                a.grad(&ga).unwrap().to_data(),
+                b.grad(&gb).unwrap().to_data(),
+                "{dims:?}"
+            );
+        }
     }
 }
