@@ -590,12 +590,11 @@ fn tile_product<A: Pointwise>(
 }
 
 /// Whether [`edge_mlp_summed_running`] and [`forward_product`] tile a product by `[c, n]`:
-/// gemm packs the weight
-/// again for every tile, which costs little while the weight stays in a core's L2 cache
-/// (≤ 256 KB: MP-VIN's `256 × 256` at the paper preset). Wider weights keep the three passes
-/// (measured once with the tiles applied to every product of evaluation: Sym-MP-VIN's dense
-/// weights, up to `1 040 × 1 040`, then planned a 100 000-node graph in 7.3–8.1 s against
-/// 6.6–7.9 s untiled).
+/// gemm packs the weight again for every tile, which costs little while the weight stays in
+/// a core's L2 cache (≤ 256 KB: MP-VIN's `256 × 256` at the paper preset). Wider weights keep
+/// the three passes (measured once with the tiles applied to every product of evaluation:
+/// Sym-MP-VIN's dense weights, up to `1 040 × 1 040`, then planned a 100 000-node graph in
+/// 7.3–8.1 s against 6.6–7.9 s untiled).
 pub(crate) fn tiles_pay(c: usize, n: usize) -> bool {
     c.saturating_mul(n) <= TILE_ROWS * TILE_ROWS
 }
